@@ -1,0 +1,167 @@
+"""The ``slamkit`` command line: the only code that parses arguments, sets up logging and exits.
+
+Every SlamkitError becomes a one-line message and its exit code; anything else becomes an
+"internal error" line (the traceback only with ``--debug``); Ctrl-C exits with 130.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Annotated, TypeVar
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from pipeline.config import SlamkitConfig, config_as_yaml, load_config
+from pipeline.errors import SlamkitError
+from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
+from pipeline.sources.mcap_source import McapSource
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="LiDAR scan matching and landmark SLAM over recorded logs.")
+out = Console(width=None if sys.stdout.isatty() else 160)
+err = Console(stderr=True, soft_wrap=True)
+T = TypeVar("T")
+
+ConfigOption = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file")]
+SetOption = Annotated[list[str] | None, typer.Option("--set", help="Override a config key: --set section.key=value")]
+
+
+@app.callback()
+def _main(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Log everything and show tracebacks of internal errors")] = False,
+) -> None:
+    level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(message)s", handlers=[RichHandler(console=err, show_path=False)], force=True)
+
+
+def _progress(items: Iterable[T], total: int | None, label: str) -> Iterator[T]:
+    """Iterate with a progress bar on a terminal; silently elsewhere (CI, pipes)."""
+    if not err.is_terminal:
+        yield from items
+        return
+    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.speed} frames/s"),
+               TimeRemainingColumn())
+    with Progress(*columns, console=err, transient=True) as progress:
+        task = progress.add_task(label, total=total)
+        for item in items:
+            yield item
+            progress.advance(task)
+
+
+def _config(config: Path | None, overrides: list[str] | None) -> SlamkitConfig:
+    return load_config(config, overrides)
+
+
+def _print_info(info: LogInfo) -> None:
+    out.print(f"[bold]{info.path}[/]  {info.size_bytes / 1e6:.1f} MB  profile '{info.profile}'  ({info.library})")
+    out.print(
+        f"duration {info.duration_s:.3f} s   start {info.start_ns} ns   end {info.end_ns} ns   "
+        f"{info.message_count} messages" + ("" if info.indexed else "   (no summary: read whole)")
+    )
+    table = Table(show_edge=False)
+    for column in ("topic", "type", "messages", "rate (Hz)", "role"):
+        table.add_column(column, justify="right" if column in ("messages", "rate (Hz)") else "left")
+    for t in info.topics:
+        table.add_row(t.topic, t.type, str(t.message_count), f"{t.rate_hz:.2f}", t.role)
+    out.print(table)
+    for warning in info.warnings:
+        err.print(f"[yellow]warning:[/] {warning}")
+
+
+def _print_frames(summary: FrameSummary) -> None:
+    s = summary
+    out.print(f"\n[bold]frames of {s.primary_topic}[/] ({s.kind}): {s.frames}")
+    if s.frames:
+        span = (s.last_stamp_ns - s.first_stamp_ns) / 1e9
+        out.print(f"  span {span:.3f} s; points per frame min {s.points_min}, mean {s.points_mean:.0f}, max {s.points_max}")
+        out.print(f"  per-point time in {s.frames_with_point_times}; IMU samples {s.imu_samples}; "
+                  f"odometry samples {s.odometry_samples}")
+        out.print(f"  extrinsics from TF in {s.frames_with_extrinsics}; ground truth in {s.frames_with_ground_truth}")
+    stats = s.source_stats
+    dropped = {k: v for k, v in stats.items() if k not in ("messages", "frames", "read", "unsupported_topics") and v}
+    if dropped:
+        out.print("  dropped: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in dropped.items()))
+
+
+@app.command()
+def info(
+    log: Annotated[Path, typer.Argument(help="MCAP log")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables")] = False,
+    frames: Annotated[bool, typer.Option("--frames", help="Also stream the log into SensorFrames and summarise them")] = False,
+    topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic for --frames")] = None,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Print the duration, start, end and every topic of a log with its type, count, rate and role."""
+    cfg = _config(config, overrides)
+    if topic is not None:
+        cfg.source.primary_topic = topic
+    if skip_corrupt:
+        cfg.source.skip_corrupt = True
+    log_info = inspect_log(log, cfg.source)
+    frame_summary = None
+    if frames or topic is not None:
+        source = McapSource(log, cfg.source)
+        total = source.topics[source.primary_topic].message_count or None
+        frame_summary = summarize_frames(source, _progress(source, total, "reading"))
+    if as_json:
+        result = log_info.to_dict()
+        if frame_summary is not None:
+            result["frames"] = frame_summary.to_dict()
+        out.print_json(json.dumps(result))
+        return
+    _print_info(log_info)
+    if frame_summary is not None:
+        _print_frames(frame_summary)
+
+
+@app.command("config")
+def show_config(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of commented YAML")] = False,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Print the config (the defaults, or a file with overrides applied) with each key's description."""
+    cfg = _config(config, overrides)
+    if as_json:
+        out.print_json(cfg.model_dump_json())
+    else:
+        sys.stdout.write(config_as_yaml(cfg))
+
+
+def main() -> None:
+    """Entry point of the console script."""
+    debug = "--debug" in sys.argv
+    try:
+        app(standalone_mode=False)
+    except SlamkitError as exc:
+        err.print(f"[red]error:[/] {exc}", highlight=False)
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        sys.exit(130)
+    except (typer.Abort, typer.Exit) as exc:
+        sys.exit(getattr(exc, "exit_code", 1))
+    except Exception as exc:  # the last line of defence: never a bare traceback
+        if isinstance(exc, typer.BadParameter) or type(exc).__module__.startswith("click"):
+            handle = getattr(exc, "show", None)
+            if handle:
+                handle()
+            sys.exit(getattr(exc, "exit_code", 2))
+        if debug:
+            err.print_exception()
+        err.print(f"[red]internal error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback; please report it)")
+        sys.exit(70)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""The spine of slamkit: the shared vocabulary, log sources, and (as they land) odometry, runner and outputs."""

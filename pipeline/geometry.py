@@ -1,0 +1,40 @@
+"""Rigid-body helpers on 4x4 poses: building them from ROS parts, inverting, interpolating."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def pose_from_translation_quat(translation_xyz: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
+    """A 4x4 pose from a translation and a (possibly unnormalised) w, x, y, z quaternion."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    T = np.eye(4)
+    if np.linalg.norm(q) > 0:
+        T[:3, :3] = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    T[:3, 3] = translation_xyz
+    return T
+
+
+def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
+    """The w, x, y, z unit quaternion of a rotation matrix, with w >= 0."""
+    q = Rotation.from_matrix(R).as_quat(scalar_first=True)
+    return q if q[0] >= 0 else -q
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid transform, without a general matrix inverse."""
+    out = np.eye(4)
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ T[:3, 3]
+    return out
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, fraction: float) -> np.ndarray:
+    """Pose at ``fraction`` in [0, 1] between T0 and T1: linear in translation, slerp in rotation."""
+    rotations = Rotation.from_matrix(np.stack((T0[:3, :3], T1[:3, :3])))
+    out = np.eye(4)
+    out[:3, :3] = Slerp([0.0, 1.0], rotations)(fraction).as_matrix()
+    out[:3, 3] = (1.0 - fraction) * T0[:3, 3] + fraction * T1[:3, 3]
+    return out

@@ -1,0 +1,187 @@
+"""``sensor_msgs/PointCloud2`` to and from numpy, for any field layout, without per-point loops.
+
+Decoding builds a structured dtype holding only the fields slamkit uses (x, y, z, intensity, ring,
+per-point time) at their offsets, views the message bytes through it (organized or not, padded,
+either endianness) and copies each field out once. Per-point time is found under its common names
+and its unit (s, ms, us, ns; offsets or absolute) is inferred from its span over the scan.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import BadDataError
+from pipeline.types import PointCloud
+
+log = logging.getLogger(__name__)
+
+# sensor_msgs/PointField datatypes; 9 and 10 (64-bit integers) exist in newer ROS 2 releases.
+_DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8", 9: "i8", 10: "u8"}
+_DATATYPE_OF: dict[str, int] = {code: number for number, code in _DATATYPES.items()}
+
+# Names drivers give the per-point time (Ouster ``t``, Velodyne ``time``, Hesai/Robosense
+# ``timestamp``, Livox ``offset_time``, ...), in order of preference.
+TIME_FIELD_NAMES = ("t", "time", "timestamp", "offset_time", "time_offset", "time_stamp", "ts", "stamp")
+INTENSITY_FIELD_NAMES = ("intensity", "reflectivity", "i")
+RING_FIELD_NAMES = ("ring", "channel", "line", "laser_id")
+
+# A plausible sweep lasts between these many seconds; used to infer the time unit.
+_MIN_SWEEP_S = 1e-4
+_MAX_SWEEP_S = 2.0
+_ABSOLUTE_EPOCH_S = 1e6  # values past this many seconds are absolute times, not offsets
+
+
+@dataclass(frozen=True)
+class PointTimeUnit:
+    """How a cloud's raw time field maps to seconds."""
+
+    field: str
+    scale_to_s: float
+    absolute: bool
+
+
+def infer_time_unit(field: str, raw: np.ndarray, is_integer: bool) -> PointTimeUnit | None:
+    """The unit of a per-point time field, from its span; None when constant or implausible."""
+    lo, hi = float(raw.min()), float(raw.max())
+    span = hi - lo
+    if span <= 0.0:
+        return None
+    scales = (1e-9, 1e-6, 1e-3, 1.0) if is_integer else (1.0, 1e-9, 1e-6, 1e-3)
+    for scale in scales:
+        if _MIN_SWEEP_S <= span * scale <= _MAX_SWEEP_S:
+            return PointTimeUnit(field, scale, absolute=abs(hi * scale) > _ABSOLUTE_EPOCH_S)
+    return None
+
+
+def _first_present(names: tuple[str, ...], fields: dict[str, Any]) -> str | None:
+    return next((n for n in names if n in fields), None)
+
+
+def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
+    """A PointCloud from a decoded PointCloud2 message; NaN/Inf points are dropped and counted.
+
+    ``times`` in the result are seconds from the first point of the sweep; ``times`` is None when
+    the cloud has no time field or its values are constant or of no plausible unit (warned).
+    """
+    where = f"PointCloud2 on {topic or '?'} at {stamp_ns} ns"
+    fields = {f.name: f for f in msg.fields}
+    for axis in "xyz":
+        if axis not in fields:
+            raise BadDataError(f"{where}: no '{axis}' field (fields: {sorted(fields)})")
+    order = ">" if msg.is_bigendian else "<"
+    wanted = ["x", "y", "z"]
+    intensity_name = _first_present(INTENSITY_FIELD_NAMES, fields)
+    ring_name = _first_present(RING_FIELD_NAMES, fields)
+    time_name = _first_present(TIME_FIELD_NAMES, fields)
+    wanted += [n for n in (intensity_name, ring_name, time_name) if n is not None]
+    names, formats, offsets = [], [], []
+    for name in wanted:
+        f = fields[name]
+        if f.datatype not in _DATATYPES:
+            raise BadDataError(f"{where}: field '{name}' has unknown datatype {f.datatype}")
+        names.append(name)
+        formats.append(order + _DATATYPES[f.datatype])
+        offsets.append(f.offset)
+    height, width, point_step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    if point_step <= 0 or max(o + dtype.fields[n][0].itemsize for n, o in zip(names, offsets)) > point_step:
+        raise BadDataError(f"{where}: fields do not fit in point_step {point_step}")
+    data = msg.data
+    if height * width == 0:
+        return PointCloud(stamp_ns, msg.header.frame_id, np.zeros((0, 3)))
+    row_step = row_step or width * point_step
+    needed = (height - 1) * row_step + width * point_step
+    if len(data) < needed or row_step < width * point_step:
+        raise BadDataError(
+            f"{where}: data holds {len(data)} bytes, but {height}x{width} points of {point_step} bytes "
+            f"with row_step {row_step} need {needed}"
+        )
+    points = np.ndarray(shape=(height, width), dtype=dtype, buffer=data, strides=(row_step, point_step)).reshape(-1)
+
+    xyz = np.empty((len(points), 3), dtype=np.float64)
+    xyz[:, 0] = points["x"]
+    xyz[:, 1] = points["y"]
+    xyz[:, 2] = points["z"]
+    finite = np.isfinite(xyz).all(axis=1)
+    dropped = int(len(finite) - np.count_nonzero(finite))
+    keep: slice | np.ndarray = slice(None) if dropped == 0 else finite
+    if dropped:
+        xyz = xyz[keep]
+
+    times = None
+    start_ns = stamp_ns
+    if time_name is not None:
+        raw = points[time_name][keep]
+        if len(raw):
+            unit = infer_time_unit(time_name, raw, np.issubdtype(raw.dtype, np.integer))
+            if unit is None:
+                log.warning("%s: time field '%s' is constant or of no plausible unit; ignoring it", where, time_name)
+            else:
+                # Subtract in the raw integer type first so absolute nanoseconds keep their precision.
+                first = raw.min()
+                times = (raw - first).astype(np.float64) * unit.scale_to_s
+                start_ns = int(round(float(first) * unit.scale_to_s * 1e9)) if unit.absolute else (
+                    stamp_ns + int(round(float(first) * unit.scale_to_s * 1e9))
+                )
+    intensity = points[intensity_name][keep] if intensity_name else None
+    ring = points[ring_name][keep] if ring_name else None
+    return PointCloud(
+        stamp_ns=stamp_ns,
+        frame_id=msg.header.frame_id,
+        points_xyz=xyz,
+        times=times,
+        intensity=intensity,
+        ring=ring,
+        dropped_invalid=dropped,
+        start_ns=start_ns,
+    )
+
+
+def encode_pointcloud2(
+    points: np.ndarray, stamp_ns: int, frame_id: str, height: int = 1, big_endian: bool = False,
+    row_padding: int = 0,
+) -> dict[str, Any]:
+    """A PointCloud2 message dict (for mcap-ros2-support's writer) from a structured array.
+
+    The structured dtype's fields, offsets and itemsize become the PointFields and point_step, so
+    any layout (padding, float64, odd time fields) can be written; ``row_padding`` adds bytes at
+    the end of each row to exercise readers that must honour ``row_step``.
+    """
+    if points.dtype.names is None:
+        raise BadDataError("encode_pointcloud2: points must be a structured array")
+    if len(points) % height:
+        raise BadDataError(f"encode_pointcloud2: {len(points)} points do not fill {height} rows")
+    dtype = points.dtype.newbyteorder(">" if big_endian else "<")
+    fields = []
+    for name in points.dtype.names:
+        field_dtype, offset = points.dtype.fields[name][:2]
+        code = field_dtype.base.str[1:]
+        if code not in _DATATYPE_OF:
+            raise BadDataError(f"encode_pointcloud2: field '{name}' of type {field_dtype} has no PointField datatype")
+        count = int(np.prod(field_dtype.shape)) if field_dtype.shape else 1
+        fields.append({"name": name, "offset": int(offset), "datatype": _DATATYPE_OF[code], "count": count})
+    width = len(points) // height
+    body = np.ascontiguousarray(points.astype(dtype)).view(np.uint8).reshape(height, width * dtype.itemsize)
+    if row_padding:
+        body = np.hstack((body, np.zeros((height, row_padding), np.uint8)))
+    return {
+        "header": {"stamp": stamp_dict(stamp_ns), "frame_id": frame_id},
+        "height": height,
+        "width": width,
+        "fields": fields,
+        "is_bigendian": big_endian,
+        "point_step": dtype.itemsize,
+        "row_step": width * dtype.itemsize + row_padding,
+        "data": body.tobytes(),
+        "is_dense": False,
+    }
+
+
+def stamp_dict(stamp_ns: int) -> dict[str, int]:
+    """A ``builtin_interfaces/Time`` dict from nanoseconds."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"sec": sec, "nanosec": nanosec}

@@ -1,0 +1,1 @@
+"""Log sources: read a recording and yield SensorFrames in time order."""

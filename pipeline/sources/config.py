@@ -1,0 +1,35 @@
+"""Configuration of the log source stage."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SourceConfig(BaseModel):
+    """Which topics play which part, and how strictly the log is read."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    primary_topic: str | None = Field(
+        None, description="Topic of the primary sensor (PointCloud2, LaserScan or Image); chosen automatically when only one fits"
+    )
+    ground_truth_topic: str = Field(
+        "/ground_truth", description="Topic of the ground-truth pose of the base (PoseStamped, PoseWithCovarianceStamped or Odometry)"
+    )
+    imu_topic: str | None = Field(None, description="IMU topic; chosen automatically when the log has exactly one")
+    odometry_topic: str | None = Field(
+        None, description="Wheel-odometry topic (nav_msgs/Odometry); chosen automatically when the log has exactly one"
+    )
+    depth_topic: str | None = Field(
+        None, description="Depth image topic paired with a camera primary; chosen automatically when the log has exactly one"
+    )
+    camera_info_topic: str | None = Field(
+        None, description="CameraInfo topic of the primary camera; chosen automatically when the log has exactly one"
+    )
+    base_frame: str = Field("base_link", description="Robot body frame the sensor extrinsics are given in")
+    skip_corrupt: bool = Field(False, description="Skip corrupt chunks and undecodable messages (counted) instead of stopping")
+    validate_crcs: bool = Field(True, description="Check each chunk's CRC while reading")
+    tf_cache_s: float = Field(30.0, gt=0, description="Seconds of /tf history kept for lookups")
+    sync_window_s: float = Field(
+        0.1, ge=0, description="Seconds a frame waits (in log time) for samples stamped up to it, and the tolerance for pairing"
+    )

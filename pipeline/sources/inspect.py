@@ -1,0 +1,154 @@
+"""What is in a log: duration, topics with type, count, rate and role (``slamkit info``)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+
+from pipeline.sources.config import SourceConfig
+from pipeline.sources.mcap_records import McapMessageStream, check_mcap_path, read_summary
+from pipeline.sources.mcap_source import McapSource, discover_topics, topics_from_records
+from pipeline.types import LaserScan, PointCloud, SensorFrame
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    topic: str
+    type: str
+    message_count: int
+    rate_hz: float  # mean rate over the log's duration
+    role: str
+
+
+@dataclass
+class LogInfo:
+    """The answer of ``slamkit info``; ``indexed`` says whether the summary section was used."""
+
+    path: str
+    size_bytes: int
+    profile: str
+    library: str
+    indexed: bool
+    start_ns: int
+    end_ns: int
+    message_count: int
+    topics: list[TopicSummary]
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        return max(0, self.end_ns - self.start_ns) / 1e9
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["duration_s"] = self.duration_s
+        return out
+
+
+def _header(path: Path) -> tuple[str, str]:
+    try:
+        with open(path, "rb") as f:
+            header = make_reader(f).get_header()
+        return header.profile, header.library
+    except Exception:  # a damaged header is reported by the scan, not here
+        return "", ""
+
+
+def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo:
+    """Summarise a log from its summary section, or by reading it whole when it has none."""
+    path = Path(path)
+    check_mcap_path(path)
+    config = config or SourceConfig()
+    profile, library = _header(path)
+    summary = read_summary(path)
+    warnings: list[str] = []
+    if summary is not None and summary.statistics is not None and summary.channels:
+        stats = summary.statistics
+        start, end, total = stats.message_start_time, stats.message_end_time, stats.message_count
+        topic_infos = discover_topics(path, config)
+        indexed = True
+    else:
+        stream = McapMessageStream(path, skip_corrupt=config.skip_corrupt, validate_crcs=config.validate_crcs, warn=False)
+        start, end, total = None, 0, 0
+        counts: dict[int, int] = {}
+        for message in stream:
+            start = message.log_time if start is None else min(start, message.log_time)
+            end = max(end, message.log_time)
+            counts[message.channel.id] = counts.get(message.channel.id, 0) + 1
+            total += 1
+        start = start or 0
+        topic_infos = topics_from_records(stream.channels, stream.schemas, counts, config.ground_truth_topic)
+        indexed = False
+        report = stream.report
+        if report.truncated_at is not None:
+            warnings.append(
+                f"truncated log: read {report.messages} complete messages up to byte {report.truncated_at} "
+                f"({report.truncation_reason})"
+            )
+        for offset, why in report.skipped_chunks:
+            warnings.append(f"skipped corrupt chunk at byte offset {offset}: {why}")
+    duration_s = max(end - start, 0) / 1e9
+    topics = [
+        TopicSummary(t.topic, t.schema_name, t.message_count, t.message_count / duration_s if duration_s > 0 else 0.0,
+                     t.role.value)
+        for t in topic_infos.values()
+    ]
+    return LogInfo(str(path), path.stat().st_size, profile, library, indexed, start, end, total, topics, warnings)
+
+
+@dataclass
+class FrameSummary:
+    """What the SensorFrames of a log look like: counts and per-frame ranges (``info --frames``)."""
+
+    primary_topic: str
+    kind: str
+    frames: int = 0
+    first_stamp_ns: int = 0
+    last_stamp_ns: int = 0
+    points_min: int = 0
+    points_max: int = 0
+    points_mean: float = 0.0
+    frames_with_point_times: int = 0
+    imu_samples: int = 0
+    odometry_samples: int = 0
+    frames_with_extrinsics: int = 0
+    frames_with_ground_truth: int = 0
+    source_stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _size_of(frame: SensorFrame) -> int:
+    data = frame.data
+    if isinstance(data, PointCloud):
+        return len(data)
+    if isinstance(data, LaserScan):
+        return int(np.count_nonzero(data.valid))
+    return int(data.pixels.shape[0] * data.pixels.shape[1])
+
+
+def summarize_frames(source: McapSource, frames: Iterable[SensorFrame]) -> FrameSummary:
+    """Count what ``frames`` (the iteration of ``source``, perhaps wrapped in a progress bar) carry."""
+    summary = FrameSummary(source.primary_topic, source.primary_role.value)
+    sizes: list[int] = []
+    for frame in frames:
+        if not sizes:
+            summary.first_stamp_ns = frame.stamp_ns
+        summary.last_stamp_ns = frame.stamp_ns
+        sizes.append(_size_of(frame))
+        if isinstance(frame.data, PointCloud) and frame.data.times is not None:
+            summary.frames_with_point_times += 1
+        summary.imu_samples += len(frame.imu)
+        summary.odometry_samples += len(frame.wheel_odometry)
+        summary.frames_with_extrinsics += frame.T_base_sensor is not None
+        summary.frames_with_ground_truth += frame.ground_truth is not None
+    summary.frames = len(sizes)
+    if sizes:
+        summary.points_min, summary.points_max, summary.points_mean = min(sizes), max(sizes), float(np.mean(sizes))
+    summary.source_stats = asdict(source.stats)
+    return summary

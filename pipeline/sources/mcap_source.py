@@ -1,0 +1,356 @@
+"""The MCAP log source: streams SensorFrames, one per primary sensor message, in log-time order.
+
+Each frame carries the IMU and wheel-odometry samples since the previous frame, the sensor's
+extrinsics from TF, the ground-truth pose interpolated at its stamp, and for a camera the paired
+depth image and intrinsics. Samples stamped up to a frame may be logged slightly after it, so a
+frame is completed once the log has moved ``sync_window_s`` past its stamp.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import struct
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.records import Channel, Schema
+from mcap_ros2.decoder import DecoderFactory
+
+from pipeline.errors import BadConfigError, BadDataError, BadLogError
+from pipeline.geometry import interpolate_pose
+from pipeline.ros2.convert import CONVERTERS, normalize_schema_name, odometry_as_pose
+from pipeline.sources.config import SourceConfig
+from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
+from pipeline.sources.roles import PRIMARY_ROLES, Role, role_of
+from pipeline.sources.tf_buffer import TransformBuffer
+from pipeline.types import (
+    CameraInfo,
+    Image,
+    ImuSample,
+    LaserScan,
+    PointCloud,
+    PoseStamped,
+    SensorFrame,
+    SensorKind,
+    WheelOdometry,
+)
+
+log = logging.getLogger(__name__)
+
+_KIND_OF_ROLE = {Role.LIDAR: SensorKind.LIDAR, Role.SCAN: SensorKind.SCAN, Role.CAMERA: SensorKind.CAMERA}
+_MAX_GT_GAP_NS = 1_000_000_000  # ground truth is interpolated only between samples this close
+_FIRST_FRAME_HISTORY_NS = 1_000_000_000  # the first frame gets the samples of this last second
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """A topic of the log: its type, encoding, role and (when the summary says) message count."""
+
+    topic: str
+    schema_name: str
+    message_encoding: str
+    role: Role
+    message_count: int = 0
+
+
+@dataclass
+class SourceStats:
+    """What the source met while reading: counts of everything it dropped, and why."""
+
+    messages: int = 0
+    frames: int = 0
+    dropped_invalid_points: int = 0
+    empty_frames_skipped: int = 0
+    out_of_order_frames_skipped: int = 0
+    late_samples_dropped: int = 0
+    undecodable_messages: int = 0
+    frames_without_extrinsics: int = 0
+    unsupported_topics: list[str] = field(default_factory=list)
+    read: ReadReport = field(default_factory=ReadReport)
+
+
+def discover_topics(path: Path, config: SourceConfig) -> dict[str, TopicInfo]:
+    """Every topic of the log, from its summary, or by one pass over a log without one."""
+    summary = read_summary(path)
+    if summary is not None and summary.channels:
+        counts = dict(summary.statistics.channel_message_counts) if summary.statistics is not None else {}
+        return topics_from_records(summary.channels, summary.schemas, counts, config.ground_truth_topic)
+    stream = McapMessageStream(path, skip_corrupt=True, validate_crcs=False, warn=False)
+    counts: dict[int, int] = {}
+    for message in stream:
+        counts[message.channel.id] = counts.get(message.channel.id, 0) + 1
+    return topics_from_records(stream.channels, stream.schemas, counts, config.ground_truth_topic)
+
+
+def topics_from_records(
+    channels: dict[int, Channel], schemas: dict[int, Schema], counts: dict[int, int], ground_truth_topic: str
+) -> dict[str, TopicInfo]:
+    """TopicInfo per topic from the channel and schema records and per-channel message counts."""
+    topics: dict[str, TopicInfo] = {}
+    for channel in sorted(channels.values(), key=lambda c: c.topic):
+        schema = schemas.get(channel.schema_id)
+        name = normalize_schema_name(schema.name) if schema is not None else "(no schema)"
+        role = role_of(channel.topic, name, channel.message_encoding, ground_truth_topic)
+        count = counts.get(channel.id, 0)
+        if channel.topic in topics:  # one topic over several channels
+            count += topics[channel.topic].message_count or 0
+        topics[channel.topic] = TopicInfo(channel.topic, name, channel.message_encoding, role, count)
+    return topics
+
+
+def _pick(topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | None, what: str, key: str) -> str | None:
+    """The configured topic (checked) or the only topic of those roles; None when there is none."""
+    fitting = sorted(t.topic for t in topics.values() if t.role in roles)
+    if chosen is not None:
+        if chosen not in topics:
+            raise BadConfigError(
+                f"topic '{chosen}' ({key}) is not in the log; its topics are: {', '.join(sorted(topics)) or 'none'}"
+            )
+        if topics[chosen].role not in roles:
+            raise BadConfigError(
+                f"topic '{chosen}' is a {topics[chosen].schema_name}, not a {what} topic; candidates: {', '.join(fitting) or 'none'}"
+            )
+        return chosen
+    if len(fitting) == 1:
+        return fitting[0]
+    if len(fitting) > 1:
+        log.warning("several %s topics (%s); none used: pick one with --set %s=TOPIC", what, ", ".join(fitting), key)
+    return None
+
+
+def choose_primary(topics: dict[str, TopicInfo], chosen: str | None) -> str:
+    """The primary sensor topic, or an error listing the candidates and how to pick one."""
+    picked = _pick(topics, PRIMARY_ROLES, chosen, "primary sensor (PointCloud2, LaserScan or Image)", "source.primary_topic")
+    if picked is not None:
+        return picked
+    candidates = sorted(t.topic for t in topics.values() if t.role in PRIMARY_ROLES)
+    if candidates:
+        raise BadConfigError(
+            f"the log has several primary sensor topics: {', '.join(candidates)}; pick one with --topic TOPIC "
+            "(or --set source.primary_topic=TOPIC)"
+        )
+    raise BadConfigError(
+        "the log has no primary sensor topic (sensor_msgs PointCloud2, LaserScan or Image); its topics are: "
+        + (", ".join(f"{t.topic} ({t.schema_name})" for t in topics.values()) or "none")
+    )
+
+
+class _TimedSamples:
+    """Samples ordered by stamp, handed out per frame as 'since the previous frame'."""
+
+    def __init__(self) -> None:
+        self.stamps: list[int] = []
+        self.items: list[Any] = []
+        self.handed_out_until: int | None = None
+
+    def add(self, stamp_ns: int, item: Any) -> bool:
+        """Insert; False (dropped) when it is stamped before samples already handed out."""
+        if self.handed_out_until is not None and stamp_ns <= self.handed_out_until:
+            return False
+        i = bisect.bisect_right(self.stamps, stamp_ns)
+        self.stamps.insert(i, stamp_ns)
+        self.items.insert(i, item)
+        return True
+
+    def take_until(self, stamp_ns: int) -> list[Any]:
+        i = bisect.bisect_right(self.stamps, stamp_ns)
+        lo = 0
+        if self.handed_out_until is None:
+            lo = bisect.bisect_left(self.stamps, stamp_ns - _FIRST_FRAME_HISTORY_NS)
+        taken = self.items[lo:i]
+        del self.stamps[:i], self.items[:i]
+        self.handed_out_until = stamp_ns
+        return taken
+
+
+class McapSource:
+    """SensorFrames of one MCAP log; ``topics``, ``primary_topic`` and ``stats`` describe it."""
+
+    def __init__(self, path: str | Path, config: SourceConfig | None = None) -> None:
+        self.path = Path(path)
+        self.config = config or SourceConfig()
+        self._stream = McapMessageStream(self.path, self.config.skip_corrupt, self.config.validate_crcs)
+        self.topics = discover_topics(self.path, self.config)
+        c = self.config
+        self.primary_topic = choose_primary(self.topics, c.primary_topic)
+        self.primary_role = self.topics[self.primary_topic].role
+        self.imu_topic = _pick(self.topics, (Role.IMU,), c.imu_topic, "IMU", "source.imu_topic")
+        self.odometry_topic = _pick(self.topics, (Role.ODOMETRY,), c.odometry_topic, "odometry", "source.odometry_topic")
+        self.ground_truth_topic = c.ground_truth_topic if c.ground_truth_topic in self.topics else None
+        if self.ground_truth_topic and self.topics[self.ground_truth_topic].role is not Role.GROUND_TRUTH:
+            raise BadConfigError(
+                f"ground-truth topic '{c.ground_truth_topic}' is a {self.topics[c.ground_truth_topic].schema_name}; "
+                "it must be a PoseStamped, PoseWithCovarianceStamped or Odometry"
+            )
+        self.depth_topic = self.camera_info_topic = None
+        if self.primary_role is Role.CAMERA:
+            self.depth_topic = _pick(self.topics, (Role.DEPTH,), c.depth_topic, "depth image", "source.depth_topic")
+            self.camera_info_topic = _pick(
+                self.topics, (Role.CAMERA_INFO,), c.camera_info_topic, "camera info", "source.camera_info_topic"
+            )
+        self.stats = SourceStats(read=self._stream.report)
+        self.stats.unsupported_topics = sorted(t.topic for t in self.topics.values() if t.role is Role.UNSUPPORTED)
+        self.tf = TransformBuffer(cache_s=c.tf_cache_s, extrapolation_s=max(c.sync_window_s, 0.1))
+        self._decoders: dict[int, Any] = {}
+        self._decoder_factory = DecoderFactory()
+
+    # -- decoding ------------------------------------------------------------------------------
+    def _decode(self, message: LogMessage, index: int) -> Any | None:
+        """The slamkit object of a message, or None when it is undecodable and skipping is on."""
+        topic = message.channel.topic
+        schema = message.schema
+        try:
+            decoder = self._decoders.get(message.channel.id)
+            if decoder is None:
+                decoder = self._decoder_factory.decoder_for(message.channel.message_encoding, schema)
+                if decoder is None:
+                    raise BadLogError(f"{self.path}: topic {topic}: no ROS 2 decoder for this channel")
+                self._decoders[message.channel.id] = decoder
+            decoded = decoder(message.data)
+            name = normalize_schema_name(schema.name) if schema else ""
+            if topic == self.ground_truth_topic and name == "nav_msgs/msg/Odometry":
+                return odometry_as_pose(decoded, topic)
+            return CONVERTERS[name](decoded, topic)
+        except (struct.error, IndexError, UnicodeDecodeError, ValueError, BadDataError, KeyError) as exc:
+            where = f"{self.path}: topic {topic}, message {index} (log time {message.log_time} ns)"
+            if not self.config.skip_corrupt:
+                raise BadLogError(f"{where}: cannot decode: {exc}; pass --skip-corrupt to skip such messages") from exc
+            self.stats.undecodable_messages += 1
+            log.warning("%s: skipped undecodable message: %s", where, exc)
+            return None
+
+    # -- frames --------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[SensorFrame]:
+        if self.stats.unsupported_topics:
+            log.warning("skipping topics of unsupported types: %s", ", ".join(self.stats.unsupported_topics))
+        wanted = {
+            t for t in (self.primary_topic, self.imu_topic, self.odometry_topic, self.ground_truth_topic,
+                        self.depth_topic, self.camera_info_topic) if t
+        }
+        wanted |= {t.topic for t in self.topics.values() if t.role is Role.TF}
+        imu, odom = _TimedSamples(), _TimedSamples()
+        truth: deque[PoseStamped] = deque()
+        depth: deque[Image] = deque(maxlen=8)
+        camera_info: CameraInfo | None = None
+        pending: deque[tuple[int, Any]] = deque()
+        last_stamp = -1
+        window_ns = int(self.config.sync_window_s * 1e9)
+        for index, message in enumerate(self._stream):
+            self.stats.messages += 1
+            topic = message.channel.topic
+            while pending and message.log_time > pending[0][0] + window_ns:
+                yield self._complete(*pending.popleft(), imu, odom, truth, depth, camera_info)
+            if topic not in wanted:
+                continue
+            item = self._decode(message, index)
+            if item is None:
+                continue
+            if topic == self.primary_topic:
+                stamp = item.stamp_ns or message.log_time
+                if stamp <= last_stamp:
+                    self.stats.out_of_order_frames_skipped += 1
+                    log.warning("%s: frame at %d ns is not after the previous one (%d ns); skipped", topic, stamp, last_stamp)
+                    continue
+                if self._is_empty(item):
+                    self.stats.empty_frames_skipped += 1
+                    log.warning("%s: empty frame at %d ns (no valid points); skipped", topic, stamp)
+                    continue
+                last_stamp = stamp
+                pending.append((stamp, item))
+            elif isinstance(item, list):
+                for transform in item:
+                    self.tf.add(transform)
+            elif topic == self.imu_topic:
+                self._add_sample(imu, item)
+            elif topic == self.odometry_topic:
+                self._add_sample(odom, item)
+            elif topic == self.ground_truth_topic:
+                truth.append(item)
+            elif topic == self.depth_topic:
+                depth.append(item)
+            elif topic == self.camera_info_topic:
+                camera_info = item
+        while pending:
+            yield self._complete(*pending.popleft(), imu, odom, truth, depth, camera_info)
+        if self.stats.dropped_invalid_points:
+            log.warning("%s: dropped %d NaN/Inf points", self.primary_topic, self.stats.dropped_invalid_points)
+
+    def _add_sample(self, samples: _TimedSamples, item: ImuSample | WheelOdometry) -> None:
+        if not samples.add(item.stamp_ns, item):
+            self.stats.late_samples_dropped += 1
+
+    @staticmethod
+    def _is_empty(item: Any) -> bool:
+        if isinstance(item, PointCloud):
+            return len(item) == 0
+        if isinstance(item, LaserScan):
+            return not bool(np.any(item.valid))
+        return item.pixels.size == 0
+
+    def _complete(
+        self,
+        stamp: int,
+        data: PointCloud | LaserScan | Image,
+        imu: _TimedSamples,
+        odom: _TimedSamples,
+        truth: deque[PoseStamped],
+        depth: deque[Image],
+        camera_info: CameraInfo | None,
+    ) -> SensorFrame:
+        if isinstance(data, PointCloud):
+            self.stats.dropped_invalid_points += data.dropped_invalid
+        T_base_sensor = None
+        if data.frame_id.lstrip("/") == self.config.base_frame:
+            T_base_sensor = np.eye(4)
+        else:
+            T_base_sensor = self.tf.lookup(self.config.base_frame, data.frame_id, stamp)
+            if T_base_sensor is None:
+                if self.stats.frames_without_extrinsics == 0:
+                    log.warning(
+                        "no TF from '%s' to sensor frame '%s' at %d ns; frames carry no extrinsics (known frames: %s)",
+                        self.config.base_frame, data.frame_id, stamp, ", ".join(self.tf.frames) or "none",
+                    )
+                self.stats.frames_without_extrinsics += 1
+        frame = SensorFrame(
+            index=self.stats.frames,
+            stamp_ns=stamp,
+            topic=self.primary_topic,
+            kind=_KIND_OF_ROLE[self.primary_role],
+            data=data,
+            imu=imu.take_until(stamp),
+            wheel_odometry=odom.take_until(stamp),
+            T_base_sensor=T_base_sensor,
+            ground_truth=self._truth_at(truth, stamp),
+            camera_info=camera_info,
+            depth=self._nearest_depth(depth, stamp),
+        )
+        self.stats.frames += 1
+        return frame
+
+    def _truth_at(self, truth: deque[PoseStamped], stamp: int) -> PoseStamped | None:
+        """Ground truth interpolated at ``stamp``, or the nearest sample within the sync window."""
+        while len(truth) >= 2 and truth[1].stamp_ns <= stamp:
+            truth.popleft()
+        if not truth:
+            return None
+        before = truth[0]
+        after = truth[1] if len(truth) > 1 else None
+        if before.stamp_ns <= stamp and after is not None and after.stamp_ns - before.stamp_ns <= _MAX_GT_GAP_NS:
+            fraction = (stamp - before.stamp_ns) / (after.stamp_ns - before.stamp_ns)
+            return PoseStamped(stamp, before.frame_id, interpolate_pose(before.T, after.T, fraction), before.covariance)
+        window_ns = int(self.config.sync_window_s * 1e9)
+        nearest = min((p for p in (before, after) if p is not None), key=lambda p: abs(p.stamp_ns - stamp))
+        if abs(nearest.stamp_ns - stamp) <= window_ns:
+            return PoseStamped(stamp, nearest.frame_id, nearest.T, nearest.covariance)
+        return None
+
+    def _nearest_depth(self, depth: deque[Image], stamp: int) -> Image | None:
+        if not depth:
+            return None
+        nearest = min(depth, key=lambda d: abs(d.stamp_ns - stamp))
+        return nearest if abs(nearest.stamp_ns - stamp) <= int(self.config.sync_window_s * 1e9) else None
