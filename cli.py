@@ -39,7 +39,11 @@ def _main(
     debug: Annotated[bool, typer.Option("--debug", help="Log everything and show tracebacks of internal errors")] = False,
 ) -> None:
     level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
-    logging.basicConfig(level=level, format="%(message)s", handlers=[RichHandler(console=err, show_path=False)], force=True)
+    if err.is_terminal:
+        handler: logging.Handler = RichHandler(console=err, show_path=False)
+        logging.basicConfig(level=level, format="%(message)s", handlers=[handler], force=True)
+    else:  # one plain line per record, so logs and CI output stay greppable
+        logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr, force=True)
 
 
 def _progress(items: Iterable[T], total: int | None, label: str) -> Iterator[T]:

@@ -30,7 +30,7 @@ INTENSITY_FIELD_NAMES = ("intensity", "reflectivity", "i")
 RING_FIELD_NAMES = ("ring", "channel", "line", "laser_id")
 
 # A plausible sweep lasts between these many seconds; used to infer the time unit.
-_MIN_SWEEP_S = 1e-4
+_MIN_SWEEP_S = 1e-3
 _MAX_SWEEP_S = 2.0
 _ABSOLUTE_EPOCH_S = 1e6  # values past this many seconds are absolute times, not offsets
 

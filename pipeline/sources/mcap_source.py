@@ -103,7 +103,9 @@ def topics_from_records(
     return topics
 
 
-def _pick(topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | None, what: str, key: str) -> str | None:
+def _pick(
+    topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | None, what: str, key: str, warn: bool = True
+) -> str | None:
     """The configured topic (checked) or the only topic of those roles; None when there is none."""
     fitting = sorted(t.topic for t in topics.values() if t.role in roles)
     if chosen is not None:
@@ -118,14 +120,16 @@ def _pick(topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | N
         return chosen
     if len(fitting) == 1:
         return fitting[0]
-    if len(fitting) > 1:
+    if len(fitting) > 1 and warn:
         log.warning("several %s topics (%s); none used: pick one with --set %s=TOPIC", what, ", ".join(fitting), key)
     return None
 
 
 def choose_primary(topics: dict[str, TopicInfo], chosen: str | None) -> str:
     """The primary sensor topic, or an error listing the candidates and how to pick one."""
-    picked = _pick(topics, PRIMARY_ROLES, chosen, "primary sensor (PointCloud2, LaserScan or Image)", "source.primary_topic")
+    picked = _pick(
+        topics, PRIMARY_ROLES, chosen, "primary sensor (PointCloud2, LaserScan or Image)", "source.primary_topic", warn=False
+    )
     if picked is not None:
         return picked
     candidates = sorted(t.topic for t in topics.values() if t.role in PRIMARY_ROLES)
@@ -166,6 +170,19 @@ class _TimedSamples:
         del self.stamps[:i], self.items[:i]
         self.handed_out_until = stamp_ns
         return taken
+
+
+@dataclass
+class _AssemblyState:
+    """What the source holds while streaming: frames waiting for their samples, and the samples."""
+
+    imu: _TimedSamples = field(default_factory=_TimedSamples)
+    odom: _TimedSamples = field(default_factory=_TimedSamples)
+    truth: deque[PoseStamped] = field(default_factory=deque)
+    depth: deque[Image] = field(default_factory=lambda: deque(maxlen=8))
+    camera_info: CameraInfo | None = None
+    pending: deque[tuple[int, PointCloud | LaserScan | Image]] = field(default_factory=deque)
+    last_stamp: int = -1
 
 
 class McapSource:
@@ -233,52 +250,50 @@ class McapSource:
                         self.depth_topic, self.camera_info_topic) if t
         }
         wanted |= {t.topic for t in self.topics.values() if t.role is Role.TF}
-        imu, odom = _TimedSamples(), _TimedSamples()
-        truth: deque[PoseStamped] = deque()
-        depth: deque[Image] = deque(maxlen=8)
-        camera_info: CameraInfo | None = None
-        pending: deque[tuple[int, Any]] = deque()
-        last_stamp = -1
+        state = _AssemblyState()
         window_ns = int(self.config.sync_window_s * 1e9)
         for index, message in enumerate(self._stream):
             self.stats.messages += 1
-            topic = message.channel.topic
-            while pending and message.log_time > pending[0][0] + window_ns:
-                yield self._complete(*pending.popleft(), imu, odom, truth, depth, camera_info)
-            if topic not in wanted:
-                continue
-            item = self._decode(message, index)
-            if item is None:
-                continue
-            if topic == self.primary_topic:
-                stamp = item.stamp_ns or message.log_time
-                if stamp <= last_stamp:
-                    self.stats.out_of_order_frames_skipped += 1
-                    log.warning("%s: frame at %d ns is not after the previous one (%d ns); skipped", topic, stamp, last_stamp)
-                    continue
-                if self._is_empty(item):
-                    self.stats.empty_frames_skipped += 1
-                    log.warning("%s: empty frame at %d ns (no valid points); skipped", topic, stamp)
-                    continue
-                last_stamp = stamp
-                pending.append((stamp, item))
-            elif isinstance(item, list):
-                for transform in item:
-                    self.tf.add(transform)
-            elif topic == self.imu_topic:
-                self._add_sample(imu, item)
-            elif topic == self.odometry_topic:
-                self._add_sample(odom, item)
-            elif topic == self.ground_truth_topic:
-                truth.append(item)
-            elif topic == self.depth_topic:
-                depth.append(item)
-            elif topic == self.camera_info_topic:
-                camera_info = item
-        while pending:
-            yield self._complete(*pending.popleft(), imu, odom, truth, depth, camera_info)
+            if message.channel.topic in wanted:
+                item = self._decode(message, index)
+                if item is not None:
+                    self._ingest(message, item, state)
+            # A frame is complete once the log has moved past its stamp by the sync window.
+            while state.pending and message.log_time > state.pending[0][0] + window_ns:
+                yield self._complete(*state.pending.popleft(), state)
+        while state.pending:
+            yield self._complete(*state.pending.popleft(), state)
         if self.stats.dropped_invalid_points:
             log.warning("%s: dropped %d NaN/Inf points", self.primary_topic, self.stats.dropped_invalid_points)
+
+    def _ingest(self, message: LogMessage, item: Any, state: _AssemblyState) -> None:
+        """File one decoded message: a new pending frame, a transform, or a sample for later frames."""
+        topic = message.channel.topic
+        if topic == self.primary_topic:
+            stamp = item.stamp_ns or message.log_time
+            if stamp <= state.last_stamp:
+                self.stats.out_of_order_frames_skipped += 1
+                log.warning("%s: frame at %d ns is not after the previous one (%d ns); skipped", topic, stamp,
+                            state.last_stamp)
+            elif self._is_empty(item):
+                self.stats.empty_frames_skipped += 1
+                log.warning("%s: empty frame at %d ns (no valid points); skipped", topic, stamp)
+            else:
+                state.last_stamp = stamp
+                state.pending.append((stamp, item))
+        elif isinstance(item, list):
+            for transform in item:
+                self.tf.add(transform)
+        elif topic == self.imu_topic:
+            self._add_sample(state.imu, item)
+        elif topic == self.odometry_topic:
+            self._add_sample(state.odom, item)
+        elif topic == self.ground_truth_topic:
+            state.truth.append(item)
+        elif topic == self.depth_topic:
+            state.depth.append(item)
+        elif topic == self.camera_info_topic:
+            state.camera_info = item
 
     def _add_sample(self, samples: _TimedSamples, item: ImuSample | WheelOdometry) -> None:
         if not samples.add(item.stamp_ns, item):
@@ -292,16 +307,7 @@ class McapSource:
             return not bool(np.any(item.valid))
         return item.pixels.size == 0
 
-    def _complete(
-        self,
-        stamp: int,
-        data: PointCloud | LaserScan | Image,
-        imu: _TimedSamples,
-        odom: _TimedSamples,
-        truth: deque[PoseStamped],
-        depth: deque[Image],
-        camera_info: CameraInfo | None,
-    ) -> SensorFrame:
+    def _complete(self, stamp: int, data: PointCloud | LaserScan | Image, state: _AssemblyState) -> SensorFrame:
         if isinstance(data, PointCloud):
             self.stats.dropped_invalid_points += data.dropped_invalid
         T_base_sensor = None
@@ -322,12 +328,12 @@ class McapSource:
             topic=self.primary_topic,
             kind=_KIND_OF_ROLE[self.primary_role],
             data=data,
-            imu=imu.take_until(stamp),
-            wheel_odometry=odom.take_until(stamp),
+            imu=state.imu.take_until(stamp),
+            wheel_odometry=state.odom.take_until(stamp),
             T_base_sensor=T_base_sensor,
-            ground_truth=self._truth_at(truth, stamp),
-            camera_info=camera_info,
-            depth=self._nearest_depth(depth, stamp),
+            ground_truth=self._truth_at(state.truth, stamp),
+            camera_info=state.camera_info,
+            depth=self._nearest_depth(state.depth, stamp),
         )
         self.stats.frames += 1
         return frame

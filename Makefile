@@ -1,0 +1,38 @@
+# slamkit: `make demo` sets up and runs the main job on the sample log; `make test` sets up and runs the tests.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup system-deps demo test bench clean
+
+setup: system-deps $(STAMP)
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+# open3d loads libusb-1.0 at import; install it when we may, name it when we may not.
+system-deps:
+	@if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "installing the Debian package libusb-1.0-0 (open3d needs it)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	else \
+		echo "open3d needs the system library libusb-1.0: install the Debian package libusb-1.0-0 (sudo apt-get install libusb-1.0-0)"; \
+		exit 1; \
+	fi
+
+demo: setup
+	$(VENV)/bin/slamkit info data/sample.mcap
+	$(VENV)/bin/slamkit info data/sample.mcap --frames --topic /lidar/points
+
+test: setup
+	$(PY) -m pytest
+
+bench: setup
+	$(PY) benchmarks/ingest.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,117 @@
+"""The command line as a user meets it: real files in, tables or JSON out, clear errors, no tracebacks."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT, run_cli, shared_file
+
+SAMPLE = ROOT / "data" / "sample.mcap"
+
+
+def assert_clean_error(result, code: int, *fragments: str) -> None:
+    assert result.returncode == code, result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+    for fragment in fragments:
+        assert fragment in result.stderr
+
+
+@pytest.mark.realdata
+def test_info_json_on_the_real_turtlebot_log() -> None:
+    log = shared_file("trajectories/nav2_turtlebot.mcap")
+    result = run_cli("info", str(log), "--json")
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    topics = {t["topic"]: t for t in info["topics"]}
+    assert topics["/odom"]["message_count"] == 2639 and topics["/odom"]["type"] == "nav_msgs/msg/Odometry"
+    assert topics["/tf"]["message_count"] == 5422 and topics["/tf"]["role"] == "tf"
+    assert topics["/tf_static"]["message_count"] == 1
+    assert topics["/amcl_pose"]["role"] == "pose" and topics["/odom"]["role"] == "odometry"
+    assert info["message_count"] == 8197 and info["duration_s"] == pytest.approx(97.355, abs=1e-3)
+    assert topics["/odom"]["rate_hz"] == pytest.approx(2639 / info["duration_s"])
+
+
+@pytest.mark.realdata
+def test_real_log_streams_every_message_in_order() -> None:
+    from pipeline.sources.mcap_records import McapMessageStream
+    from pipeline.sources.tf_buffer import TransformBuffer
+    from pipeline.ros2.convert import CONVERTERS
+    from mcap_ros2.decoder import DecoderFactory
+
+    stream = McapMessageStream(shared_file("trajectories/nav2_turtlebot.mcap"))
+    factory, tf, times, stamps = DecoderFactory(), TransformBuffer(cache_s=200), [], []
+    for m in stream:
+        times.append(m.log_time)
+        if m.channel.topic in ("/tf", "/tf_static"):
+            for t in CONVERTERS["tf2_msgs/msg/TFMessage"](factory.decoder_for("cdr", m.schema)(m.data), m.channel.topic):
+                tf.add(t)
+                stamps.append(t.stamp_ns)
+    assert len(times) == 8197 and times == sorted(times)
+    assert "rplidar_link" in tf.frames
+    # The header stamps are simulation time (about 930 s), not the wall-clock log times.
+    middle = sorted(stamps)[len(stamps) // 2]
+    assert tf.lookup("base_link", "rplidar_link", middle) is not None
+    T_map_base = tf.lookup("map", "base_link", middle)
+    assert T_map_base is not None and abs(T_map_base[2, 3]) < 0.5  # a ground robot
+
+
+def test_info_table_and_frames_on_the_sample() -> None:
+    result = run_cli("info", str(SAMPLE), "--frames", "--topic", "/lidar/points")
+    assert result.returncode == 0, result.stderr
+    assert "/lidar/points" in result.stdout and "sensor_msgs/msg/PointCloud2" in result.stdout
+    assert "frames of /lidar/points (lidar): 20" in result.stdout
+    assert "ground truth in 20" in result.stdout and "extrinsics from TF in 20" in result.stdout
+
+
+def test_info_json_frames_of_the_scan(tmp_path: Path) -> None:
+    result = run_cli("info", str(SAMPLE), "--json", "--topic", "/scan")
+    frames = json.loads(result.stdout)["frames"]
+    assert frames["kind"] == "scan" and frames["frames"] == 20 and frames["imu_samples"] > 150
+
+
+def test_config_prints_defaults_and_rejects_unknown_keys() -> None:
+    result = run_cli("config")
+    assert result.returncode == 0 and "primary_topic: null" in result.stdout
+    assert_clean_error(run_cli("config", "--set", "source.primary_topik=/x"), 2, "unknown key 'source.primary_topik'")
+
+
+def test_bad_inputs_end_in_clear_errors(tmp_path: Path) -> None:
+    assert_clean_error(run_cli("info", str(tmp_path / "missing.mcap")), 3, "no such file")
+    assert_clean_error(run_cli("info", str(tmp_path)), 3, "is a directory")
+    (tmp_path / "empty.mcap").touch()
+    assert_clean_error(run_cli("info", str(tmp_path / "empty.mcap")), 3, "the file is empty")
+    (tmp_path / "text.mcap").write_text("hello")
+    assert_clean_error(run_cli("info", str(tmp_path / "text.mcap")), 3, "not an MCAP file")
+
+
+def test_topic_that_does_not_exist_lists_the_valid_ones() -> None:
+    result = run_cli("info", str(SAMPLE), "--topic", "/velodyne_points")
+    assert_clean_error(result, 2, "topic '/velodyne_points'", "/ground_truth, /imu, /lidar/points")
+
+
+def test_several_primaries_ask_for_a_choice() -> None:
+    assert_clean_error(run_cli("info", str(SAMPLE), "--frames"), 2, "pick one with --topic")
+
+
+def test_truncated_and_corrupt_logs_on_the_command_line(make_log: Callable[..., Path], tmp_path: Path) -> None:
+    full = make_log(frames=8, points=2000, chunk_size=16 * 1024)
+    data = full.read_bytes()
+    truncated = tmp_path / "truncated.mcap"
+    truncated.write_bytes(data[: len(data) // 2])
+    result = run_cli("info", str(truncated), "--frames")
+    assert result.returncode == 0, result.stderr
+    assert "truncated log: read" in result.stderr and "(no summary: read whole)" in result.stdout
+
+    corrupt = bytearray(data)
+    middle = len(data) // 3
+    corrupt[middle : middle + 16] = bytes(16)
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(bytes(corrupt))
+    assert_clean_error(run_cli("info", str(broken), "--frames"), 3, "corrupt chunk at byte offset", "--skip-corrupt")
+    skipped = run_cli("info", str(broken), "--frames", "--skip-corrupt")
+    assert skipped.returncode == 0, skipped.stderr
+    assert "skipped corrupt chunk at byte offset" in skipped.stderr
