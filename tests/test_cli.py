@@ -47,7 +47,7 @@ def test_real_log_streams_every_message_in_order() -> None:
     for m in stream:
         times.append(m.log_time)
         if m.channel.topic in ("/tf", "/tf_static"):
-            for t in CONVERTERS["tf2_msgs/msg/TFMessage"](factory.decoder_for("cdr", m.schema)(m.data), m.channel.topic):
+            for t in CONVERTERS["tf2_msgs/msg/TFMessage"](factory.decoder_for("cdr", m.schema)(bytes(m.data)), m.channel.topic):
                 tf.add(t)
                 stamps.append(t.stamp_ns)
     assert len(times) == 8197 and times == sorted(times)

@@ -9,7 +9,9 @@ and its unit (s, ms, us, ns; offsets or absolute) is inferred from its span over
 from __future__ import annotations
 
 import logging
+import struct
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -57,6 +59,61 @@ def infer_time_unit(field: str, raw: np.ndarray, is_integer: bool) -> PointTimeU
     return None
 
 
+def parse_pointcloud2_cdr(data: bytes | memoryview) -> SimpleNamespace | None:
+    """The fields of a little-endian CDR PointCloud2 with ``data`` as a zero-copy memoryview.
+
+    mcap-ros2-support's generic decoder copies the point blob, the bulk of a LiDAR log, out of the
+    message; parsing this one fixed layout here keeps it a view. Returns None for big-endian CDR,
+    which the generic decoder then handles.
+    """
+    view = memoryview(data)
+    if len(view) < 4 or view[1] & 1 == 0:
+        return None
+    pos = 4
+
+    def align(n: int) -> None:
+        nonlocal pos
+        pos += (-(pos - 4)) % n
+
+    def u32() -> int:
+        nonlocal pos
+        align(4)
+        (value,) = struct.unpack_from("<I", view, pos)
+        pos += 4
+        return value
+
+    def u8() -> int:
+        nonlocal pos
+        value = view[pos]
+        pos += 1
+        return value
+
+    def string() -> str:
+        nonlocal pos
+        length = u32()
+        text = bytes(view[pos : pos + max(length - 1, 0)]).decode("utf-8")
+        pos += length
+        return text
+
+    sec, nanosec = u32(), u32()
+    frame_id = string()
+    height, width = u32(), u32()
+    fields = []
+    for _ in range(u32()):
+        name = string()
+        offset = u32()
+        datatype = u8()
+        fields.append(SimpleNamespace(name=name, offset=offset, datatype=datatype, count=u32()))
+    is_bigendian = bool(u8())
+    point_step, row_step = u32(), u32()
+    size = u32()
+    if pos + size > len(view):
+        raise ValueError(f"PointCloud2 data of {size} bytes runs past the message end ({len(view)} bytes)")
+    header = SimpleNamespace(stamp=SimpleNamespace(sec=sec, nanosec=nanosec), frame_id=frame_id)
+    return SimpleNamespace(header=header, height=height, width=width, fields=fields, is_bigendian=is_bigendian,
+                           point_step=point_step, row_step=row_step, data=view[pos : pos + size])
+
+
 def _first_present(names: tuple[str, ...], fields: dict[str, Any]) -> str | None:
     return next((n for n in names if n in fields), None)
 
@@ -101,12 +158,8 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
             f"with row_step {row_step} need {needed}"
         )
     points = np.ndarray(shape=(height, width), dtype=dtype, buffer=data, strides=(row_step, point_step)).reshape(-1)
-
-    xyz = np.empty((len(points), 3), dtype=np.float64)
-    xyz[:, 0] = points["x"]
-    xyz[:, 1] = points["y"]
-    xyz[:, 2] = points["z"]
-    finite = np.isfinite(xyz).all(axis=1)
+    xyz = _xyz_float64(points, fields, formats[0], data, row_step == width * point_step or height == 1)
+    finite = np.isfinite(xyz @ np.ones(3))  # NaN and Inf survive the sum; cheaper than isfinite().all(1)
     dropped = int(len(finite) - np.count_nonzero(finite))
     keep: slice | np.ndarray = slice(None) if dropped == 0 else finite
     if dropped:
@@ -127,8 +180,9 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
                 start_ns = int(round(float(first) * unit.scale_to_s * 1e9)) if unit.absolute else (
                     stamp_ns + int(round(float(first) * unit.scale_to_s * 1e9))
                 )
-    intensity = points[intensity_name][keep] if intensity_name else None
-    ring = points[ring_name][keep] if ring_name else None
+    # Copies, so that the cloud does not hold the log's decompressed chunk alive.
+    intensity = np.ascontiguousarray(points[intensity_name][keep]) if intensity_name else None
+    ring = np.ascontiguousarray(points[ring_name][keep]) if ring_name else None
     return PointCloud(
         stamp_ns=stamp_ns,
         frame_id=msg.header.frame_id,
@@ -139,6 +193,21 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
         dropped_invalid=dropped,
         start_ns=start_ns,
     )
+
+
+def _xyz_float64(points: np.ndarray, fields: dict[str, Any], x_format: str, data: Any, unpadded: bool) -> np.ndarray:
+    """The (N, 3) float64 coordinates: one strided cast when x, y, z lie side by side (the usual
+    layout), three field copies otherwise."""
+    x, y, z = fields["x"], fields["y"], fields["z"]
+    size = np.dtype(x_format).itemsize
+    if unpadded and x.datatype == y.datatype == z.datatype and y.offset == x.offset + size and z.offset == y.offset + size:
+        side_by_side = np.ndarray(shape=(len(points), 3), dtype=x_format, buffer=data, offset=x.offset,
+                                  strides=(points.strides[0], size))
+        return side_by_side.astype(np.float64)
+    xyz = np.empty((len(points), 3), dtype=np.float64)
+    for i, axis in enumerate("xyz"):
+        xyz[:, i] = points[axis]
+    return xyz
 
 
 def encode_pointcloud2(
@@ -165,7 +234,10 @@ def encode_pointcloud2(
         count = int(np.prod(field_dtype.shape)) if field_dtype.shape else 1
         fields.append({"name": name, "offset": int(offset), "datatype": _DATATYPE_OF[code], "count": count})
     width = len(points) // height
-    body = np.ascontiguousarray(points.astype(dtype)).view(np.uint8).reshape(height, width * dtype.itemsize)
+    packed = np.zeros(len(points), dtype=dtype)  # zeroed, so padding bytes are deterministic
+    for name in points.dtype.names:
+        packed[name] = points[name]
+    body = packed.view(np.uint8).reshape(height, width * dtype.itemsize)
     if row_padding:
         body = np.hstack((body, np.zeros((height, row_padding), np.uint8)))
     return {

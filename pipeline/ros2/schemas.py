@@ -2,8 +2,8 @@
 
 A log written without ROS needs each schema's full definition with its dependencies appended, in
 the concatenated form rosbag2 records (a line of 80 ``=`` and ``MSG: pkg/Type`` before each
-dependency). The texts follow the ROS 2 Humble interfaces; constants are left out because CDR does
-not carry them.
+dependency). The texts follow the ROS 2 Humble interfaces, with the constants readers rely on
+(PointField's datatype names); other constants are left out, as CDR does not carry them.
 """
 
 from __future__ import annotations
@@ -29,7 +29,10 @@ _DEFINITIONS: dict[str, str] = {
         "std_msgs/Header header\nstring child_frame_id\n"
         "geometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n"
     ),
-    "sensor_msgs/PointField": "string name\nuint32 offset\nuint8 datatype\nuint32 count\n",
+    "sensor_msgs/PointField": (
+        "uint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
+        "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count\n"
+    ),
     "sensor_msgs/PointCloud2": (
         "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\n"
         "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n"
@@ -66,6 +69,8 @@ def _dependencies(type_name: str, seen: list[str]) -> list[str]:
     """Message types used by ``type_name``, depth first, each once."""
     for line in _DEFINITIONS[type_name].splitlines():
         field_type = line.split()[0].split("[")[0]
+        if "=" in line:  # a constant
+            continue
         if "/" in field_type and field_type not in seen:
             seen.append(field_type)
             _dependencies(field_type, seen)

@@ -11,14 +11,16 @@ from __future__ import annotations
 import heapq
 import io
 import logging
+import queue
 import struct
-import zlib
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import lz4.frame
 import zstandard
+from isal.isal_zlib import crc32  # the zlib CRC-32 at about 7x zlib's speed (SIMD)
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -35,6 +37,7 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")
 # Messages of a chunk-less log are held this long in log time to put small disorder right.
 _REORDER_WINDOW_NS = 2_000_000_000
+_PREFETCH_BATCHES = 2  # chunks read ahead by the reader thread (bounded memory)
 
 
 @dataclass
@@ -56,7 +59,15 @@ class LogMessage:
     schema: Schema | None
     log_time: int
     publish_time: int
-    data: bytes
+    data: memoryview  # a view into the decompressed chunk; bytes(data) for decoders that need bytes
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Messages read together: a chunk's (all logged at or after ``start_time``) or a lone record's."""
+
+    start_time: int | None
+    messages: list[LogMessage]
 
 
 def check_mcap_path(path: Path) -> None:
@@ -104,18 +115,51 @@ class McapMessageStream:
         self._zstd = zstandard.ZstdDecompressor()
         self._heap: list[tuple[int, int, LogMessage]] = []
         self._pushed = 0
+        self._produced = 0  # messages handed over by the reader thread
         self._last_emitted = -1
         self._max_seen = -1
 
     def __iter__(self) -> Iterator[LogMessage]:
-        with open(self.path, "rb") as f:
-            size = f.seek(0, io.SEEK_END)
-            f.seek(len(MAGIC))
-            yield from self._records(f, size)
-        yield from self._flush(None)
+        """Messages in log-time order; reading and decompressing run one step ahead in a thread."""
+        batches: queue.Queue[_Batch | BaseException | None] = queue.Queue(maxsize=_PREFETCH_BATCHES)
+        stop = threading.Event()
+        reader = threading.Thread(target=self._produce, args=(batches, stop), name="mcap-reader", daemon=True)
+        reader.start()
+        try:
+            while (batch := batches.get()) is not None:
+                if isinstance(batch, BaseException):
+                    raise batch
+                bound = batch.start_time if batch.start_time is not None else self._max_seen - _REORDER_WINDOW_NS
+                yield from self._flush(bound)
+                for message in batch.messages:
+                    self._push(message)
+            yield from self._flush(None)
+        finally:
+            stop.set()
+            while reader.is_alive():  # unblock a reader waiting on a full queue, then let it finish
+                try:
+                    batches.get(timeout=0.05)
+                except queue.Empty:
+                    pass
+            reader.join()
+
+    def _produce(self, batches: queue.Queue, stop: threading.Event) -> None:
+        """The reader thread: every batch of the file, then None (or the exception that stopped it)."""
+        try:
+            with open(self.path, "rb") as f:
+                size = f.seek(0, io.SEEK_END)
+                f.seek(len(MAGIC))
+                for batch in self._batches(f, size):
+                    if stop.is_set():
+                        return
+                    self._produced += len(batch.messages)
+                    batches.put(batch)
+            batches.put(None)
+        except BaseException as exc:  # handed to the consuming thread, which raises it
+            batches.put(exc)
 
     # -- top level ---------------------------------------------------------------------------
-    def _records(self, f: io.BufferedReader, size: int) -> Iterator[LogMessage]:
+    def _batches(self, f: io.BufferedReader, size: int) -> Iterator[_Batch]:
         offset = len(MAGIC)
         while True:
             head = f.read(_RECORD_HEAD.size)
@@ -137,12 +181,13 @@ class McapMessageStream:
             if opcode == Opcode.FOOTER:
                 return
             if opcode == Opcode.CHUNK:
-                yield from self._chunk(memoryview(body), offset)
+                batch = self._chunk(memoryview(body), offset)
+                if batch is not None:
+                    yield batch
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
                 message = self._inner_record(opcode, memoryview(body), offset)
                 if message is not None:
-                    yield from self._flush(self._max_seen - _REORDER_WINDOW_NS)
-                    self._push(message)
+                    yield _Batch(None, [message])
             elif opcode == Opcode.STATISTICS:
                 self.statistics = Statistics.read(ReadDataStream(io.BytesIO(body)))
             offset = body_offset + length
@@ -160,11 +205,12 @@ class McapMessageStream:
         if self.warn:
             log.warning(
                 "%s: truncated log: read %d complete messages; stopped at byte %d: %s",
-                self.path, self.report.messages + len(self._heap), offset, reason,
+                self.path, self._produced, offset, reason,
             )
 
     # -- chunks ------------------------------------------------------------------------------
-    def _chunk(self, body: memoryview, offset: int) -> Iterator[LogMessage]:
+    def _chunk(self, body: memoryview, offset: int) -> _Batch | None:
+        """The messages of one chunk, checked; None when it is corrupt and skipping is on."""
         try:
             start_time, _end_time, uncompressed_size, uncompressed_crc = _CHUNK_HEAD.unpack_from(body, 0)
             pos = _CHUNK_HEAD.size
@@ -179,7 +225,7 @@ class McapMessageStream:
             if len(data) != uncompressed_size:
                 raise ValueError(f"decompressed to {len(data)} bytes, the chunk says {uncompressed_size}")
             if self.validate_crcs and uncompressed_crc != 0:
-                crc = zlib.crc32(data)
+                crc = crc32(data)
                 if crc != uncompressed_crc:
                     raise ValueError(f"CRC mismatch (stored 0x{uncompressed_crc:08x}, computed 0x{crc:08x})")
             messages = list(self._chunk_records(memoryview(data), offset))
@@ -192,10 +238,8 @@ class McapMessageStream:
             self.report.skipped_chunks.append((offset, str(exc)))
             if self.warn:
                 log.warning("%s: skipped corrupt chunk at byte offset %d: %s", self.path, offset, exc)
-            return
-        yield from self._flush(start_time)
-        for message in messages:
-            self._push(message)
+            return None
+        return _Batch(start_time, messages)
 
     def _decompress(self, compression: str, compressed: memoryview, size: int) -> bytes:
         if compression == "":
@@ -227,7 +271,7 @@ class McapMessageStream:
             if channel is None:
                 raise ValueError(f"message of unknown channel id {channel_id}")
             schema = self.schemas.get(channel.schema_id) if channel.schema_id else None
-            return LogMessage(channel, schema, log_time, publish_time, bytes(body[_MESSAGE_HEAD.size :]))
+            return LogMessage(channel, schema, log_time, publish_time, body[_MESSAGE_HEAD.size :])
         if opcode == Opcode.SCHEMA:
             schema = Schema.read(ReadDataStream(io.BytesIO(body)))
             self.schemas[schema.id] = schema

@@ -23,7 +23,8 @@ from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.errors import BadConfigError, BadDataError, BadLogError
 from pipeline.geometry import interpolate_pose
-from pipeline.ros2.convert import CONVERTERS, normalize_schema_name, odometry_as_pose
+from pipeline.ros2.convert import CONVERTERS, normalize_schema_name, odometry_as_pose, stamp_ns
+from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
 from pipeline.sources.roles import PRIMARY_ROLES, Role, role_of
@@ -222,14 +223,18 @@ class McapSource:
         topic = message.channel.topic
         schema = message.schema
         try:
+            name = normalize_schema_name(schema.name) if schema else ""
+            if name == "sensor_msgs/msg/PointCloud2":
+                fast = parse_pointcloud2_cdr(message.data)
+                if fast is not None:
+                    return decode_pointcloud2(fast, stamp_ns(fast.header), topic)
             decoder = self._decoders.get(message.channel.id)
             if decoder is None:
                 decoder = self._decoder_factory.decoder_for(message.channel.message_encoding, schema)
                 if decoder is None:
                     raise BadLogError(f"{self.path}: topic {topic}: no ROS 2 decoder for this channel")
                 self._decoders[message.channel.id] = decoder
-            decoded = decoder(message.data)
-            name = normalize_schema_name(schema.name) if schema else ""
+            decoded = decoder(bytes(message.data))
             if topic == self.ground_truth_topic and name == "nav_msgs/msg/Odometry":
                 return odometry_as_pose(decoded, topic)
             return CONVERTERS[name](decoded, topic)

@@ -31,7 +31,7 @@ def decode_all(path: Path) -> list[tuple[str, Any]]:
     factory = DecoderFactory()
     out = []
     for m in McapMessageStream(path):
-        decoded = factory.decoder_for(m.channel.message_encoding, m.schema)(m.data)
+        decoded = factory.decoder_for(m.channel.message_encoding, m.schema)(bytes(m.data))
         out.append((m.channel.topic, CONVERTERS[normalize_schema_name(m.schema.name)](decoded, m.channel.topic)))
     return out
 

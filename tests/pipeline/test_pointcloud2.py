@@ -153,3 +153,14 @@ def test_infer_time_unit_prefers_nanoseconds_for_integers_and_seconds_for_floats
     assert infer_time_unit("time", np.array([0.0, 0.05]), is_integer=False).scale_to_s == 1.0
     assert infer_time_unit("time", np.array([0.0, 0.0]), is_integer=False) is None
     assert infer_time_unit("time", np.array([0.0, 1e12]), is_integer=False) is None
+
+
+def test_encoding_is_deterministic_with_padding_bytes() -> None:
+    from pipeline.ros2.pointcloud2 import encode_pointcloud2
+
+    dtype = layout([("x", "<f4"), ("y", "<f4"), ("z", "<f4")], itemsize=32)
+    points = filled(dtype)
+    first = encode_pointcloud2(points, T0, "lidar")["data"]
+    second = encode_pointcloud2(points.copy(), T0, "lidar")["data"]
+    assert first == second and len(first) == N * 32
+    assert np.frombuffer(first, np.uint8).reshape(N, 32)[:, 12:].max() == 0
