@@ -9,7 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, TypeVar
 
@@ -20,12 +21,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pipeline.config import SlamkitConfig, config_as_yaml, load_config
-from pipeline.errors import SlamkitError
+from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
 from pipeline.sources.mcap_source import McapSource
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LiDAR scan matching and landmark SLAM over recorded logs.")
-out = Console(width=None if sys.stdout.isatty() else 160)
+console = Console(width=None if sys.stdout.isatty() else 160)
 err = Console(stderr=True, soft_wrap=True)
 T = TypeVar("T")
 
@@ -60,13 +61,25 @@ def _progress(items: Iterable[T], total: int | None, label: str) -> Iterator[T]:
             progress.advance(task)
 
 
+@contextmanager
+def _progress_seconds(total_s: float) -> Iterator[Callable[[float], None]]:
+    """A progress bar over simulated seconds on a terminal; a no-op elsewhere."""
+    if not err.is_terminal:
+        yield lambda _t: None
+        return
+    with Progress(TextColumn("simulating"), BarColumn(), TextColumn("{task.completed:.1f}/{task.total:.0f} s"),
+                  TimeRemainingColumn(), console=err, transient=True) as progress:
+        task = progress.add_task("simulating", total=total_s)
+        yield lambda t: progress.update(task, completed=t)
+
+
 def _config(config: Path | None, overrides: list[str] | None) -> SlamkitConfig:
     return load_config(config, overrides)
 
 
 def _print_info(info: LogInfo) -> None:
-    out.print(f"[bold]{info.path}[/]  {info.size_bytes / 1e6:.1f} MB  profile '{info.profile}'  ({info.library})")
-    out.print(
+    console.print(f"[bold]{info.path}[/]  {info.size_bytes / 1e6:.1f} MB  profile '{info.profile}'  ({info.library})")
+    console.print(
         f"duration {info.duration_s:.3f} s   start {info.start_ns} ns   end {info.end_ns} ns   "
         f"{info.message_count} messages" + ("" if info.indexed else "   (no summary: read whole)")
     )
@@ -75,24 +88,24 @@ def _print_info(info: LogInfo) -> None:
         table.add_column(column, justify="right" if column in ("messages", "rate (Hz)") else "left")
     for t in info.topics:
         table.add_row(t.topic, t.type, str(t.message_count), f"{t.rate_hz:.2f}", t.role)
-    out.print(table)
+    console.print(table)
     for warning in info.warnings:
         err.print(f"[yellow]warning:[/] {warning}")
 
 
 def _print_frames(summary: FrameSummary) -> None:
     s = summary
-    out.print(f"\n[bold]frames of {s.primary_topic}[/] ({s.kind}): {s.frames}")
+    console.print(f"\n[bold]frames of {s.primary_topic}[/] ({s.kind}): {s.frames}")
     if s.frames:
         span = (s.last_stamp_ns - s.first_stamp_ns) / 1e9
-        out.print(f"  span {span:.3f} s; points per frame min {s.points_min}, mean {s.points_mean:.0f}, max {s.points_max}")
-        out.print(f"  per-point time in {s.frames_with_point_times}; IMU samples {s.imu_samples}; "
+        console.print(f"  span {span:.3f} s; points per frame min {s.points_min}, mean {s.points_mean:.0f}, max {s.points_max}")
+        console.print(f"  per-point time in {s.frames_with_point_times}; IMU samples {s.imu_samples}; "
                   f"odometry samples {s.odometry_samples}")
-        out.print(f"  extrinsics from TF in {s.frames_with_extrinsics}; ground truth in {s.frames_with_ground_truth}")
+        console.print(f"  extrinsics from TF in {s.frames_with_extrinsics}; ground truth in {s.frames_with_ground_truth}")
     stats = s.source_stats
     dropped = {k: v for k, v in stats.items() if k not in ("messages", "frames", "read", "unsupported_topics") and v}
     if dropped:
-        out.print("  dropped: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in dropped.items()))
+        console.print("  dropped: " + ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in dropped.items()))
 
 
 @app.command()
@@ -121,7 +134,7 @@ def info(
         result = log_info.to_dict()
         if frame_summary is not None:
             result["frames"] = frame_summary.to_dict()
-        out.print_json(json.dumps(result))
+        console.print_json(json.dumps(result))
         return
     _print_info(log_info)
     if frame_summary is not None:
@@ -137,9 +150,55 @@ def show_config(
     """Print the config (the defaults, or a file with overrides applied) with each key's description."""
     cfg = _config(config, overrides)
     if as_json:
-        out.print_json(cfg.model_dump_json())
+        console.print_json(cfg.model_dump_json())
     else:
         sys.stdout.write(config_as_yaml(cfg))
+
+
+_SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write")],
+    world: Annotated[str | None, typer.Option("--world", help="city, campus, park or corridor")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Seconds to simulate")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the world and every noise")] = None,
+    sensors: Annotated[str | None, typer.Option("--sensors", help=f"Comma-separated subset of {','.join(_SENSORS)}")] = None,
+    trajectory: Annotated[Path | None, typer.Option("--trajectory", help="TUM or KITTI poses to follow")] = None,
+    lidar_beams: Annotated[int | None, typer.Option("--lidar-beams", help="16, 32, 64 or 128")] = None,
+    lidar_rate: Annotated[float | None, typer.Option("--lidar-rate", help="LiDAR revolutions per second")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Also save a top-down PNG of the world and path")] = None,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Write a simulated drive (LiDAR, laser, cameras, IMU, odometry, exact ground truth) as MCAP."""
+    from pipeline.simulation.config import SimulationConfig
+    from pipeline.simulation.simulate import simulate as run_simulation
+
+    flags = {"world": world, "duration_s": duration, "seed": seed, "motion.trajectory_file": trajectory,
+             "lidar.beams": lidar_beams, "lidar.rate_hz": lidar_rate}
+    sets = [f"{key}={value}" for key, value in flags.items() if value is not None]
+    if sensors is not None:
+        chosen = {s.strip() for s in sensors.split(",") if s.strip()}
+        unknown = chosen - set(_SENSORS)
+        if unknown:
+            raise BadConfigError(f"--sensors: unknown {', '.join(sorted(unknown))}; choose from {', '.join(_SENSORS)}")
+        sets += [f"{name}.enabled={name in chosen}" for name in _SENSORS]
+    cfg = load_config(config, sets + list(overrides or []), model=SimulationConfig)
+    if out.parent and not out.parent.exists():
+        out.parent.mkdir(parents=True)
+    with _progress_seconds(cfg.duration_s) as advance:
+        result = run_simulation(cfg, out, progress=advance)
+    counts = ", ".join(f"{topic} {n}" for topic, n in sorted(result.messages.items()))
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): world '{result.world.name}', "
+                  f"{result.track.duration_s:.1f} s, {result.distance_m:.0f} m, {len(result.world.landmarks)} landmarks")
+    console.print(f"  messages: {counts}", highlight=False)
+    if plot is not None:
+        from pipeline.simulation.plot import plot_world
+
+        plot_world(result.world, result.track, plot)
+        console.print(f"  plot: {plot}")
 
 
 def main() -> None:

@@ -7,13 +7,15 @@ one-line description, which ``slamkit config`` prints as comments.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import BadConfigError
 from pipeline.sources.config import SourceConfig
+
+M = TypeVar("M", bound=BaseModel)
 
 
 class SlamkitConfig(BaseModel):
@@ -35,12 +37,12 @@ def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
     return f"'{key}': {error['msg']}"
 
 
-def build_config(data: dict[str, Any], origin: str) -> SlamkitConfig:
-    """Validate a nested dict into the config root; errors name ``origin`` and each bad key."""
+def build_config(data: dict[str, Any], origin: str, model: type[M]) -> M:
+    """Validate a nested dict into ``model``; errors name ``origin`` and each bad key."""
     try:
-        return SlamkitConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(_describe(e, SlamkitConfig) for e in exc.errors())
+        problems = "; ".join(_describe(e, model) for e in exc.errors())
         raise BadConfigError(f"{origin}: {problems}; `slamkit config` prints every key with its default") from exc
 
 
@@ -55,8 +57,11 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
     return key.strip().split("."), value
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> SlamkitConfig:
-    """The config of a run: defaults, then the YAML file, then each ``key=value`` override."""
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | None = None, model: type[M] = SlamkitConfig  # type: ignore[assignment]
+) -> M:
+    """A config of ``model`` (the run's root by default): defaults, then the YAML file, then each
+    ``key=value`` override."""
     data: dict[str, Any] = {}
     origin = "defaults"
     if path is not None:
@@ -81,10 +86,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             node = child
         node[keys[-1]] = value
         origin = f"{origin} with --set overrides" if "--set" not in origin else origin
-    return build_config(data, origin)
+    return build_config(data, origin, model)
 
 
-def config_as_yaml(config: SlamkitConfig, with_descriptions: bool = True) -> str:
+def config_as_yaml(config: BaseModel, with_descriptions: bool = True) -> str:
     """YAML of a config; with descriptions, each key is preceded by its one-line description."""
     lines: list[str] = []
 
@@ -97,7 +102,11 @@ def config_as_yaml(config: SlamkitConfig, with_descriptions: bool = True) -> str
             if isinstance(value, BaseModel):
                 lines.append(f"{pad}{name}:")
                 emit(value, indent + 1)
+            elif isinstance(value, tuple | list) and value and all(isinstance(v, int | float) for v in value):
+                lines.append(f"{pad}{name}: [{', '.join(str(v) for v in value)}]")
             else:
+                if isinstance(value, Path):
+                    value = str(value)
                 dumped = yaml.safe_dump({name: value}, default_flow_style=True, sort_keys=False).strip()
                 lines.append(f"{pad}{dumped[1:-1] if dumped.startswith('{') else dumped}")
 

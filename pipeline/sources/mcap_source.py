@@ -105,10 +105,15 @@ def topics_from_records(
 
 
 def _pick(
-    topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | None, what: str, key: str, warn: bool = True
+    topics: dict[str, TopicInfo], roles: tuple[Role, ...], chosen: str | None, what: str, key: str, warn: bool = True,
+    near: str | None = None,
 ) -> str | None:
-    """The configured topic (checked) or the only topic of those roles; None when there is none."""
+    """The configured topic (checked) or the only topic of those roles (preferring those beside the
+    topic ``near``); None when there is none."""
     fitting = sorted(t.topic for t in topics.values() if t.role in roles)
+    if near is not None and len(fitting) > 1:  # prefer the ones in the primary topic's namespace
+        namespace = near.rsplit("/", 1)[0] + "/"
+        fitting = [t for t in fitting if t.startswith(namespace)] or fitting
     if chosen is not None:
         if chosen not in topics:
             raise BadConfigError(
@@ -207,9 +212,11 @@ class McapSource:
             )
         self.depth_topic = self.camera_info_topic = None
         if self.primary_role is Role.CAMERA:
-            self.depth_topic = _pick(self.topics, (Role.DEPTH,), c.depth_topic, "depth image", "source.depth_topic")
+            self.depth_topic = _pick(self.topics, (Role.DEPTH,), c.depth_topic, "depth image", "source.depth_topic",
+                                     near=self.primary_topic)
             self.camera_info_topic = _pick(
-                self.topics, (Role.CAMERA_INFO,), c.camera_info_topic, "camera info", "source.camera_info_topic"
+                self.topics, (Role.CAMERA_INFO,), c.camera_info_topic, "camera info", "source.camera_info_topic",
+                near=self.primary_topic,
             )
         self.stats = SourceStats(read=self._stream.report)
         self.stats.unsupported_topics = sorted(t.topic for t in self.topics.values() if t.role is Role.UNSUPPORTED)
@@ -269,7 +276,7 @@ class McapSource:
         while state.pending:
             yield self._complete(*state.pending.popleft(), state)
         if self.stats.dropped_invalid_points:
-            log.warning("%s: dropped %d NaN/Inf points", self.primary_topic, self.stats.dropped_invalid_points)
+            log.info("%s: dropped %d NaN/Inf points", self.primary_topic, self.stats.dropped_invalid_points)
 
     def _ingest(self, message: LogMessage, item: Any, state: _AssemblyState) -> None:
         """File one decoded message: a new pending frame, a transform, or a sample for later frames."""

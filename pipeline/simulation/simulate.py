@@ -1,0 +1,299 @@
+"""``simulate(config, out)``: write a ROS 2 MCAP log of a simulated drive with exact ground truth.
+
+Every message is written in log-time order. The landmark list is stored as an MCAP attachment
+``landmarks.json`` (media type ``application/json``) of this schema, ``slamkit.landmarks/1``::
+
+    {"schema": "slamkit.landmarks/1", "frame_id": "map", "world": "park",
+     "landmarks": [{"id": 0, "kind": "trunk", "position": [x, y, z], "radius": 0.3}, ...]}
+
+where ``position`` is the base centre of a pole or trunk on the ground, or a building/wall corner
+at ground level, in metres in the map frame. A metadata record ``slamkit.simulation`` holds the
+resolved config as JSON under ``config``.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from backends.motion_models import VelocityNoise, velocity_motion
+from pipeline.errors import BadConfigError
+from pipeline.ros2.writer import Ros2LogWriter
+from pipeline.simulation.config import CameraConfig, SimulationConfig
+from pipeline.simulation.sensors import (
+    R_BASE_OPTICAL,
+    LidarPattern,
+    Scene,
+    camera_matrix,
+    imu_samples,
+    laser_scan_ranges,
+    lidar_sweep,
+    mount,
+    pixel_rays,
+    render,
+)
+from pipeline.simulation.trajectory import TRACK_RATE_HZ, PoseTrack, follow_route, track_from_file
+from pipeline.simulation.world import BUILDERS, DEFAULT_LOOKAHEAD_M, DEFAULT_SPEED_MPS, World, ground_following
+from pipeline.types import CameraInfo, Image, ImuSample, LaserScan, PixelFormat, PoseStamped, TransformStamped, WheelOdometry
+
+LANDMARK_SCHEMA = "slamkit.landmarks/1"
+
+
+@dataclass
+class SimulationResult:
+    """What a simulation wrote: the log, the world, the true track and message counts per topic."""
+
+    path: Path
+    world: World
+    track: PoseTrack
+    messages: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def distance_m(self) -> float:
+        return float(np.linalg.norm(np.diff(self.track.positions, axis=0), axis=1).sum())
+
+
+def build_world_and_track(config: SimulationConfig) -> tuple[World, PoseTrack]:
+    """The world and the true track: along the world's own route, or a trajectory file's."""
+    builder = BUILDERS[config.world]
+    motion = config.motion
+    if motion.trajectory_file is not None:
+        track = track_from_file(Path(motion.trajectory_file), motion.trajectory_format, config.duration_s)
+        world = builder(config.seed, route=track.positions[:: int(TRACK_RATE_HZ // 2), :2],
+                        ground=ground_following(track.positions))
+        return world, track
+    world = builder(config.seed)
+    speed = motion.speed_mps or DEFAULT_SPEED_MPS[config.world]
+    noise = VelocityNoise(*motion.alphas)
+    lookahead = motion.lookahead_m or DEFAULT_LOOKAHEAD_M[config.world]
+    track = follow_route(world.route_xy, config.duration_s, speed, motion.control_rate_hz, lookahead, noise,
+                         world.ground_height, np.random.default_rng([config.seed, 10]))
+    return world, track
+
+
+def wheel_odometry(track: PoseTrack, config: SimulationConfig, rng: np.random.Generator) -> np.ndarray:
+    """Planar poses (x, y, theta) in odom, on the track's time grid, starting at the origin.
+
+    Along a route these integrate the commanded controls, whose gap to the executed ones is the
+    motion noise; along a file's trajectory they integrate its planar steps with 2% / 5% noise.
+    """
+    dt = 1.0 / TRACK_RATE_HZ
+    n = len(track.times_s)
+    poses = np.zeros((n, 3))
+    if track.commanded is not None:
+        for i, (v, omega) in enumerate(track.commanded):
+            poses[i + 1] = velocity_motion(poses[i], v, omega, dt)
+        return poses
+    R, p = track.at(track.times_s)
+    yaw = np.unwrap(np.arctan2(R[:, 1, 0], R[:, 0, 0]))
+    for i in range(n - 1):
+        c, s = np.cos(yaw[i]), np.sin(yaw[i])
+        dx, dy = p[i + 1, :2] - p[i, :2]
+        forward, left = c * dx + s * dy, -s * dx + c * dy
+        dtheta = (yaw[i + 1] - yaw[i]) * (1 + 0.05 * rng.standard_normal())
+        scale = 1 + 0.02 * rng.standard_normal()
+        cth, sth = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+        poses[i + 1] = poses[i] + (scale * (cth * forward - sth * left), scale * (sth * forward + cth * left), dtheta)
+    return poses
+
+
+def _planar_matrix(x: float, y: float, theta: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]
+    T[:2, 3] = x, y
+    return T
+
+
+def _times(rate_hz: float, duration_s: float, span_s: float = 0.0) -> np.ndarray:
+    """Sample times of a sensor at ``rate_hz`` whose ``span_s``-long sample ends within the duration."""
+    return np.arange(0.0, duration_s - span_s + 1e-9, 1.0 / rate_hz)
+
+
+class _Emitter:
+    """Writes one sensor's messages; ``events`` are (log time s, callback) in time order."""
+
+    def __init__(self, name: str, events: Iterator[tuple[float, Callable[[], None]]]) -> None:
+        self.name = name
+        self.events = events
+
+
+def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[float], None] | None = None) -> SimulationResult:
+    """Simulate ``config`` into the MCAP file ``out``; ``progress`` gets the simulated seconds."""
+    out = Path(out)
+    if out.exists() and out.is_dir():
+        raise BadConfigError(f"--out {out} is a directory; give a file name such as {out / 'log.mcap'}")
+    world, track = build_world_and_track(config)
+    scene = Scene(world)
+    duration = min(config.duration_s, track.duration_s)
+    t0_ns = config.start_time_ns
+    ns = lambda t: t0_ns + int(round(t * 1e9))  # noqa: E731
+    result = SimulationResult(out, world, track)
+    rng = lambda k: np.random.default_rng([config.seed, 100 + k])  # noqa: E731  one stream per sensor
+
+    with Ros2LogWriter(out) as w:
+        def count(topic: str) -> None:
+            result.messages[topic] = result.messages.get(topic, 0) + 1
+
+        statics = _static_transforms(config, t0_ns)
+        w.write_tf(statics, static=True)
+        count("/tf_static")
+        T_base = {t.child_frame: t.T_parent_child for t in statics}
+        emitters: list[_Emitter] = []
+
+        lidar = config.lidar
+        if lidar.enabled:
+            pattern, lidar_rng = LidarPattern.of(lidar), rng(1)
+
+            def lidar_events() -> Iterator[tuple[float, Callable[[], None]]]:
+                for t in _times(lidar.rate_hz, duration, 1.0 / lidar.rate_hz):
+                    def emit(t: float = t) -> None:
+                        points = lidar_sweep(scene, track, t, lidar, pattern, T_base[lidar.frame], lidar_rng)
+                        w.write_pointcloud(lidar.topic, points, ns(t), lidar.frame, log_time_ns=ns(t + 1.0 / lidar.rate_hz),
+                                           height=lidar.beams)
+                        count(lidar.topic)
+                    yield t + 1.0 / lidar.rate_hz, emit
+            emitters.append(_Emitter("lidar", lidar_events()))
+
+        laser = config.laser
+        if laser.enabled:
+            laser_rng = rng(2)
+
+            def laser_events() -> Iterator[tuple[float, Callable[[], None]]]:
+                for t in _times(laser.rate_hz, duration, 1.0 / laser.rate_hz):
+                    def emit(t: float = t) -> None:
+                        ranges = laser_scan_ranges(scene, track, t, laser, T_base[laser.frame], laser_rng)
+                        scan = LaserScan(ns(t), laser.frame, -np.pi, 2 * np.pi / laser.beams, 0.1, laser.max_range_m,
+                                         ranges, time_increment=1.0 / laser.beams / laser.rate_hz, scan_time=1.0 / laser.rate_hz)
+                        w.write_scan(laser.topic, scan)
+                        count(laser.topic)
+                    yield t + 1.0 / laser.rate_hz, emit
+            emitters.append(_Emitter("laser", laser_events()))
+
+        for camera, stereo, k in ((config.rgbd, False, 3), (config.stereo, True, 4)):
+            if camera.enabled:
+                emitters.append(_Emitter(camera.topic, _camera_events(w, scene, track, camera, stereo, T_base, duration,
+                                                                      ns, count, rng(k))))
+
+        imu = config.imu
+        if imu.enabled:
+            imu_rng = rng(5)
+            gyro_bias, accel_bias = imu.gyro_bias * imu_rng.standard_normal(3), imu.accel_bias * imu_rng.standard_normal(3)
+            imu_times = _times(imu.rate_hz, duration)
+            gyro, accel = imu_samples(track, imu_times, imu, T_base[imu.frame], gyro_bias, accel_bias, imu_rng)
+
+            def imu_events() -> Iterator[tuple[float, Callable[[], None]]]:
+                for i, t in enumerate(imu_times):
+                    def emit(i: int = i, t: float = t) -> None:
+                        w.write_imu(imu.topic, ImuSample(ns(t), imu.frame, gyro[i], accel[i]))
+                        count(imu.topic)
+                    yield t, emit
+            emitters.append(_Emitter("imu", imu_events()))
+
+        odometry = config.odometry
+        if odometry.enabled:
+            planar = wheel_odometry(track, config, rng(6))
+            commanded = track.commanded
+
+            def odometry_events() -> Iterator[tuple[float, Callable[[], None]]]:
+                for t in _times(odometry.rate_hz, duration):
+                    def emit(t: float = t) -> None:
+                        i = int(round(t * TRACK_RATE_HZ))
+                        T = _planar_matrix(*planar[min(i, len(planar) - 1)])
+                        v, omega = (0.0, 0.0) if commanded is None else commanded[min(i, len(commanded) - 1)]
+                        cov = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.01])  # planar: z, roll, pitch unknown
+                        w.write_odometry(odometry.topic, WheelOdometry(ns(t), "odom", "base_link", T, np.array([v, 0, 0]),
+                                                                       np.array([0, 0, omega]), cov, cov))
+                        w.write_tf([TransformStamped(ns(t), "odom", "base_link", T)])
+                        count(odometry.topic)
+                        count("/tf")
+                    yield t, emit
+            emitters.append(_Emitter("odometry", odometry_events()))
+
+        truth = config.ground_truth
+
+        def truth_events() -> Iterator[tuple[float, Callable[[], None]]]:
+            for t in _times(truth.rate_hz, duration):
+                def emit(t: float = t) -> None:
+                    w.write_pose(truth.topic, PoseStamped(ns(t), "map", track.matrices(np.array([t]))[0]))
+                    count(truth.topic)
+                yield t, emit
+        emitters.append(_Emitter("ground_truth", truth_events()))
+
+        # Merge every sensor's events by log time; ties keep the order of the emitters.
+        merged = heapq.merge(*[((t, order, emit) for t, emit in e.events) for order, e in enumerate(emitters)],
+                             key=lambda item: (item[0], item[1]))
+        for t, _, emit in merged:
+            emit()
+            if progress is not None:
+                progress(t)
+        w.add_attachment("landmarks.json", "application/json", landmarks_json(world).encode(), t0_ns)
+        w.add_metadata("slamkit.simulation", {"config": config.model_dump_json(), "world": world.name,
+                                              "landmarks": str(len(world.landmarks))})
+    return result
+
+
+def landmarks_json(world: World) -> str:
+    """The landmark list in the ``slamkit.landmarks/1`` schema."""
+    return json.dumps({
+        "schema": LANDMARK_SCHEMA,
+        "frame_id": "map",
+        "world": world.name,
+        "landmarks": [{"id": l.id, "kind": l.kind, "position": list(l.position_xyz), "radius": l.radius_m}
+                      for l in world.landmarks],
+    })
+
+
+def _static_transforms(config: SimulationConfig, t0_ns: int) -> list[TransformStamped]:
+    statics = [
+        TransformStamped(t0_ns, "base_link", config.lidar.frame, mount(config.lidar.mount_xyz), static=True),
+        TransformStamped(t0_ns, "base_link", config.laser.frame, mount(config.laser.mount_xyz), static=True),
+        TransformStamped(t0_ns, "base_link", config.imu.frame, mount(config.imu.mount_xyz), static=True),
+        TransformStamped(t0_ns, "base_link", config.rgbd.frame, mount(config.rgbd.mount_xyz, R_BASE_OPTICAL), static=True),
+    ]
+    left = mount(config.stereo.mount_xyz, R_BASE_OPTICAL)
+    right = left.copy()
+    right[:3, 3] += R_BASE_OPTICAL[:, 0] * config.stereo.baseline_m  # along the left camera's x axis
+    statics.append(TransformStamped(t0_ns, "base_link", config.stereo.frame, left, static=True))
+    statics.append(TransformStamped(t0_ns, "base_link", _right_frame(config.stereo), right, static=True))
+    return statics
+
+
+def _right_frame(camera: CameraConfig) -> str:
+    return camera.frame.replace("left", "right") if "left" in camera.frame else camera.frame + "_right"
+
+
+def _camera_events(w: Ros2LogWriter, scene: Scene, track: PoseTrack, camera: CameraConfig, stereo: bool,
+                   T_base: dict[str, np.ndarray], duration: float, ns: Callable[[float], int],
+                   count: Callable[[str], None], rng: np.random.Generator) -> Iterator[tuple[float, Callable[[], None]]]:
+    """RGB-D (colour, 16UC1 depth, camera info) or stereo (left and right mono, camera infos)."""
+    rays = pixel_rays(camera)
+    K = camera_matrix(camera)
+    views = [(camera.frame, "")]
+    if stereo:
+        views = [(camera.frame, "/left"), (_right_frame(camera), "/right")]
+    for t in _times(camera.rate_hz, duration):
+        def emit(t: float = t) -> None:
+            T_map_base = track.matrices(np.array([t]))[0]
+            for index, (frame, suffix) in enumerate(views):
+                colour, depth = render(scene, T_map_base @ T_base[frame], rays, camera.max_depth_m)
+                P = np.hstack((K, np.array([[-camera.fx * camera.baseline_m * index], [0.0], [0.0]])))
+                info = CameraInfo(ns(t), frame, camera.width, camera.height, K, np.zeros(5), "plumb_bob", P)
+                prefix = f"{camera.topic}{suffix}"
+                w.write_camera_info(f"{prefix}/camera_info", info)
+                if stereo:
+                    mono = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+                    w.write_image(f"{prefix}/image", Image(ns(t), frame, PixelFormat.MONO8, mono))
+                else:
+                    w.write_image(f"{prefix}/image", Image(ns(t), frame, PixelFormat.BGR8, colour))
+                    noisy = depth + camera.depth_noise * depth**2 * rng.standard_normal(depth.shape)
+                    millimetres = np.where(np.isfinite(noisy), np.round(noisy * 1000), 0).clip(0, 65535).astype(np.uint16)
+                    w.write_image(f"{prefix}/depth", Image(ns(t), frame, PixelFormat.DEPTH_16UC1, millimetres))
+                    count(f"{prefix}/depth")
+                count(f"{prefix}/image")
+        yield t, emit
