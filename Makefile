@@ -25,14 +25,16 @@ system-deps:
 	fi
 
 demo: setup
-	$(VENV)/bin/slamkit info data/sample.mcap
 	$(VENV)/bin/slamkit info data/sample.mcap --frames --topic /lidar/points
+	$(VENV)/bin/slamkit simulate --world park --duration 10 --seed 0 --out runs/demo/park.mcap --plot runs/demo/park.png
+	$(VENV)/bin/slamkit info runs/demo/park.mcap --frames
 
 test: setup
 	$(PY) -m pytest
 
 bench: setup
 	$(PY) benchmarks/ingest.py
+	$(PY) benchmarks/simulate.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

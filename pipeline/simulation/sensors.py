@@ -83,14 +83,15 @@ def lidar_sweep(scene: Scene, track: PoseTrack, t0: float, config: LidarConfig, 
     R_base, p_base = track.at(times)
     R = R_base @ T_base_lidar[:3, :3]  # (columns, 3, 3) sensor attitude per column
     origins = p_base + R_base @ T_base_lidar[:3, 3]
-    world_dirs = np.einsum("cij,bcj->bci", R, pattern.directions)
+    # Rotate each column's beams by that column's attitude: one batched (beams x 3) @ (3 x 3) per column.
+    world_dirs = np.matmul(pattern.directions.transpose(1, 0, 2), R.transpose(0, 2, 1)).transpose(1, 0, 2)
     t, material, normals = scene.cast(np.broadcast_to(origins, world_dirs.shape), world_dirs)
     ranges = t + config.range_noise_m * rng.standard_normal(t.shape)
     lost = (rng.uniform(size=t.shape) < config.dropout) | ~np.isfinite(t) | (ranges < config.min_range_m) | (
         ranges > config.max_range_m)
     ranges[lost] = np.nan
     local = pattern.directions.reshape(-1, 3) * ranges[:, None]
-    cosine = np.abs(np.einsum("ij,ij->i", normals, world_dirs.reshape(-1, 3)))
+    cosine = np.abs((normals * world_dirs.reshape(-1, 3)).sum(axis=1))
     points = np.zeros(len(ranges), LIDAR_DTYPE)
     points["x"], points["y"], points["z"] = local.T
     points["intensity"] = np.round(255 * _REFLECTIVITY[material] * cosine)
