@@ -171,14 +171,9 @@ def to_pose_with_covariance(msg: Any, topic: str) -> PoseStamped:
     )
 
 
-def odometry_as_pose(msg: Any, topic: str) -> PoseStamped:
-    """An Odometry message read as a pose (for ground truth published as nav_msgs/Odometry)."""
-    return PoseStamped(
-        stamp_ns(msg.header),
-        msg.header.frame_id,
-        _pose_matrix(msg.pose.pose),
-        np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6),
-    )
+# nav_msgs/Odometry carries its pose as a PoseWithCovariance too: ground truth published as
+# Odometry reads the same way.
+odometry_as_pose = to_pose_with_covariance
 
 
 def _transform(t: Any, static: bool) -> TransformStamped:
