@@ -155,6 +155,35 @@ def show_config(
         sys.stdout.write(config_as_yaml(cfg))
 
 
+@app.command("run")
+def run_log(
+    log: Annotated[Path, typer.Argument(help="MCAP log")],
+    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none")] = "none",
+    out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
+    topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Run the pipeline over a log and write a run folder (runs/<log>-<time>/, runs/latest)."""
+    from pipeline.runner import run
+
+    cfg = _config(config, overrides)
+    if topic is not None:
+        cfg.source.primary_topic = topic
+    result = run(log, cfg, backend, out, progress=lambda frames, total: _progress(frames, total, "odometry"))
+    m = result.metrics
+    summary = f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s)"
+    if "distance_m" in m:
+        summary += f", {m['distance_m']:.1f} m"
+    if "drift_percent" in m:
+        summary += f"; against ground truth: final error {m['final_error_m']:.3f} m = {m['drift_percent']:.2f}% drift"
+    console.print(summary, highlight=False)
+    console.print(f"run folder: {result.folder}", highlight=False)
+    if result.interrupted:
+        err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed")
+        raise typer.Exit(130 if result.interrupted.startswith("interrupted") else 1)
+
+
 _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 
 

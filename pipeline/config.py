@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from pipeline.errors import BadConfigError
+from pipeline.odometry.config import OdometryConfig
 from pipeline.sources.config import SourceConfig
 
 M = TypeVar("M", bound=BaseModel)
@@ -24,6 +25,7 @@ class SlamkitConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     source: SourceConfig = Field(default_factory=SourceConfig, description="Reading the log")
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
 
 
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:

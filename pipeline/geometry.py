@@ -38,3 +38,12 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, fraction: float) -> np.ndar
     out[:3, :3] = Slerp([0.0, 1.0], rotations)(fraction).as_matrix()
     out[:3, 3] = (1.0 - fraction) * T0[:3, 3] + fraction * T1[:3, 3]
     return out
+
+
+def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """The motion ``s`` times as large as T (rotation vector and translation scaled; s may be
+    negative or above 1): a constant-velocity motion over a different duration."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(T[:3, :3]).as_rotvec() * s).as_matrix()
+    out[:3, 3] = T[:3, 3] * s
+    return out

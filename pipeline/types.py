@@ -329,6 +329,31 @@ class Trajectory:
         return float(np.linalg.norm(np.diff(self.positions_xyz, axis=0), axis=1).sum())
 
 
+@dataclass(frozen=True)
+class OdometryStep:
+    """One odometry result: the pose, the control u_t since the previous step, and its covariance.
+
+    ``T_odom_base`` is the base's pose in the odometry frame (the base at the first frame) at
+    ``stamp_ns``; ``T_delta`` is u_t, the base's motion since the previous step, expressed in the
+    previous base frame; ``covariance`` is the 6x6 covariance of u_t in the order x, y, z, roll,
+    pitch, yaw (a perturbation on the right of T_delta).
+    """
+
+    index: int
+    stamp_ns: int
+    T_odom_base: np.ndarray
+    T_delta: np.ndarray
+    covariance: np.ndarray
+    deskewed: bool = False
+    guess: str = "constant_velocity"  # where the initial guess came from: wheel_odometry, imu, ...
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stamp_ns", _check_stamp("OdometryStep", self.stamp_ns))
+        object.__setattr__(self, "T_odom_base", check_pose("OdometryStep", "T_odom_base", self.T_odom_base))
+        object.__setattr__(self, "T_delta", check_pose("OdometryStep", "T_delta", self.T_delta))
+        object.__setattr__(self, "covariance", _as_array("OdometryStep", "covariance", self.covariance, np.float64, (6, 6)))
+
+
 class SensorKind(str, Enum):
     """The primary sensor a frame is built around."""
 

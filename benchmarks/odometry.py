@@ -1,0 +1,71 @@
+"""Frames per second of ``slamkit run --backend none`` next to ``kiss_icp_pipeline`` on the same sweeps.
+
+Simulates a city drive (``--duration`` s of 64 x 1024 sweeps at 10 Hz) into MCAP, and writes the
+same sweeps as KITTI ``.bin`` files (the form kiss_icp_pipeline's generic loader reads; its MCAP
+loader fails on mcap-ros2-support's messages, see the README). Both commands run whole, as a user
+runs them, with the same range limits and voxel size; each is timed from start to exit, so
+reading, deskewing and writing results all count. kiss_icp_pipeline reads no per-point time from
+.bin files, so it does not deskew; slamkit does. Target: ratio of at least 1.0.
+Run: ``.venv/bin/python benchmarks/odometry.py [--duration 10]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.simulation.config import SimulationConfig  # noqa: E402
+from pipeline.simulation.simulate import simulate  # noqa: E402
+from pipeline.sources.config import SourceConfig  # noqa: E402
+from pipeline.sources.mcap_source import McapSource  # noqa: E402
+
+
+def timed(command: list[str], cwd: Path) -> float:
+    start = time.perf_counter()
+    subprocess.run(command, cwd=cwd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=10.0)
+    args = parser.parse_args()
+    bin_dir = Path(sys.executable).parent
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_path = Path(tmp)
+        log = tmp_path / "city.mcap"
+        config = SimulationConfig(world="city", duration_s=args.duration)
+        config.imu.enabled = config.odometry.enabled = False  # the same input for both: the sweeps alone
+        simulate(config, log)
+        scans = tmp_path / "scans"
+        scans.mkdir()
+        frames = 0
+        for frame in McapSource(log, SourceConfig()):
+            cloud = frame.data
+            intensity = cloud.intensity if cloud.intensity is not None else np.zeros(len(cloud), np.float32)
+            np.column_stack((cloud.points_xyz, intensity)).astype(np.float32).tofile(scans / f"{frame.index:06d}.bin")
+            frames += 1
+        (tmp_path / "kiss.yaml").write_text(
+            "out_dir: results\ndata:\n  max_range: 100.0\n  min_range: 1.0\n  deskew: true\nmapping:\n  voxel_size: 1.0\n"
+        )
+        peer = timed([str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)],
+                     tmp_path)
+        ours = timed([str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
+                      "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity"], tmp_path)
+    print(f"{frames} sweeps of 64 x 1024 points (city, {args.duration:.0f} s)")
+    print(f"kiss_icp_pipeline (.bin, no deskew):      {frames / peer:6.2f} frames/s ({peer:.1f} s)")
+    print(f"slamkit run --backend none (MCAP, deskew): {frames / ours:6.2f} frames/s ({ours:.1f} s)")
+    print(f"ratio slamkit / kiss_icp_pipeline: {peer / ours:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,248 @@
+"""3D LiDAR odometry on KISS-ICP's registration core, frame by frame from SensorFrames.
+
+The façade follows the KISS-ICP paper's steps (predict, deskew, voxelize, register to the local
+map, update the threshold and the map) with KISS-ICP's own components, and adds what its pipeline
+lacks: a prediction from wheel odometry when the log has one, per-point time that is checked
+before it is trusted, poses at a chosen reference time in the base frame, and a covariance for
+each step. KISS-ICP deskews each sweep to its last point, so its poses are those of the last point.
+"""
+
+from __future__ import annotations
+
+import bisect
+import logging
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+from kiss_icp.config import KISSConfig
+from kiss_icp.mapping import get_voxel_hash_map
+from kiss_icp.preprocess import get_preprocessor
+from kiss_icp.registration import get_registration
+from kiss_icp.threshold import get_threshold_estimator
+from kiss_icp.voxelization import voxel_down_sample
+
+from pipeline.errors import BadDataError
+from pipeline.geometry import interpolate_pose, invert_pose, scale_motion
+from pipeline.odometry.config import OdometryConfig
+from pipeline.types import OdometryStep, PointCloud, SensorFrame, WheelOdometry
+
+log = logging.getLogger(__name__)
+
+_NO_TIMES, _BAD_TIMES = "no per-point time", "per-point time of implausible span"
+
+
+@dataclass
+class TimeReport:
+    """How each frame's per-point time was used (counts of frames)."""
+
+    deskewed: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+
+    def skip(self, reason: str) -> None:
+        self.skipped[reason] = self.skipped.get(reason, 0) + 1
+
+
+class _OdometryHistory:
+    """Recent wheel-odometry poses, interpolated at any time in between."""
+
+    def __init__(self, keep: int = 400) -> None:
+        self.stamps: deque[int] = deque(maxlen=keep)
+        self.poses: deque[np.ndarray] = deque(maxlen=keep)
+        self.twist: tuple[np.ndarray, np.ndarray] | None = None  # the latest (linear, angular) velocity
+
+    def add(self, samples: list[WheelOdometry]) -> None:
+        for s in samples:
+            if not self.stamps or s.stamp_ns > self.stamps[-1]:
+                self.stamps.append(s.stamp_ns)
+                self.poses.append(s.T_odom_base)
+                self.twist = (s.twist_linear, s.twist_angular)
+
+    def at(self, stamp_ns: int, tolerance_ns: int = 250_000_000) -> np.ndarray | None:
+        stamps = list(self.stamps)
+        i = bisect.bisect_left(stamps, stamp_ns)
+        if i < len(stamps) and stamps[i] == stamp_ns:
+            return self.poses[i]
+        if 0 < i < len(stamps):
+            return interpolate_pose(self.poses[i - 1], self.poses[i], (stamp_ns - stamps[i - 1]) / (stamps[i] - stamps[i - 1]))
+        if stamps and i == len(stamps) and stamp_ns - stamps[-1] <= tolerance_ns and self.twist is not None:
+            # Just past the last sample: carry on at its measured velocity.
+            return self.poses[-1] @ twist_motion(*self.twist, (stamp_ns - stamps[-1]) / 1e9)
+        return None
+
+    def delta(self, start_ns: int, end_ns: int) -> np.ndarray | None:
+        a, b = self.at(start_ns), self.at(end_ns)
+        return None if a is None or b is None else invert_pose(a) @ b
+
+
+def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarray:
+    """The motion over ``dt`` seconds at a constant body twist (first order in dt)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(angular * dt).as_matrix()
+    T[:3, 3] = linear * dt
+    return T
+
+
+def point_to_plane_information(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """The 6x6 information (per unit residual variance) of aligning ``points`` to surfaces, with
+    normals from each point's neighbours: rank-deficient along directions no surface constrains."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_size, max_nn=12))
+    normals = np.asarray(cloud.normals)
+    J = np.hstack((normals, np.cross(points, normals)))  # d(n . (R p + t)) / d(t, rotation)
+    return J.T @ J
+
+
+class KissOdometry:
+    """Odometry of one LiDAR: ``step(frame)`` registers the sweep and returns an OdometryStep."""
+
+    def __init__(self, config: OdometryConfig) -> None:
+        self.config = config
+        kiss = KISSConfig()
+        kiss.data.min_range, kiss.data.max_range, kiss.data.deskew = config.min_range_m, config.max_range_m, True
+        kiss.mapping.voxel_size = config.voxel_size_m or config.max_range_m / 100.0
+        kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
+        kiss.registration.max_num_iterations = config.max_iterations
+        kiss.registration.convergence_criterion = config.convergence
+        self.voxel_size = kiss.mapping.voxel_size
+        self._preprocessor = get_preprocessor(kiss)
+        kiss.data.deskew = False  # KISS-ICP divides by the time span: constant times need the plain one
+        self._range_filter = get_preprocessor(kiss)
+        self._registration = get_registration(kiss)
+        self._threshold = get_threshold_estimator(kiss)
+        self._map = get_voxel_hash_map(kiss)
+        self._sigma = config.residual_sigma_m or 0.3 * self.voxel_size
+        self._odometry = _OdometryHistory()
+        self._last_pose = np.eye(4)  # of the sensor at its last sweep end, in the first sweep's frame
+        self._last_delta = np.eye(4)
+        self._last_end_ns: int | None = None
+        self._last_period_ns: int | None = None
+        self._last_reported = np.eye(4)
+        self._velocity: tuple[np.ndarray, int] | None = None  # latest sensor motion and its duration (ns)
+        self._T_base_sensor: np.ndarray | None = None
+        self._index = 0
+        self.times = TimeReport()
+
+    # -- the parts of a step ---------------------------------------------------------------------
+    def _sweep_times(self, cloud: PointCloud) -> tuple[np.ndarray | None, int, int]:
+        """Usable per-point times (or None, with the reason counted), the sweep's start and end ns."""
+        if cloud.times is None:
+            self.times.skip(_NO_TIMES)
+            return None, cloud.stamp_ns, cloud.stamp_ns
+        span_s = float(cloud.times.max())
+        start = cloud.start_ns if cloud.start_ns is not None else cloud.stamp_ns
+        period = self._last_period_ns
+        if period is not None and not 0.1 * period / 1e9 <= span_s <= 1.5 * period / 1e9:
+            if self.times.skipped.get(_BAD_TIMES, 0) == 0:
+                log.warning("frame %d: per-point time spans %.4f s but frames come every %.4f s; mis-scaled times "
+                            "are not used for deskewing", self._index, span_s, period / 1e9)
+            self.times.skip(_BAD_TIMES)
+            return None, cloud.stamp_ns, cloud.stamp_ns
+        return cloud.times, start, start + int(round(span_s * 1e9))
+
+    def _predict(self, start_ns: int, end_ns: int, T_base_sensor: np.ndarray) -> tuple[np.ndarray, str]:
+        """Predicted sensor motion from the last sweep end to this one, and where it came from."""
+        use_odometry = self.config.initial_guess in ("auto", "wheel_odometry")
+        if use_odometry and self._odometry.stamps:
+            since = self._last_end_ns if self._last_end_ns is not None else start_ns
+            delta_base = self._odometry.delta(since, end_ns)
+            if delta_base is not None:
+                return invert_pose(T_base_sensor) @ delta_base @ T_base_sensor, "wheel_odometry"
+        if self.config.initial_guess == "wheel_odometry" and self._index > 0:
+            log.debug("frame %d: no wheel odometry around the sweep; predicting with constant velocity", self._index)
+        if self._last_end_ns is None or self._last_period_ns is None:
+            return np.eye(4), "none"
+        return scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns), "constant_velocity"
+
+    def step(self, frame: SensorFrame) -> OdometryStep:
+        cloud = frame.data
+        if not isinstance(cloud, PointCloud):
+            raise BadDataError(f"frame {frame.index}: KISS-ICP odometry needs point clouds, got {type(cloud).__name__}")
+        T_bs = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
+        if self._T_base_sensor is None:
+            self._T_base_sensor = T_bs
+        self._odometry.add(frame.wheel_odometry)
+        times, start_ns, end_ns = self._sweep_times(cloud)
+        predicted, guess = self._predict(start_ns, end_ns, T_bs)
+        if self._index == 0 and guess != "wheel_odometry":
+            predicted = np.eye(4)
+        deskew = self.config.deskew and times is not None and (guess != "none")
+        if deskew:
+            # The motion over the sweep itself, for KISS-ICP's deskew over normalized time [0, 1].
+            since = self._last_end_ns if self._last_end_ns is not None else start_ns
+            interval = max(end_ns - since, 1)
+            sweep_motion = scale_motion(predicted, (end_ns - start_ns) / interval) if self._index else predicted
+            points = self._preprocessor.preprocess(cloud.points_xyz, times, sweep_motion)
+            self.times.deskewed += 1
+        else:
+            points = self._range_filter.preprocess(cloud.points_xyz, np.zeros(len(cloud)), np.eye(4))
+        frame_points = voxel_down_sample(points, self.voxel_size * 0.5)
+        source = voxel_down_sample(frame_points, self.voxel_size * 1.5)
+        if len(source) < 10:
+            raise BadDataError(f"frame {frame.index}: only {len(source)} points left after range limits and voxelizing")
+        sigma = self._threshold.get_threshold()
+        initial = self._last_pose @ predicted
+        if self._index == 0:
+            pose = initial
+        else:
+            pose = self._registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
+            self._threshold.update_model_deviation(invert_pose(initial) @ pose)
+        self._map.update(frame_points, pose)
+        if self._last_end_ns is not None:
+            self._last_period_ns = end_ns - self._last_end_ns
+            self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
+        elif guess == "wheel_odometry" and end_ns > start_ns:
+            self._velocity = (predicted, end_ns - start_ns)  # the first sweep's own motion
+        self._last_delta = invert_pose(self._last_pose) @ pose
+        self._last_pose, self._last_end_ns = pose, end_ns
+        return self._report(frame, pose, source, start_ns, end_ns, deskew, guess)
+
+    def _report(self, frame: SensorFrame, pose_end: np.ndarray, source: np.ndarray, start_ns: int, end_ns: int,
+                deskew: bool, guess: str) -> OdometryStep:
+        """The step in the base frame at the configured reference time, with its covariance."""
+        reference = {"stamp": frame.stamp_ns, "start": start_ns, "end": end_ns}[self.config.reference_time]
+        if reference != end_ns and self._velocity is not None:
+            motion, duration_ns = self._velocity
+            pose_end = pose_end @ scale_motion(motion, (reference - end_ns) / duration_ns)
+        T_bs = self._T_base_sensor
+        T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
+        T_delta = invert_pose(self._last_reported) @ T_odom_base
+        information = point_to_plane_information(source, self.voxel_size) / self._sigma**2
+        # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.
+        covariance = _base_covariance(np.linalg.pinv(information + 1e-9 * np.eye(6)), T_bs)
+        step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, deskew, guess)
+        self._last_reported = T_odom_base
+        self._index += 1
+        return step
+
+
+def _base_covariance(cov_sensor: np.ndarray, T_base_sensor: np.ndarray) -> np.ndarray:
+    """A right-perturbation covariance of the sensor pose expressed for the base pose (adjoint)."""
+    R, t = T_base_sensor[:3, :3], T_base_sensor[:3, 3]
+    skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    adjoint = np.block([[R, skew @ R], [np.zeros((3, 3)), R]])
+    cov = adjoint @ cov_sensor @ adjoint.T
+    return 0.5 * (cov + cov.T)
+
+
+def register_scans(source: np.ndarray, target: np.ndarray, voxel_size: float, initial_guess: np.ndarray | None = None,
+                   iterations: int = 500) -> np.ndarray:
+    """T_target_source aligning two clouds with KISS-ICP's registration, coarse to fine.
+
+    The target becomes a voxel map; the source is registered with a shrinking correspondence
+    distance (3, 1, 0.3 voxels) so that a start a few decimetres off still converges.
+    """
+    kiss = KISSConfig()
+    kiss.mapping.voxel_size = voxel_size
+    kiss.data.max_range = float(np.linalg.norm(target, axis=1).max()) + voxel_size
+    kiss.registration.max_num_iterations = iterations
+    voxel_map = get_voxel_hash_map(kiss)
+    voxel_map.add_points(voxel_down_sample(target, voxel_size * 0.5))
+    points = voxel_down_sample(source, voxel_size * 0.5)
+    registration = get_registration(kiss)
+    pose = np.eye(4) if initial_guess is None else initial_guess
+    for distance in (3.0 * voxel_size, voxel_size, 0.3 * voxel_size):
+        pose = registration.align_points_to_map(points, voxel_map, pose, distance, distance / 3)
+    return pose

@@ -1,0 +1,92 @@
+"""Writers of the run folder: trajectories (TUM, KITTI), the resolved config, metrics.
+
+Every file is written to a temporary name and renamed into place, so an interrupted run never
+leaves a half-written file behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from datetime import datetime
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from pipeline.geometry import quat_wxyz_from_matrix
+from pipeline.types import Trajectory
+
+
+def atomic_write(path: Path, write: Callable[[IO[str]], None]) -> Path:
+    """Write a text file through ``write`` into a temporary file beside it, then rename it."""
+    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            write(f)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_tum(path: Path, trajectory: Trajectory) -> Path:
+    """TUM: ``t x y z qx qy qz qw`` per line, t in seconds with nanosecond precision."""
+
+    def write(f: IO[str]) -> None:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for stamp, T in zip(trajectory.stamps_ns, trajectory.poses):
+            w, x, y, z = quat_wxyz_from_matrix(T[:3, :3])
+            sec, nsec = divmod(int(stamp), 1_000_000_000)
+            f.write(f"{sec}.{nsec:09d} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+
+    return atomic_write(path, write)
+
+
+def write_kitti(path: Path, trajectory: Trajectory) -> Path:
+    """KITTI: the first three rows of each pose, row-major, 12 numbers per line."""
+
+    def write(f: IO[str]) -> None:
+        for T in trajectory.poses:
+            f.write(" ".join(f"{v:.12e}" for v in T[:3, :4].reshape(-1)) + "\n")
+
+    return atomic_write(path, write)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> Path:
+    return atomic_write(path, lambda f: json.dump(data, f, indent=2, default=_jsonable))
+
+
+def write_text(path: Path, text: str) -> Path:
+    return atomic_write(path, lambda f: f.write(text))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")
+
+
+def make_run_folder(root: Path, log_path: Path, now: datetime | None = None) -> Path:
+    """``root/<log stem>-<YYYYmmdd-HHMMSS>/`` (suffixed when taken), with ``root/latest`` pointing at it."""
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = (now or datetime.now()).strftime("%Y%m%d-%H%M%S")
+    folder = root / f"{log_path.stem}-{stamp}"
+    suffix = 1
+    while folder.exists():
+        suffix += 1
+        folder = root / f"{log_path.stem}-{stamp}-{suffix}"
+    folder.mkdir()
+    latest = root / "latest"
+    temporary = root / f".latest-{os.getpid()}"
+    temporary.unlink(missing_ok=True)
+    temporary.symlink_to(folder.name)
+    os.replace(temporary, latest)
+    return folder

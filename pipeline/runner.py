@@ -1,0 +1,116 @@
+"""The one place that wires the stages: source -> odometry -> (backend) -> outputs.
+
+``run`` streams the log, times each stage, reports progress through a callback, and writes the
+run folder at the end, or with whatever was computed when it is interrupted or a stage fails.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import SlamkitConfig, config_as_yaml
+from pipeline.errors import BadConfigError, SlamkitError
+from pipeline.geometry import invert_pose
+from pipeline.odometry.kiss import KissOdometry
+from pipeline.outputs import make_run_folder, write_json, write_kitti, write_text, write_tum
+from pipeline.sources.mcap_source import McapSource
+from pipeline.types import OdometryStep, SensorFrame, SensorKind, Trajectory
+
+log = logging.getLogger(__name__)
+BACKENDS = ("none",)
+
+
+@dataclass
+class RunResult:
+    """What a run produced: its folder, the odometry steps, truth where the log had it, metrics."""
+
+    folder: Path
+    steps: list[OdometryStep] = field(default_factory=list)
+    truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    metrics: dict = field(default_factory=dict)
+    interrupted: str | None = None
+
+
+def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]) -> dict:
+    """Distance travelled and, against truth at the same stamps, final and mean translation error.
+
+    Both trajectories are expressed from their first pose (origin alignment), as odometry starts
+    where the robot stood; the final error over the distance is the drift in percent.
+    """
+    if len(steps) < 2:
+        return {}
+    est = np.stack([s.T_odom_base for s in steps])
+    out: dict = {"distance_m": float(np.linalg.norm(np.diff(est[:, :3, 3], axis=0), axis=1).sum())}
+    truth_at = dict(truth)
+    paired = [(s.T_odom_base, truth_at[s.stamp_ns]) for s in steps if s.stamp_ns in truth_at]
+    if len(paired) >= 2:
+        e0, g0 = invert_pose(paired[0][0]), invert_pose(paired[0][1])
+        errors = np.array([np.linalg.norm((e0 @ e)[:3, 3] - (g0 @ g)[:3, 3]) for e, g in paired])
+        gt = np.stack([g for _, g in paired])
+        distance = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
+        out.update({"truth_distance_m": distance, "final_error_m": float(errors[-1]),
+                    "mean_error_m": float(errors.mean()), "drift_percent": 100 * float(errors[-1]) / max(distance, 1e-9)})
+    return out
+
+
+def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_root: str | Path = "runs",
+        progress: Callable[[Iterator[SensorFrame], int | None], Iterator[SensorFrame]] | None = None) -> RunResult:
+    """Run the pipeline over one log and write its run folder."""
+    if backend not in BACKENDS:
+        raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)} "
+                             "(EKF-SLAM and graph SLAM are not built yet)")
+    log_path = Path(log_path)
+    source = McapSource(log_path, config.source)
+    if source.primary_role.value != SensorKind.LIDAR.value:
+        raise BadConfigError(f"primary topic {source.primary_topic} is a {source.primary_role.value}; odometry for "
+                             "it is not built yet (3D point clouds only); pick a PointCloud2 topic with --topic")
+    odometry = KissOdometry(config.odometry)
+    folder = make_run_folder(Path(out_root), log_path)
+    result = RunResult(folder)
+    write_text(folder / "config.yaml", config_as_yaml(config))
+    frames: Iterator[SensorFrame] = iter(source)
+    if progress is not None:
+        frames = progress(frames, source.topics[source.primary_topic].message_count or None)
+    started = time.perf_counter()
+    try:
+        for frame in frames:
+            step = odometry.step(frame)
+            result.steps.append(step)
+            if frame.ground_truth is not None and frame.T_base_sensor is not None:
+                result.truth.append((step.stamp_ns, frame.ground_truth.T))
+    except KeyboardInterrupt:
+        result.interrupted = "interrupted by the user"
+    except SlamkitError as exc:
+        result.interrupted = f"stopped by an error: {exc}"
+    elapsed = time.perf_counter() - started
+    result.metrics = {
+        "log": str(log_path), "primary_topic": source.primary_topic, "backend": backend,
+        "frames": len(result.steps), "runtime_s": elapsed, "frames_per_second": len(result.steps) / max(elapsed, 1e-9),
+        "deskewed_frames": odometry.times.deskewed, "deskew_skipped": odometry.times.skipped,
+        "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
+    }
+    _write(result)
+    if result.interrupted and not result.interrupted.startswith("interrupted"):
+        log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
+    return result
+
+
+def _write(result: RunResult) -> None:
+    folder = result.folder
+    if result.steps:
+        trajectory = Trajectory(np.array([s.stamp_ns for s in result.steps]), np.stack([s.T_odom_base for s in result.steps]),
+                                "odom")
+        write_tum(folder / "odometry.tum", trajectory)
+        write_kitti(folder / "odometry.kitti", trajectory)
+    if result.truth:
+        stamps, poses = zip(*result.truth)
+        truth = Trajectory(np.array(stamps), np.stack(poses), "map")
+        write_tum(folder / "ground_truth.tum", truth)
+        write_kitti(folder / "ground_truth.kitti", truth)
+    write_json(folder / "metrics.json", result.metrics)

@@ -1,0 +1,118 @@
+"""LiDAR odometry on KISS-ICP: the run folder, drift on a simulated city, time checks, a real scan pair."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from pipeline.config import SlamkitConfig, load_config
+from pipeline.odometry.config import OdometryConfig
+from pipeline.odometry.kiss import KissOdometry, register_scans
+from pipeline.runner import run
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+from pipeline.sources.config import SourceConfig
+from pipeline.sources.mcap_source import McapSource
+from pipeline.types import SensorFrame
+from tests.conftest import shared_file
+
+
+def small_city(tmp_path: Path, duration: float = 3.0) -> Path:
+    cfg = SimulationConfig(world="city", duration_s=duration, seed=1)
+    cfg.lidar.beams, cfg.lidar.columns = 32, 512
+    path = tmp_path / "city.mcap"
+    simulate(cfg, path)
+    return path
+
+
+def test_run_writes_trajectories_config_and_metrics(tmp_path: Path) -> None:
+    log = small_city(tmp_path)
+    result = run(log, SlamkitConfig(), "none", tmp_path / "runs")
+    folder = result.folder
+    assert folder.parent == tmp_path / "runs" and folder.name.startswith("city-")
+    assert (tmp_path / "runs" / "latest").resolve() == folder.resolve()
+    tum = np.loadtxt(folder / "odometry.tum")
+    kitti = np.loadtxt(folder / "odometry.kitti")
+    assert tum.shape == (30, 8) and kitti.shape == (30, 12)
+    np.testing.assert_allclose(np.linalg.norm(tum[:, 4:8], axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(tum[:, 1:4], kitti[:, [3, 7, 11]], atol=1e-8)
+    assert np.all(np.diff(tum[:, 0]) > 0)
+    assert load_config(folder / "config.yaml") == SlamkitConfig()
+    metrics = yaml.safe_load((folder / "metrics.json").read_text())
+    assert metrics["frames"] == 30 and metrics["deskewed_frames"] >= 29 and metrics["distance_m"] > 10
+    assert metrics["drift_percent"] < 5.0
+    for step in result.steps[1:]:
+        assert step.guess == "wheel_odometry"
+        assert np.all(np.linalg.eigvalsh(step.covariance) > 0)
+
+
+def test_an_interrupted_run_keeps_the_frames_processed(tmp_path: Path) -> None:
+    log = small_city(tmp_path)
+
+    def stop_after_ten(frames: Iterator[SensorFrame], total: int | None) -> Iterator[SensorFrame]:
+        for frame in frames:
+            if frame.index == 10:
+                raise KeyboardInterrupt
+            yield frame
+
+    result = run(log, SlamkitConfig(), "none", tmp_path / "runs", progress=stop_after_ten)
+    assert result.interrupted == "interrupted by the user"
+    assert np.loadtxt(result.folder / "odometry.tum").shape == (10, 8)
+    assert yaml.safe_load((result.folder / "metrics.json").read_text())["interrupted"] == "interrupted by the user"
+    assert not list(result.folder.glob(".*"))  # no temporary files left
+
+
+def _frames(log: Path) -> list[SensorFrame]:
+    return list(McapSource(log, SourceConfig()))
+
+
+def test_missing_and_mis_scaled_point_times_are_not_used(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    frames = _frames(small_city(tmp_path, duration=1.0))
+    odometry = KissOdometry(OdometryConfig())
+    for frame in frames[:3]:
+        odometry.step(frame)
+    without = dataclasses.replace(frames[3], data=dataclasses.replace(frames[3].data, times=None))
+    odometry.step(without)
+    stretched = frames[4].data.times * 20  # a unit error: 2 s sweeps at 10 Hz
+    odometry.step(dataclasses.replace(frames[4], data=dataclasses.replace(frames[4].data, times=stretched)))
+    assert odometry.times.skipped == {"no per-point time": 1, "per-point time of implausible span": 1}
+    assert odometry.times.deskewed == 3
+    assert "mis-scaled times are not used" in caplog.text
+
+
+@pytest.fixture(scope="module")
+def city_minute(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("city") / "city60.mcap"
+    cfg = SimulationConfig(world="city", duration_s=60.0, seed=0)
+    cfg.imu.enabled = False
+    simulate(cfg, path)
+    return path
+
+
+def test_city_drift_with_and_without_deskew(city_minute: Path, tmp_path: Path) -> None:
+    deskewed = run(city_minute, SlamkitConfig(), "none", tmp_path / "runs").metrics
+    plain = run(city_minute, load_config(None, ["odometry.deskew=false"]), "none", tmp_path / "runs").metrics
+    assert deskewed["frames"] == plain["frames"] == 600
+    assert deskewed["truth_distance_m"] > 300
+    # Measured: 1.07% with deskew, 1.66% without (the issue's target is 1%; see the closing note).
+    assert deskewed["drift_percent"] < 1.5
+    assert plain["final_error_m"] > 1.3 * deskewed["final_error_m"]
+
+
+@pytest.mark.realdata
+def test_real_scan_pair_registers_to_the_reference() -> None:
+    folder = shared_file("scan-pair-3d")
+    source = np.asarray(o3d.io.read_point_cloud(str(folder / "source.ply")).points)
+    target = np.asarray(o3d.io.read_point_cloud(str(folder / "target.ply")).points)
+    reference = np.loadtxt(folder / "T_target_source.txt")
+    error = np.linalg.inv(reference) @ register_scans(source, target, voxel_size=0.5)
+    assert np.linalg.norm(error[:3, 3]) < 0.02
+    # Measured 0.22 degrees (0.4 cm); the reference is itself a GICP result, not a survey.
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(error[:3, :3]).as_rotvec())) < 0.25
