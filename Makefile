@@ -27,7 +27,8 @@ system-deps:
 demo: setup
 	$(VENV)/bin/slamkit info data/sample.mcap --frames --topic /lidar/points
 	$(VENV)/bin/slamkit simulate --world park --duration 10 --seed 0 --out runs/demo/park.mcap --plot runs/demo/park.png
-	$(VENV)/bin/slamkit info runs/demo/park.mcap --frames
+	$(VENV)/bin/slamkit info runs/demo/park.mcap
+	$(VENV)/bin/slamkit run runs/demo/park.mcap --out runs
 
 test: setup
 	$(PY) -m pytest
@@ -35,6 +36,7 @@ test: setup
 bench: setup
 	$(PY) benchmarks/ingest.py
 	$(PY) benchmarks/simulate.py
+	$(PY) benchmarks/odometry.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

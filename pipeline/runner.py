@@ -18,8 +18,9 @@ from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.geometry import invert_pose
 from pipeline.odometry.kiss import KissOdometry
+from pipeline.odometry.laser import LaserOdometry
 from pipeline.outputs import make_run_folder, write_json, write_kitti, write_text, write_tum
-from pipeline.sources.mcap_source import McapSource
+from pipeline.sources import open_source
 from pipeline.types import OdometryStep, SensorFrame, SensorKind, Trajectory
 
 log = logging.getLogger(__name__)
@@ -66,17 +67,21 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)} "
                              "(EKF-SLAM and graph SLAM are not built yet)")
     log_path = Path(log_path)
-    source = McapSource(log_path, config.source)
-    if source.primary_role.value != SensorKind.LIDAR.value:
-        raise BadConfigError(f"primary topic {source.primary_topic} is a {source.primary_role.value}; odometry for "
-                             "it is not built yet (3D point clouds only); pick a PointCloud2 topic with --topic")
-    odometry = KissOdometry(config.odometry)
+    source = open_source(log_path, config.source)
+    odometry: KissOdometry | LaserOdometry
+    if source.kind is SensorKind.LIDAR:
+        odometry = KissOdometry(config.odometry)
+    elif source.kind is SensorKind.SCAN:
+        odometry = LaserOdometry(config.odometry.laser)
+    else:
+        raise BadConfigError(f"primary topic {source.primary_topic} is a camera; visual odometry is not built yet: "
+                             "pick a PointCloud2 or LaserScan topic with --topic")
     folder = make_run_folder(Path(out_root), log_path)
     result = RunResult(folder)
     write_text(folder / "config.yaml", config_as_yaml(config))
     frames: Iterator[SensorFrame] = iter(source)
     if progress is not None:
-        frames = progress(frames, source.topics[source.primary_topic].message_count or None)
+        frames = progress(frames, source.frame_count)
     started = time.perf_counter()
     try:
         for frame in frames:
@@ -92,13 +97,19 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     result.metrics = {
         "log": str(log_path), "primary_topic": source.primary_topic, "backend": backend,
         "frames": len(result.steps), "runtime_s": elapsed, "frames_per_second": len(result.steps) / max(elapsed, 1e-9),
-        "deskewed_frames": odometry.times.deskewed, "deskew_skipped": odometry.times.skipped,
+        **_deskew_metrics(odometry),
         "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
     }
     _write(result)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
     return result
+
+
+def _deskew_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
+    if isinstance(odometry, KissOdometry):
+        return {"deskewed_frames": odometry.times.deskewed, "deskew_skipped": odometry.times.skipped}
+    return {}
 
 
 def _write(result: RunResult) -> None:

@@ -7,8 +7,23 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
+class LaserMatcherConfig(BaseModel):
+    """The 2D scan matcher: point-to-line ICP against a map of recent keyframes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_correspondence_m: float = Field(0.5, gt=0, description="Farthest a point may be from its matched line (first pass)")
+    huber_m: float = Field(0.05, gt=0, description="Residuals beyond this weigh less (Huber kernel)")
+    max_iterations: int = Field(30, ge=1, description="ICP iterations at most")
+    keyframe_distance_m: float = Field(0.3, gt=0, description="Travel after which a scan becomes a keyframe")
+    keyframe_angle_deg: float = Field(10.0, gt=0, description="Turn after which a scan becomes a keyframe")
+    map_keyframes: int = Field(10, ge=1, description="Keyframes merged into the local map")
+    map_resolution_m: float = Field(0.05, gt=0, description="Grid the local map is thinned to")
+    max_range_m: float = Field(40.0, gt=0, description="Returns farther than this are not matched")
+
+
 class OdometryConfig(BaseModel):
-    """KISS-ICP's knobs, how per-point time is used, and where the initial guess comes from."""
+    """KISS-ICP's knobs for 3D clouds (per-point time, initial guess), and the 2D scan matcher's."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -28,3 +43,4 @@ class OdometryConfig(BaseModel):
     )
     max_iterations: int = Field(500, ge=1, description="ICP iterations at most")
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")
+    laser: LaserMatcherConfig = Field(default_factory=LaserMatcherConfig, description="2D laser scan matching")

@@ -224,6 +224,16 @@ class McapSource:
         self._decoders: dict[int, Any] = {}
         self._decoder_factory = DecoderFactory()
 
+    @property
+    def kind(self) -> SensorKind:
+        """The kind of the primary sensor."""
+        return _KIND_OF_ROLE[self.primary_role]
+
+    @property
+    def frame_count(self) -> int | None:
+        """How many frames the log should give (its primary message count), when known."""
+        return self.topics[self.primary_topic].message_count or None
+
     # -- decoding ------------------------------------------------------------------------------
     def _decode(self, message: LogMessage, index: int) -> Any | None:
         """The slamkit object of a message, or None when it is undecodable and skipping is on."""

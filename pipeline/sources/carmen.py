@@ -1,0 +1,142 @@
+"""CARMEN 2D laser logs (``.clf``/``.log``, optionally ``.gz`` or ``.bz2``) as SensorFrames.
+
+Each ``FLASER`` line becomes a frame with a LaserScan (180 degrees from -90 degrees, the CARMEN
+front-laser convention) and the odometry pose the line carries as wheel odometry. Frames are
+stamped with the logger timestamp (seconds since the recording started), which the SLAM-corrected
+versions of these logs share; lines logged out of time order (the raw Intel log has hundreds) are
+put back in order through a small window. Read line by line: a long log never sits in memory.
+"""
+
+from __future__ import annotations
+
+import bz2
+import gzip
+import heapq
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from pipeline.errors import BadLogError
+from pipeline.types import LaserScan, SensorFrame, SensorKind, WheelOdometry
+
+log = logging.getLogger(__name__)
+
+CARMEN_SUFFIXES = (".clf", ".log", ".carmen")
+_MAX_VALID_RANGE_M = 80.0  # SICK scanners in these logs write 81.83 for "no return"
+_REORDER_LINES = 64  # FLASER lines are held this many deep to put them in time order
+
+
+def is_carmen(path: Path) -> bool:
+    """Whether ``path`` names a CARMEN log by its suffixes (``x.clf``, ``x.log.gz``, ...)."""
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] in (".gz", ".bz2"):
+        suffixes = suffixes[:-1]
+    return bool(suffixes) and suffixes[-1] in CARMEN_SUFFIXES
+
+
+def _open(path: Path) -> IO[str]:
+    suffix = path.suffix.lower()
+    if suffix == ".gz":
+        return gzip.open(path, "rt")
+    if suffix == ".bz2":
+        return bz2.open(path, "rt")
+    return open(path)
+
+
+def _planar(x: float, y: float, theta: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(theta), np.sin(theta)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = x, y
+    return T
+
+
+@dataclass
+class CarmenStats:
+    frames: int = 0
+    malformed_lines: list[int] = field(default_factory=list)
+    out_of_order_skipped: int = 0
+
+
+class CarmenSource:
+    """SensorFrames of a CARMEN log; ``odometry_poses`` lists (stamp_ns, x, y, theta) as read."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise BadLogError(f"{self.path}: no such file; check the path")
+        if self.path.is_dir():
+            raise BadLogError(f"{self.path}: is a directory; give the CARMEN log file")
+        self.primary_topic = "FLASER"
+        self.kind = SensorKind.SCAN
+        self.frame_count: int | None = None  # unknown without reading the whole log
+        self.stats = CarmenStats()
+
+    def __iter__(self) -> Iterator[SensorFrame]:
+        held: list[tuple[int, int, LaserScan, WheelOdometry]] = []  # a heap: lines arrive slightly out of order
+        last_stamp = -1
+        try:
+            with _open(self.path) as f:
+                for number, line in enumerate(f, start=1):
+                    if not line.startswith("FLASER"):
+                        continue
+                    parsed = self._parse(line, number)
+                    if parsed is None:
+                        continue
+                    heapq.heappush(held, (parsed[0].stamp_ns, number, *parsed))
+                    if len(held) > _REORDER_LINES:
+                        frame, last_stamp = self._emit(heapq.heappop(held), last_stamp)
+                        if frame is not None:
+                            yield frame
+            while held:
+                frame, last_stamp = self._emit(heapq.heappop(held), last_stamp)
+                if frame is not None:
+                    yield frame
+        except (OSError, EOFError, UnicodeDecodeError) as exc:
+            raise BadLogError(f"{self.path}: cannot be read after {self.stats.frames} scans: {exc}") from exc
+        if self.stats.malformed_lines:
+            log.warning("%s: skipped %d malformed FLASER lines (first at line %d)", self.path,
+                        len(self.stats.malformed_lines), self.stats.malformed_lines[0])
+
+    def _emit(self, item: tuple[int, int, LaserScan, WheelOdometry], last_stamp: int) -> tuple[SensorFrame | None, int]:
+        stamp, _, scan, odometry = item
+        if stamp <= last_stamp:  # a repeated stamp, or later than the reorder window could mend
+            self.stats.out_of_order_skipped += 1
+            return None, last_stamp
+        frame = SensorFrame(self.stats.frames, stamp, self.primary_topic, SensorKind.SCAN, scan,
+                            wheel_odometry=[odometry], T_base_sensor=np.eye(4))
+        self.stats.frames += 1
+        return frame, stamp
+
+    def _parse(self, line: str, number: int) -> tuple[LaserScan, WheelOdometry] | None:
+        fields = line.split()
+        try:
+            n = int(fields[1])
+            ranges = np.array(fields[2 : 2 + n], dtype=np.float32)
+            x, y, theta = (float(v) for v in fields[2 + n : 5 + n])
+            stamp_ns = int(round(float(fields[10 + n]) * 1e9))  # the logger timestamp
+        except (IndexError, ValueError):
+            self.stats.malformed_lines.append(number)
+            return None
+        if len(ranges) != n:
+            self.stats.malformed_lines.append(number)
+            return None
+        increment = np.pi / (n - n % 2)  # 180 or 181 beams: 1 degree; 360 or 361: half a degree
+        scan = LaserScan(stamp_ns, "laser", -np.pi / 2, increment, 0.01, _MAX_VALID_RANGE_M, ranges)
+        odometry = WheelOdometry(stamp_ns, "odom", "base_link", _planar(x, y, theta), np.zeros(3), np.zeros(3),
+                                 np.eye(6), np.eye(6))
+        return scan, odometry
+
+
+def read_corrected_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps (ns) and planar poses (x, y, theta) of every FLASER line of a (corrected) CARMEN log."""
+    stamps, poses = [], []
+    for frame in CarmenSource(path):
+        T = frame.wheel_odometry[0].T_odom_base
+        stamps.append(frame.stamp_ns)
+        poses.append((T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])))
+    return np.array(stamps, dtype=np.int64), np.array(poses)

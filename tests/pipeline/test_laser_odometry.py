@@ -1,0 +1,74 @@
+"""2D laser odometry and the CARMEN source: a simulated corridor, the real Intel lab log."""
+
+from __future__ import annotations
+
+import bz2
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import SlamkitConfig
+from pipeline.evaluation import aligned_ate_rmse, associate
+from pipeline.odometry.config import LaserMatcherConfig
+from pipeline.odometry.laser import LaserOdometry
+from pipeline.runner import run
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+from pipeline.sources.carmen import CarmenSource, is_carmen, read_corrected_poses
+from tests.conftest import shared_file
+
+
+def flaser(ranges: list[float], x: float, y: float, theta: float, stamp: float) -> str:
+    values = " ".join(f"{r:.2f}" for r in ranges)
+    return f"FLASER {len(ranges)} {values} {x} {y} {theta} {x} {y} {theta} {1000 + stamp} host {stamp}\n"
+
+
+def test_carmen_lines_are_read_in_time_order(tmp_path: Path) -> None:
+    path = tmp_path / "tiny.clf.bz2"
+    lines = ["# comment\n", "ODOM 0 0 0 0 0 0 1 host 0\n", flaser([1.0] * 180, 0, 0, 0, 0.0),
+             flaser([2.0] * 180, 0.2, 0, 0.1, 0.2), flaser([1.5] * 180, 0.1, 0, 0.05, 0.1),  # logged late
+             "FLASER 180 1.0 2.0\n", flaser([81.83] * 181, 0.3, 0, 0.1, 0.3)]
+    path.write_bytes(bz2.compress("".join(lines).encode()))
+    assert is_carmen(path) and not is_carmen(tmp_path / "x.mcap")
+    source = CarmenSource(path)
+    frames = list(source)
+    assert [f.stamp_ns for f in frames] == [0, 100_000_000, 200_000_000, 300_000_000]
+    assert frames[1].data.ranges[0] == pytest.approx(1.5)
+    assert frames[0].data.angle_min == pytest.approx(-np.pi / 2)
+    assert frames[0].data.angle_increment == pytest.approx(np.pi / 180)
+    assert frames[3].data.angle_increment == pytest.approx(np.pi / 180) and not frames[3].data.valid.any()
+    np.testing.assert_allclose(frames[2].wheel_odometry[0].T_odom_base[:2, 3], [0.2, 0.0])
+    assert source.stats.malformed_lines == [6]
+
+
+def test_simulated_corridor_laser_drift(tmp_path: Path) -> None:
+    cfg = SimulationConfig(world="corridor", duration_s=30.0, seed=0)
+    for name in ("lidar", "imu"):
+        getattr(cfg, name).enabled = False
+    cfg.laser.enabled = True
+    log = tmp_path / "corridor.mcap"
+    simulate(cfg, log)
+    metrics = run(log, SlamkitConfig(), "none", tmp_path / "runs").metrics
+    assert metrics["frames"] == 300 and metrics["truth_distance_m"] > 30
+    assert metrics["drift_percent"] < 1.0  # measured 0.29%
+
+
+@pytest.mark.realdata
+def test_intel_lab_scan_matching_beats_wheel_odometry() -> None:
+    raw = shared_file("laser-2d/intel.clf.bz2")
+    reference_stamps, reference = read_corrected_poses(shared_file("laser-2d/intel-corrected.log.gz"))
+    odometry = LaserOdometry(LaserMatcherConfig())
+    stamps, matched, wheel = [], [], []
+    for frame in CarmenSource(raw):
+        step = odometry.step(frame)
+        stamps.append(step.stamp_ns)
+        matched.append(step.T_odom_base[:2, 3])
+        wheel.append(frame.wheel_odometry[0].T_odom_base[:2, 3])
+    assert len(stamps) == 13631
+    ours, theirs = associate(np.array(stamps), reference_stamps, 20_000_000)
+    assert len(theirs) == 910
+    scan_ate = aligned_ate_rmse(np.array(matched)[ours], reference[theirs, :2])
+    wheel_ate = aligned_ate_rmse(np.array(wheel)[ours], reference[theirs, :2])
+    print(f"Intel lab ATE against the corrected log: scan matching {scan_ate:.3f} m, wheel odometry {wheel_ate:.3f} m")
+    assert scan_ate < 1.0 and scan_ate < wheel_ate / 10  # measured 0.56 m and 24.0 m
