@@ -85,14 +85,21 @@ def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarr
     return T
 
 
+_INFORMATION_SAMPLE = 1500  # points the covariance is computed from (scaled to all of them)
+
+
 def point_to_plane_information(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """The 6x6 information (per unit residual variance) of aligning ``points`` to surfaces, with
-    normals from each point's neighbours: rank-deficient along directions no surface constrains."""
+    normals from each point's neighbours: rank-deficient along directions no surface constrains.
+    Computed on an evenly strided subsample and scaled to the full count, to stay cheap."""
+    stride = max(1, len(points) // _INFORMATION_SAMPLE)
+    scale = len(points) / len(points[::stride])
+    points = points[::stride]
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_size, max_nn=12))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=6 * voxel_size * stride ** 0.5, max_nn=12))
     normals = np.asarray(cloud.normals)
     J = np.hstack((normals, np.cross(points, normals)))  # d(n . (R p + t)) / d(t, rotation)
-    return J.T @ J
+    return scale * (J.T @ J)
 
 
 class KissOdometry:
@@ -227,12 +234,14 @@ def _base_covariance(cov_sensor: np.ndarray, T_base_sensor: np.ndarray) -> np.nd
     return 0.5 * (cov + cov.T)
 
 
-def register_scans(source: np.ndarray, target: np.ndarray, voxel_size: float, initial_guess: np.ndarray | None = None,
-                   iterations: int = 500) -> np.ndarray:
-    """T_target_source aligning two clouds with KISS-ICP's registration, coarse to fine.
+def register_scans(source: np.ndarray, target: np.ndarray, voxel_size: float = 0.5,
+                   initial_guess: np.ndarray | None = None, iterations: int = 500) -> np.ndarray:
+    """T_target_source aligning two clouds: KISS-ICP's registration, coarse to fine, then a
+    point-to-plane refinement (Open3D) at a fifth of the voxel size.
 
-    The target becomes a voxel map; the source is registered with a shrinking correspondence
-    distance (3, 1, 0.3 voxels) so that a start a few decimetres off still converges.
+    The target becomes a voxel map and the source is registered with a shrinking correspondence
+    distance (3, 1, 0.3 voxels), so a start a few decimetres off still converges; point-to-plane
+    on the finer clouds then removes the bias point-to-point leaves on sampled surfaces.
     """
     kiss = KISSConfig()
     kiss.mapping.voxel_size = voxel_size
@@ -245,4 +254,12 @@ def register_scans(source: np.ndarray, target: np.ndarray, voxel_size: float, in
     pose = np.eye(4) if initial_guess is None else initial_guess
     for distance in (3.0 * voxel_size, voxel_size, 0.3 * voxel_size):
         pose = registration.align_points_to_map(points, voxel_map, pose, distance, distance / 3)
-    return pose
+    fine = voxel_size / 5
+    source_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source)).voxel_down_sample(fine)
+    target_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target)).voxel_down_sample(fine)
+    target_cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=5 * fine, max_nn=20))
+    registration_o3d = o3d.pipelines.registration
+    refined = registration_o3d.registration_icp(
+        source_cloud, target_cloud, 2 * fine, pose, registration_o3d.TransformationEstimationPointToPlane(),
+        registration_o3d.ICPConvergenceCriteria(max_iteration=50))
+    return np.asarray(refined.transformation)

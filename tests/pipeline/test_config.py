@@ -29,8 +29,10 @@ def test_unknown_key_names_key_and_valid_keys(tmp_path: Path) -> None:
     path.write_text("source:\n  primary_topik: /points\n")
     with pytest.raises(BadConfigError, match=r"cfg.yaml: unknown key 'source.primary_topik' \(valid keys here: primary_topic"):
         load_config(path)
-    with pytest.raises(BadConfigError, match=r"unknown key 'odometry' \(valid keys here: source\)"):
+    with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: min_range_m"):
         load_config(None, ["odometry.voxel_size=1"])
+    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry\)"):
+        load_config(None, ["mapper.resolution=1"])
 
 
 def test_bad_values_and_bad_files(tmp_path: Path) -> None:

@@ -113,6 +113,5 @@ def test_real_scan_pair_registers_to_the_reference() -> None:
     target = np.asarray(o3d.io.read_point_cloud(str(folder / "target.ply")).points)
     reference = np.loadtxt(folder / "T_target_source.txt")
     error = np.linalg.inv(reference) @ register_scans(source, target, voxel_size=0.5)
-    assert np.linalg.norm(error[:3, 3]) < 0.02
-    # Measured 0.22 degrees (0.4 cm); the reference is itself a GICP result, not a survey.
-    assert np.degrees(np.linalg.norm(Rotation.from_matrix(error[:3, :3]).as_rotvec())) < 0.25
+    assert np.linalg.norm(error[:3, 3]) < 0.02  # measured 0.8 cm
+    assert np.degrees(np.linalg.norm(Rotation.from_matrix(error[:3, :3]).as_rotvec())) < 0.2  # measured 0.15 degrees
