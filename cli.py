@@ -73,8 +73,15 @@ def _progress_seconds(total_s: float) -> Iterator[Callable[[float], None]]:
         yield lambda t: progress.update(task, completed=t)
 
 
-def _config(config: Path | None, overrides: list[str] | None) -> SlamkitConfig:
-    return load_config(config, overrides)
+def _config(config: Path | None, overrides: list[str] | None, topic: str | None = None,
+            skip_corrupt: bool = False) -> SlamkitConfig:
+    """The run config from a file and overrides, then the shortcuts --topic and --skip-corrupt."""
+    cfg = load_config(config, overrides)
+    if topic is not None:
+        cfg.source.primary_topic = topic
+    if skip_corrupt:
+        cfg.source.skip_corrupt = True
+    return cfg
 
 
 def _print_info(info: LogInfo) -> None:
@@ -119,11 +126,7 @@ def info(
     overrides: SetOption = None,
 ) -> None:
     """Print the duration, start, end and every topic of a log with its type, count, rate and role."""
-    cfg = _config(config, overrides)
-    if topic is not None:
-        cfg.source.primary_topic = topic
-    if skip_corrupt:
-        cfg.source.skip_corrupt = True
+    cfg = _config(config, overrides, topic, skip_corrupt)
     log_info = inspect_log(log, cfg.source)
     frame_summary = None
     if frames or topic is not None:
@@ -157,19 +160,18 @@ def show_config(
 
 @app.command("run")
 def run_log(
-    log: Annotated[Path, typer.Argument(help="MCAP log")],
+    log: Annotated[Path, typer.Argument(help="MCAP or CARMEN log")],
     backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none")] = "none",
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
+    skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
-    """Run the pipeline over a log and write a run folder (runs/<log>-<time>/, runs/latest)."""
+    """Run the pipeline over a log (MCAP or CARMEN) and write a run folder (runs/<log>-<time>/, runs/latest)."""
     from pipeline.runner import run
 
-    cfg = _config(config, overrides)
-    if topic is not None:
-        cfg.source.primary_topic = topic
+    cfg = _config(config, overrides, topic, skip_corrupt)
     result = run(log, cfg, backend, out, progress=lambda frames, total: _progress(frames, total, "odometry"))
     m = result.metrics
     summary = f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s)"

@@ -89,8 +89,3 @@ def msgdef(type_name: str) -> str:
     for dep in _dependencies(type_name, []):
         parts.append(f"{_SEPARATOR}\nMSG: {dep}\n{_DEFINITIONS[dep]}")
     return "".join(parts)
-
-
-def known_types() -> list[str]:
-    """Every ``pkg/Type`` this module can write."""
-    return sorted(_DEFINITIONS)

@@ -296,9 +296,3 @@ class McapMessageStream:
             self._last_emitted = max(self._last_emitted, log_time)
             self.report.messages += 1
             yield message
-
-
-def summary_is_complete(summary: Summary | None) -> bool:
-    """Whether a summary carries the statistics ``info`` needs without a scan."""
-    return summary is not None and summary.statistics is not None and bool(summary.channels)
-
