@@ -115,12 +115,7 @@ def _times(rate_hz: float, duration_s: float, span_s: float = 0.0) -> np.ndarray
     return np.arange(0.0, duration_s - span_s + 1e-9, 1.0 / rate_hz)
 
 
-class _Emitter:
-    """Writes one sensor's messages; ``events`` are (log time s, callback) in time order."""
-
-    def __init__(self, name: str, events: Iterator[tuple[float, Callable[[], None]]]) -> None:
-        self.name = name
-        self.events = events
+Events = Iterator[tuple[float, Callable[[], None]]]  # one sensor's (log time in s, write it) in time order
 
 
 def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[float], None] | None = None) -> SimulationResult:
@@ -144,13 +139,13 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
         w.write_tf(statics, static=True)
         count("/tf_static")
         T_base = {t.child_frame: t.T_parent_child for t in statics}
-        emitters: list[_Emitter] = []
+        emitters: list[Events] = []
 
         lidar = config.lidar
         if lidar.enabled:
             pattern, lidar_rng = LidarPattern.of(lidar), rng(1)
 
-            def lidar_events() -> Iterator[tuple[float, Callable[[], None]]]:
+            def lidar_events() -> Events:
                 for t in _times(lidar.rate_hz, duration, 1.0 / lidar.rate_hz):
                     def emit(t: float = t) -> None:
                         points = lidar_sweep(scene, track, t, lidar, pattern, T_base[lidar.frame], lidar_rng)
@@ -158,13 +153,13 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
                                            height=lidar.beams)
                         count(lidar.topic)
                     yield t + 1.0 / lidar.rate_hz, emit
-            emitters.append(_Emitter("lidar", lidar_events()))
+            emitters.append(lidar_events())
 
         laser = config.laser
         if laser.enabled:
             laser_rng = rng(2)
 
-            def laser_events() -> Iterator[tuple[float, Callable[[], None]]]:
+            def laser_events() -> Events:
                 for t in _times(laser.rate_hz, duration, 1.0 / laser.rate_hz):
                     def emit(t: float = t) -> None:
                         ranges = laser_scan_ranges(scene, track, t, laser, T_base[laser.frame], laser_rng)
@@ -173,12 +168,11 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
                         w.write_scan(laser.topic, scan)
                         count(laser.topic)
                     yield t + 1.0 / laser.rate_hz, emit
-            emitters.append(_Emitter("laser", laser_events()))
+            emitters.append(laser_events())
 
         for camera, stereo, k in ((config.rgbd, False, 3), (config.stereo, True, 4)):
             if camera.enabled:
-                emitters.append(_Emitter(camera.topic, _camera_events(w, scene, track, camera, stereo, T_base, duration,
-                                                                      ns, count, rng(k))))
+                emitters.append(_camera_events(w, scene, track, camera, stereo, T_base, duration, ns, count, rng(k)))
 
         imu = config.imu
         if imu.enabled:
@@ -187,20 +181,20 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
             imu_times = _times(imu.rate_hz, duration)
             gyro, accel = imu_samples(track, imu_times, imu, T_base[imu.frame], gyro_bias, accel_bias, imu_rng)
 
-            def imu_events() -> Iterator[tuple[float, Callable[[], None]]]:
+            def imu_events() -> Events:
                 for i, t in enumerate(imu_times):
                     def emit(i: int = i, t: float = t) -> None:
                         w.write_imu(imu.topic, ImuSample(ns(t), imu.frame, gyro[i], accel[i]))
                         count(imu.topic)
                     yield t, emit
-            emitters.append(_Emitter("imu", imu_events()))
+            emitters.append(imu_events())
 
         odometry = config.odometry
         if odometry.enabled:
             planar = wheel_odometry(track, config, rng(6))
             commanded = track.commanded
 
-            def odometry_events() -> Iterator[tuple[float, Callable[[], None]]]:
+            def odometry_events() -> Events:
                 for t in _times(odometry.rate_hz, duration):
                     def emit(t: float = t) -> None:
                         i = int(round(t * TRACK_RATE_HZ))
@@ -213,20 +207,20 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
                         count(odometry.topic)
                         count("/tf")
                     yield t, emit
-            emitters.append(_Emitter("odometry", odometry_events()))
+            emitters.append(odometry_events())
 
         truth = config.ground_truth
 
-        def truth_events() -> Iterator[tuple[float, Callable[[], None]]]:
+        def truth_events() -> Events:
             for t in _times(truth.rate_hz, duration):
                 def emit(t: float = t) -> None:
                     w.write_pose(truth.topic, PoseStamped(ns(t), "map", track.matrices(np.array([t]))[0]))
                     count(truth.topic)
                 yield t, emit
-        emitters.append(_Emitter("ground_truth", truth_events()))
+        emitters.append(truth_events())
 
         # Merge every sensor's events by log time; ties keep the order of the emitters.
-        merged = heapq.merge(*[((t, order, emit) for t, emit in e.events) for order, e in enumerate(emitters)],
+        merged = heapq.merge(*[((t, order, emit) for t, emit in events) for order, events in enumerate(emitters)],
                              key=lambda item: (item[0], item[1]))
         for t, _, emit in merged:
             emit()
@@ -270,7 +264,7 @@ def _right_frame(camera: CameraConfig) -> str:
 
 def _camera_events(w: Ros2LogWriter, scene: Scene, track: PoseTrack, camera: CameraConfig, stereo: bool,
                    T_base: dict[str, np.ndarray], duration: float, ns: Callable[[float], int],
-                   count: Callable[[str], None], rng: np.random.Generator) -> Iterator[tuple[float, Callable[[], None]]]:
+                   count: Callable[[str], None], rng: np.random.Generator) -> Events:
     """RGB-D (colour, 16UC1 depth, camera info) or stereo (left and right mono, camera infos)."""
     rays = pixel_rays(camera)
     K = camera_matrix(camera)
