@@ -15,7 +15,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from kiss_icp.config import KISSConfig
 from kiss_icp.mapping import get_voxel_hash_map
@@ -85,21 +85,20 @@ def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarr
     return T
 
 
-_INFORMATION_SAMPLE = 1500  # points the covariance is computed from (scaled to all of them)
+_INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
 
 
-def point_to_plane_information(points: np.ndarray, voxel_size: float) -> np.ndarray:
+def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     """The 6x6 information (per unit residual variance) of aligning ``points`` to surfaces, with
     normals from each point's neighbours: rank-deficient along directions no surface constrains.
     Computed on an evenly strided subsample and scaled to the full count, to stay cheap."""
     stride = max(1, len(points) // _INFORMATION_SAMPLE)
-    scale = len(points) / len(points[::stride])
-    points = points[::stride]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=6 * voxel_size * stride ** 0.5, max_nn=12))
-    normals = np.asarray(cloud.normals)
-    J = np.hstack((normals, np.cross(points, normals)))  # d(n . (R p + t)) / d(t, rotation)
-    return scale * (J.T @ J)
+    sample = points[::stride]
+    _, neighbours = cKDTree(sample).query(sample, k=min(8, len(sample)))
+    local = sample[neighbours] - sample[neighbours].mean(axis=1, keepdims=True)
+    normals = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))[1][:, :, 0]
+    J = np.hstack((normals, np.cross(sample, normals)))  # d(n . (R p + t)) / d(t, rotation)
+    return len(points) / len(sample) * (J.T @ J)
 
 
 class KissOdometry:
@@ -216,7 +215,7 @@ class KissOdometry:
         T_bs = self._T_base_sensor
         T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
         T_delta = invert_pose(self._last_reported) @ T_odom_base
-        information = point_to_plane_information(source, self.voxel_size) / self._sigma**2
+        information = point_to_plane_information(source) / self._sigma**2
         # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.
         covariance = _base_covariance(np.linalg.pinv(information + 1e-9 * np.eye(6)), T_bs)
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, deskew, guess)
@@ -243,6 +242,8 @@ def register_scans(source: np.ndarray, target: np.ndarray, voxel_size: float = 0
     distance (3, 1, 0.3 voxels), so a start a few decimetres off still converges; point-to-plane
     on the finer clouds then removes the bias point-to-point leaves on sampled surfaces.
     """
+    import open3d as o3d  # only here: importing it costs half a second the odometry does not need
+
     kiss = KISSConfig()
     kiss.mapping.voxel_size = voxel_size
     kiss.data.max_range = float(np.linalg.norm(target, axis=1).max()) + voxel_size

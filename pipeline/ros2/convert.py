@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import cv2
 import numpy as np
 
 from pipeline.errors import BadDataError
@@ -107,6 +106,8 @@ def to_compressed_image(msg: Any, topic: str) -> Image:
     fmt = msg.format.lower()
     if "compresseddepth" in fmt:
         raise BadDataError(f"{where}: format '{msg.format}' (compressedDepth) is not supported; record raw depth images")
+    import cv2  # only for compressed images: importing OpenCV costs a fifth of a second
+
     buffer = np.frombuffer(msg.data, dtype=np.uint8)
     decoded = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED) if len(buffer) else None
     if decoded is None:
