@@ -178,7 +178,9 @@ def run_log(
     if "distance_m" in m:
         summary += f", {m['distance_m']:.1f} m"
     if "drift_percent" in m:
-        summary += f"; against ground truth: final error {m['final_error_m']:.3f} m = {m['drift_percent']:.2f}% drift"
+        summary += f"; against ground truth: final error {m['final_error_m']:.3f} m ({m['drift_percent']:.2f}% of the path)"
+    if "kitti_drift_percent" in m:
+        summary += f", KITTI drift {m['kitti_drift_percent']:.2f}% over {m['kitti_segments']} segments"
     console.print(summary, highlight=False)
     console.print(f"run folder: {result.folder}", highlight=False)
     if result.interrupted:

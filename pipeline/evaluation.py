@@ -35,3 +35,35 @@ def aligned_ate_rmse(positions: np.ndarray, reference: np.ndarray) -> float:
     R = U @ D @ Vt
     aligned = (positions - mean_p) @ R.T + mean_r
     return float(np.sqrt(np.mean(np.sum((aligned - reference) ** 2, axis=1))))
+
+
+KITTI_SEGMENTS_M = (100, 200, 300, 400, 500, 600, 700, 800)
+
+
+def kitti_drift(poses: np.ndarray, reference: np.ndarray, step: int = 10,
+                lengths: tuple[int, ...] = KITTI_SEGMENTS_M) -> tuple[float, float, int]:
+    """The KITTI odometry devkit's metric: translation error in percent and rotation error in
+    degrees per metre, averaged over every segment of the given lengths (starting every ``step``
+    frames) that the reference trajectory covers; and how many segments there were.
+
+    ``poses`` and ``reference`` are matched (N, 4, 4) arrays. As in the devkit, a segment runs
+    from its first frame to the first frame at least ``length`` metres further along the reference.
+    """
+    if poses.shape != reference.shape or len(poses) < 2:
+        raise BadDataError(f"KITTI drift needs matched trajectories, got {poses.shape} and {reference.shape}")
+    travelled = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(reference[:, :3, 3], axis=0), axis=1))))
+    t_errors, r_errors = [], []
+    for first in range(0, len(poses), step):
+        for length in lengths:
+            last = int(np.searchsorted(travelled, travelled[first] + length))
+            if last >= len(poses):
+                continue
+            delta_ref = np.linalg.inv(reference[first]) @ reference[last]
+            delta_est = np.linalg.inv(poses[first]) @ poses[last]
+            error = np.linalg.inv(delta_est) @ delta_ref
+            t_errors.append(np.linalg.norm(error[:3, 3]) / length)
+            angle = np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1.0, 1.0))
+            r_errors.append(np.degrees(angle) / length)
+    if not t_errors:
+        return float("nan"), float("nan"), 0
+    return 100 * float(np.mean(t_errors)), float(np.mean(r_errors)), len(t_errors)

@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
+from pipeline.evaluation import kitti_drift
 from pipeline.geometry import invert_pose
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
@@ -42,7 +43,9 @@ def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]
     """Distance travelled and, against truth at the same stamps, final and mean translation error.
 
     Both trajectories are expressed from their first pose (origin alignment), as odometry starts
-    where the robot stood; the final error over the distance is the drift in percent.
+    where the robot stood; ``drift_percent`` is the final error over the distance, and
+    ``kitti_drift_percent`` the KITTI devkit's mean relative error over 100-800 m segments (when the
+    drive is at least 100 m long).
     """
     if len(steps) < 2:
         return {}
@@ -53,10 +56,13 @@ def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]
     if len(paired) >= 2:
         e0, g0 = invert_pose(paired[0][0]), invert_pose(paired[0][1])
         errors = np.array([np.linalg.norm((e0 @ e)[:3, 3] - (g0 @ g)[:3, 3]) for e, g in paired])
-        gt = np.stack([g for _, g in paired])
+        est_matched, gt = np.stack([e for e, _ in paired]), np.stack([g for _, g in paired])
         distance = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
         out.update({"truth_distance_m": distance, "final_error_m": float(errors[-1]),
                     "mean_error_m": float(errors.mean()), "drift_percent": 100 * float(errors[-1]) / max(distance, 1e-9)})
+        kitti_t, kitti_r, segments = kitti_drift(est_matched, gt)
+        if segments:
+            out.update({"kitti_drift_percent": kitti_t, "kitti_rotation_deg_per_m": kitti_r, "kitti_segments": segments})
     return out
 
 
