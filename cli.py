@@ -25,6 +25,12 @@ from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
 from pipeline.sources.mcap_source import McapSource
 
+try:  # typer 0.2x vendors click; older releases raise the click package's exceptions
+    from typer._click.exceptions import ClickException as _UsageError
+except ImportError:  # pragma: no cover - depends on the installed typer
+    from click.exceptions import ClickException as _UsageError
+_USAGE_ERRORS = (_UsageError,)
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LiDAR scan matching and landmark SLAM over recorded logs.")
 console = Console(width=None if sys.stdout.isatty() else 160)
 err = Console(stderr=True, soft_wrap=True)
@@ -238,7 +244,7 @@ def main() -> None:
     """Entry point of the console script."""
     debug = "--debug" in sys.argv
     try:
-        app(standalone_mode=False)
+        app(standalone_mode=False, prog_name="slamkit")
     except SlamkitError as exc:
         err.print(f"[red]error:[/] {exc}", highlight=False)
         sys.exit(exc.exit_code)
@@ -247,12 +253,10 @@ def main() -> None:
         sys.exit(130)
     except (typer.Abort, typer.Exit) as exc:
         sys.exit(getattr(exc, "exit_code", 1))
+    except _USAGE_ERRORS as exc:  # a wrong option or argument: click's own message and usage line
+        exc.show()
+        sys.exit(exc.exit_code)
     except Exception as exc:  # the last line of defence: never a bare traceback
-        if isinstance(exc, typer.BadParameter) or type(exc).__module__.startswith("click"):
-            handle = getattr(exc, "show", None)
-            if handle:
-                handle()
-            sys.exit(getattr(exc, "exit_code", 2))
         if debug:
             err.print_exception()
         err.print(f"[red]internal error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback; please report it)")

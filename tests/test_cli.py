@@ -115,3 +115,20 @@ def test_truncated_and_corrupt_logs_on_the_command_line(make_log: Callable[..., 
     skipped = run_cli("info", str(broken), "--frames", "--skip-corrupt")
     assert skipped.returncode == 0, skipped.stderr
     assert "skipped corrupt chunk at byte offset" in skipped.stderr
+
+
+def test_wrong_options_print_usage_not_a_traceback() -> None:
+    result = run_cli("run", "x.mcap", "--bogus")
+    assert_clean_error(result, 2, "No such option: --bogus", "Usage: slamkit run")
+    assert_clean_error(run_cli("info"), 2, "Missing argument")
+
+
+def test_run_writes_a_folder_and_says_where(tmp_path: Path) -> None:
+    log = tmp_path / "corridor.mcap"
+    made = run_cli("simulate", "--world", "corridor", "--duration", "3", "--sensors", "laser,odometry", "--out", str(log))
+    assert made.returncode == 0, made.stderr
+    result = run_cli("run", str(log), "--out", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stderr
+    assert "30 frames" in result.stdout and "run folder:" in result.stdout
+    assert (tmp_path / "runs" / "latest" / "odometry.tum").exists()
+    assert_clean_error(run_cli("run", str(log), "--backend", "ekf"), 2, "available backends: none")
