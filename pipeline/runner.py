@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,6 +104,7 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     result.metrics = {
         "log": str(log_path), "primary_topic": source.primary_topic, "backend": backend,
         "frames": len(result.steps), "runtime_s": elapsed, "frames_per_second": len(result.steps) / max(elapsed, 1e-9),
+        "initial_guess": dict(Counter(step.guess for step in result.steps)),
         **_deskew_metrics(odometry),
         "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
     }

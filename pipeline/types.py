@@ -383,9 +383,12 @@ class SensorFrame:
     ground_truth: PoseStamped | None = None
     camera_info: CameraInfo | None = None
     depth: Image | None = None
+    T_base_imu: np.ndarray | None = None  # the IMU's extrinsics from TF, when the frame has IMU samples
 
     def __post_init__(self) -> None:
         self.stamp_ns = _check_stamp("SensorFrame", self.stamp_ns)
         self.kind = SensorKind(self.kind)
         if self.T_base_sensor is not None:
             self.T_base_sensor = check_pose("SensorFrame", "T_base_sensor", self.T_base_sensor)
+        if self.T_base_imu is not None:
+            self.T_base_imu = check_pose("SensorFrame", "T_base_imu", self.T_base_imu)

@@ -2,7 +2,7 @@
 
 The façade follows the KISS-ICP paper's steps (predict, deskew, voxelize, register to the local
 map, update the threshold and the map) with KISS-ICP's own components, and adds what its pipeline
-lacks: a prediction from wheel odometry when the log has one, per-point time that is checked
+lacks: a prediction from wheel odometry or the gyroscope when the log has them, per-point time that is checked
 before it is trusted, poses at a chosen reference time in the base frame, and a covariance for
 each step. KISS-ICP deskews each sweep to its last point, so its poses are those of the last point.
 """
@@ -27,7 +27,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from pipeline.errors import BadDataError
 from pipeline.geometry import interpolate_pose, invert_pose, scale_motion
 from pipeline.odometry.config import OdometryConfig
-from pipeline.types import OdometryStep, PointCloud, SensorFrame, WheelOdometry
+from pipeline.types import ImuSample, OdometryStep, PointCloud, SensorFrame, WheelOdometry
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +77,38 @@ class _OdometryHistory:
         return None if a is None or b is None else invert_pose(a) @ b
 
 
+class _GyroHistory:
+    """Recent gyroscope rates, integrated into the rotation between two times."""
+
+    def __init__(self, keep: int = 2000) -> None:
+        self.stamps: deque[int] = deque(maxlen=keep)
+        self.rates: deque[np.ndarray] = deque(maxlen=keep)
+        self.T_base_imu = np.eye(4)
+
+    def add(self, samples: list[ImuSample], T_base_imu: np.ndarray | None) -> None:
+        if T_base_imu is not None:
+            self.T_base_imu = T_base_imu
+        for s in samples:
+            if not self.stamps or s.stamp_ns > self.stamps[-1]:
+                self.stamps.append(s.stamp_ns)
+                self.rates.append(s.angular_velocity)
+
+    def rotation(self, start_ns: int, end_ns: int, stale_ns: int = 250_000_000) -> np.ndarray | None:
+        """The base's rotation from ``start_ns`` to ``end_ns`` (rates held between samples and
+        after the last one), or None without samples near the interval."""
+        if not self.stamps or self.stamps[-1] < start_ns - stale_ns or end_ns <= start_ns:
+            return None
+        stamps = np.array(self.stamps)
+        inside = stamps[(stamps > start_ns) & (stamps < end_ns)]
+        edges = np.concatenate(([start_ns], inside, [end_ns]))
+        rotation = Rotation.identity()
+        for a, b in zip(edges[:-1], edges[1:]):
+            held = max(int(np.searchsorted(stamps, a, side="right")) - 1, 0)  # the rate in force at a
+            rotation = rotation * Rotation.from_rotvec(self.rates[held] * (b - a) / 1e9)
+        R_bi = self.T_base_imu[:3, :3]
+        return R_bi @ rotation.as_matrix() @ R_bi.T
+
+
 def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarray:
     """The motion over ``dt`` seconds at a constant body twist (first order in dt)."""
     T = np.eye(4)
@@ -121,6 +153,7 @@ class KissOdometry:
         self._map = get_voxel_hash_map(kiss)
         self._sigma = config.residual_sigma_m or 0.3 * self.voxel_size
         self._odometry = _OdometryHistory()
+        self._gyro = _GyroHistory()
         self._last_pose = np.eye(4)  # of the sensor at its last sweep end, in the first sweep's frame
         self._last_delta = np.eye(4)
         self._last_end_ns: int | None = None
@@ -150,12 +183,22 @@ class KissOdometry:
 
     def _predict(self, start_ns: int, end_ns: int, T_base_sensor: np.ndarray) -> tuple[np.ndarray, str]:
         """Predicted sensor motion from the last sweep end to this one, and where it came from."""
+        since = self._last_end_ns if self._last_end_ns is not None else start_ns
         use_odometry = self.config.initial_guess in ("auto", "wheel_odometry")
         if use_odometry and self._odometry.stamps:
-            since = self._last_end_ns if self._last_end_ns is not None else start_ns
             delta_base = self._odometry.delta(since, end_ns)
             if delta_base is not None:
                 return invert_pose(T_base_sensor) @ delta_base @ T_base_sensor, "wheel_odometry"
+        if self.config.initial_guess in ("auto", "imu"):
+            R_base = self._gyro.rotation(since, end_ns)
+            if R_base is not None:
+                # The gyroscope's rotation, with constant velocity's translation (none at the start).
+                guess = np.eye(4)
+                if self._last_end_ns is not None and self._last_period_ns:
+                    guess = scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns)
+                R_bs = T_base_sensor[:3, :3]
+                guess[:3, :3] = R_bs.T @ R_base @ R_bs
+                return guess, "imu"
         if self.config.initial_guess == "wheel_odometry" and self._index > 0:
             log.debug("frame %d: no wheel odometry around the sweep; predicting with constant velocity", self._index)
         if self._last_end_ns is None or self._last_period_ns is None:
@@ -170,9 +213,10 @@ class KissOdometry:
         if self._T_base_sensor is None:
             self._T_base_sensor = T_bs
         self._odometry.add(frame.wheel_odometry)
+        self._gyro.add(frame.imu, frame.T_base_imu)
         times, start_ns, end_ns = self._sweep_times(cloud)
         predicted, guess = self._predict(start_ns, end_ns, T_bs)
-        if self._index == 0 and guess != "wheel_odometry":
+        if self._index == 0 and guess not in ("wheel_odometry", "imu"):
             predicted = np.eye(4)
         deskew = self.config.deskew and times is not None and (guess != "none")
         if deskew:
@@ -199,7 +243,7 @@ class KissOdometry:
         if self._last_end_ns is not None:
             self._last_period_ns = end_ns - self._last_end_ns
             self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
-        elif guess == "wheel_odometry" and end_ns > start_ns:
+        elif guess in ("wheel_odometry", "imu") and end_ns > start_ns:
             self._velocity = (predicted, end_ns - start_ns)  # the first sweep's own motion
         self._last_delta = invert_pose(self._last_pose) @ pose
         self._last_pose, self._last_end_ns = pose, end_ns

@@ -344,18 +344,25 @@ class McapSource:
                         self.config.base_frame, data.frame_id, stamp, ", ".join(self.tf.frames) or "none",
                     )
                 self.stats.frames_without_extrinsics += 1
+        imu = state.imu.take_until(stamp)
+        T_base_imu = None
+        if imu:
+            imu_frame = imu[-1].frame_id.lstrip("/")
+            T_base_imu = np.eye(4) if imu_frame == self.config.base_frame else self.tf.lookup(
+                self.config.base_frame, imu_frame, stamp)
         frame = SensorFrame(
             index=self.stats.frames,
             stamp_ns=stamp,
             topic=self.primary_topic,
             kind=_KIND_OF_ROLE[self.primary_role],
             data=data,
-            imu=state.imu.take_until(stamp),
+            imu=imu,
             wheel_odometry=state.odom.take_until(stamp),
             T_base_sensor=T_base_sensor,
             ground_truth=self._truth_at(state.truth, stamp),
             camera_info=state.camera_info,
             depth=self._nearest_depth(state.depth, stamp),
+            T_base_imu=T_base_imu,
         )
         self.stats.frames += 1
         return frame

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import SlamkitConfig, load_config
 from pipeline.odometry.config import OdometryConfig
-from pipeline.odometry.kiss import KissOdometry, register_scans
+from pipeline.odometry.kiss import KissOdometry, _GyroHistory, register_scans
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
@@ -51,6 +51,31 @@ def test_run_writes_trajectories_config_and_metrics(tmp_path: Path) -> None:
     for step in result.steps[1:]:
         assert step.guess == "wheel_odometry"
         assert np.all(np.linalg.eigvalsh(step.covariance) > 0)
+
+
+def test_the_gyroscope_predicts_when_there_is_no_wheel_odometry(tmp_path: Path) -> None:
+    cfg = SimulationConfig(world="city", duration_s=3.0, seed=1)
+    cfg.lidar.beams, cfg.lidar.columns = 32, 512
+    cfg.odometry.enabled = False
+    log = tmp_path / "imu.mcap"
+    result = simulate(cfg, log)
+    with_imu = run(log, SlamkitConfig(), "none", tmp_path / "runs").metrics
+    blind = run(log, load_config(None, ["odometry.initial_guess=constant_velocity"]), "none", tmp_path / "runs").metrics
+    assert with_imu["initial_guess"] == {"imu": 30}
+    assert blind["initial_guess"] == {"none": 2, "constant_velocity": 28}  # two sweeps before a velocity
+    # The integrated gyroscope gives each sweep's true rotation (the drive starts in a turn).
+    gyro = _GyroHistory()
+    frames = _frames(log)
+    errors, turns = [], []
+    for previous, frame in zip(frames, frames[1:]):
+        gyro.add(previous.imu + frame.imu, frame.T_base_imu)
+        a, b = ((f.stamp_ns - cfg.start_time_ns) / 1e9 for f in (previous, frame))
+        Ra, Rb = result.track.at(np.array([a, b]))[0]
+        truth = Rotation.from_matrix(Ra.T @ Rb)
+        predicted = Rotation.from_matrix(gyro.rotation(previous.stamp_ns, frame.stamp_ns))
+        errors.append(np.degrees((truth.inv() * predicted).magnitude()))
+        turns.append(np.degrees(truth.magnitude()))
+    assert max(turns) > 2.0 and max(errors) < 0.1  # turns of 2 degrees a sweep, known to a tenth of a degree
 
 
 def test_an_interrupted_run_keeps_the_frames_processed(tmp_path: Path) -> None:
