@@ -194,6 +194,44 @@ def run_log(
         raise typer.Exit(130 if result.interrupted.startswith("interrupted") else 1)
 
 
+@app.command("eval")
+def evaluate_trajectory(
+    estimate: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM or KITTI)")],
+    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM or KITTI)")],
+    file_format: Annotated[str, typer.Option("--format", help="auto, tum or kitti")] = "auto",
+    align: Annotated[str, typer.Option("--align", help="se3, sim3, origin or none")] = "se3",
+    max_diff: Annotated[float, typer.Option("--max-diff", help="Largest timestamp difference to pair poses (s)")] = 0.01,
+    rpe_delta: Annotated[float, typer.Option("--delta", help="RPE step")] = 1.0,
+    rpe_unit: Annotated[str, typer.Option("--delta-unit", help="RPE step unit: frames or m")] = "frames",
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON")] = False,
+) -> None:
+    """APE and RPE (evo's metrics) and the KITTI devkit drift of an estimate against a reference."""
+    from pipeline.evaluation import EvaluationOptions, evaluate
+
+    choices = {"--format": (file_format, ("auto", "tum", "kitti")), "--align": (align, ("se3", "sim3", "origin", "none")),
+               "--delta-unit": (rpe_unit, ("frames", "m"))}
+    for flag, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise BadConfigError(f"{flag} {value}: choose one of {', '.join(allowed)}")
+    result = evaluate(estimate, reference, EvaluationOptions(file_format, align, max_diff, rpe_delta, rpe_unit))
+    if as_json:
+        console.print_json(json.dumps(result))
+        return
+    table = Table(show_edge=False, title=f"{estimate.name} against {reference.name}: {result['matched_poses']} poses, "
+                                         f"aligned {align}")
+    for column in ("metric", "rmse", "mean", "median", "std", "min", "max"):
+        table.add_column(column, justify="left" if column == "metric" else "right")
+    for name, key in (("APE (m)", "ape_m"), (f"RPE (m per {rpe_delta:g} {rpe_unit})", "rpe_m")):
+        stats = result[key]
+        if "rmse" in stats:
+            table.add_row(name, *(f"{stats[k]:.6f}" for k in ("rmse", "mean", "median", "std", "min", "max")))
+    console.print(table)
+    kitti = result["kitti"]
+    if kitti["segments"]:
+        console.print(f"KITTI drift: {kitti['drift_percent']:.3f}% translation, {kitti['rotation_deg_per_m']:.5f} deg/m "
+                      f"rotation over {kitti['segments']} segments of 100-800 m", highlight=False)
+
+
 _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 
 

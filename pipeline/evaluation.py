@@ -1,10 +1,12 @@
-"""Trajectory accuracy against a reference: timestamp association and aligned ATE.
-
-A first, small evaluation for odometry checks; the full one (evo's APE/RPE, Sim(3), the KITTI
-metric) belongs to ``slamkit eval``.
+"""Trajectory accuracy against a reference: association, aligned ATE, the KITTI devkit metric,
+and ``evaluate`` (``slamkit eval``), whose APE and RPE are computed by evo's library.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -67,3 +69,83 @@ def kitti_drift(poses: np.ndarray, reference: np.ndarray, step: int = 10,
     if not t_errors:
         return float("nan"), float("nan"), 0
     return 100 * float(np.mean(t_errors)), float(np.mean(r_errors)), len(t_errors)
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """How ``slamkit eval`` compares an estimate with a reference."""
+
+    file_format: str = "auto"  # auto, tum or kitti
+    align: str = "se3"  # se3, sim3, origin or none
+    max_difference_s: float = 0.01  # timestamp association (TUM)
+    rpe_delta: float = 1.0
+    rpe_unit: str = "frames"  # frames or m
+
+
+def _read(path: Path, file_format: str) -> Any:
+    """An evo trajectory (TUM, timed) or path (KITTI, untimed) from a file, with clear errors."""
+    from evo.tools import file_interface
+
+    if not path.exists():
+        raise BadDataError(f"{path}: no such trajectory file")
+    if file_format == "auto":
+        with open(path) as f:
+            first = next((line for line in f if line.strip() and not line.startswith("#")), "")
+        columns = len(first.replace(",", " ").split())
+        file_format = {8: "tum", 12: "kitti"}.get(columns, "")
+        if not file_format:
+            raise BadDataError(f"{path}: {columns} columns per line; TUM has 8, KITTI 12 (or pass --format)")
+    try:
+        if file_format == "tum":
+            return file_interface.read_tum_trajectory_file(str(path))
+        return file_interface.read_kitti_poses_file(str(path))
+    except Exception as exc:  # evo raises its own FileInterfaceException and numpy's errors
+        raise BadDataError(f"{path}: not a valid {file_format.upper()} trajectory: {exc}") from exc
+
+
+def evaluate(estimate: str | Path, reference: str | Path, options: EvaluationOptions | None = None) -> dict[str, Any]:
+    """APE (after alignment) and RPE computed by evo's metrics, and the KITTI devkit drift.
+
+    TUM files are associated by timestamp (``max_difference_s``); KITTI files pose by pose. The
+    numbers are evo's own: the same library ``evo_ape`` and ``evo_rpe`` run on.
+    """
+    from evo.core import metrics, sync
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.core.units import Unit
+
+    options = options or EvaluationOptions()
+    est, ref = _read(Path(estimate), options.file_format), _read(Path(reference), options.file_format)
+    if isinstance(est, PoseTrajectory3D) and isinstance(ref, PoseTrajectory3D):
+        try:
+            ref, est = sync.associate_trajectories(ref, est, max_diff=options.max_difference_s)
+        except sync.SyncException as exc:
+            raise BadDataError(f"{estimate} and {reference}: no poses within {options.max_difference_s} s of each "
+                               f"other ({exc}); check both use the same clock, or raise --max-diff") from exc
+    elif est.num_poses != ref.num_poses:
+        raise BadDataError(f"{estimate} has {est.num_poses} poses and {reference} {ref.num_poses}; untimed (KITTI) "
+                           "trajectories are compared pose by pose and must be equally long")
+    if est.num_poses < 3:
+        raise BadDataError(f"only {est.num_poses} matched poses; at least 3 are needed to align and compare")
+    try:
+        if options.align in ("se3", "sim3"):
+            est.align(ref, correct_scale=options.align == "sim3")
+        elif options.align == "origin":
+            est.align_origin(ref)
+    except Exception as exc:  # evo's GeometryException: degenerate (e.g. collinear or static) trajectories
+        raise BadDataError(f"cannot align {estimate} to {reference} ({options.align}): {exc}") from exc
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    unit = Unit.frames if options.rpe_unit == "frames" else Unit.meters
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=options.rpe_delta, delta_unit=unit, all_pairs=False)
+    try:
+        rpe.process_data((ref, est))
+        rpe_stats = rpe.get_all_statistics()
+    except metrics.MetricsException as exc:
+        rpe_stats = {"error": str(exc)}
+    kitti_t, kitti_r, segments = kitti_drift(np.array(est.poses_se3), np.array(ref.poses_se3))
+    return {
+        "estimate": str(estimate), "reference": str(reference), "matched_poses": est.num_poses, "align": options.align,
+        "ape_m": ape.get_all_statistics(),
+        "rpe_m": {"delta": options.rpe_delta, "unit": options.rpe_unit, **rpe_stats},
+        "kitti": {"drift_percent": kitti_t, "rotation_deg_per_m": kitti_r, "segments": segments},
+    }

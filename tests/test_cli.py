@@ -132,3 +132,14 @@ def test_run_writes_a_folder_and_says_where(tmp_path: Path) -> None:
     assert "30 frames" in result.stdout and "run folder:" in result.stdout
     assert (tmp_path / "runs" / "latest" / "odometry.tum").exists()
     assert_clean_error(run_cli("run", str(log), "--backend", "ekf"), 2, "available backends: none")
+
+
+@pytest.mark.realdata
+def test_eval_prints_evo_figures_and_json() -> None:
+    est, ref = shared_file("trajectories/fr2_desk_ORB.txt"), shared_file("trajectories/fr2_desk_groundtruth.txt")
+    table = run_cli("eval", str(est), str(ref))
+    assert table.returncode == 0, table.stderr
+    assert "APE (m)" in table.stdout and "0.008119" in table.stdout  # evo_ape's rmse for this pair
+    as_json = json.loads(run_cli("eval", str(est), str(ref), "--json", "--align", "sim3").stdout)
+    assert as_json["align"] == "sim3" and as_json["matched_poses"] > 2000
+    assert_clean_error(run_cli("eval", str(est), str(ref), "--align", "affine"), 2, "--align affine: choose one of")
