@@ -82,10 +82,52 @@ class EvaluationOptions:
     rpe_unit: str = "frames"  # frames or m
 
 
+_POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")
+
+
+def _read_mcap_topic(path: Path, topic: str) -> Any:
+    """An evo trajectory from the poses on one topic of an MCAP log (header stamps)."""
+    from evo.core.trajectory import PoseTrajectory3D
+    from mcap_ros2.decoder import DecoderFactory
+
+    from pipeline.geometry import quat_wxyz_from_matrix
+    from pipeline.ros2.convert import normalize_schema_name, to_pose_stamped, to_pose_with_covariance
+    from pipeline.sources.mcap_records import McapMessageStream
+
+    stream = McapMessageStream(path)
+    factory, stamps, poses, seen = DecoderFactory(), [], [], set()
+    for message in stream:
+        seen.add(message.channel.topic)
+        if message.channel.topic != topic:
+            continue
+        name = normalize_schema_name(message.schema.name) if message.schema else ""
+        if name not in _POSE_TYPES:
+            raise BadDataError(f"{path}:{topic} carries {name or 'schemaless messages'}, not poses "
+                               f"({', '.join(_POSE_TYPES)})")
+        decoded = factory.decoder_for(message.channel.message_encoding, message.schema)(bytes(message.data))
+        pose = (to_pose_stamped if name.endswith("PoseStamped") and "Covariance" not in name else to_pose_with_covariance)(
+            decoded, topic)
+        if stamps and pose.stamp_ns <= stamps[-1]:
+            continue  # repeated or out-of-order stamps cannot be associated
+        stamps.append(pose.stamp_ns)
+        poses.append(pose.T)
+    if not poses:
+        raise BadDataError(f"{path}: no messages on topic '{topic}'; its topics are: {', '.join(sorted(seen)) or 'none'}")
+    T = np.stack(poses)
+    return PoseTrajectory3D(T[:, :3, 3], np.array([quat_wxyz_from_matrix(R) for R in T[:, :3, :3]]),
+                            np.array(stamps, dtype=np.float64) / 1e9)
+
+
 def _read(path: Path, file_format: str) -> Any:
-    """An evo trajectory (TUM, timed) or path (KITTI, untimed) from a file, with clear errors."""
+    """An evo trajectory (TUM or an MCAP topic, timed) or path (KITTI, untimed), with clear errors.
+
+    An MCAP topic is named ``log.mcap:/topic``.
+    """
     from evo.tools import file_interface
 
+    log_name, sep, topic = str(path).partition(".mcap:")
+    if sep:
+        return _read_mcap_topic(Path(log_name + ".mcap"), topic)
     if not path.exists():
         raise BadDataError(f"{path}: no such trajectory file")
     if file_format == "auto":
@@ -106,8 +148,9 @@ def _read(path: Path, file_format: str) -> Any:
 def evaluate(estimate: str | Path, reference: str | Path, options: EvaluationOptions | None = None) -> dict[str, Any]:
     """APE (after alignment) and RPE computed by evo's metrics, and the KITTI devkit drift.
 
-    TUM files are associated by timestamp (``max_difference_s``); KITTI files pose by pose. The
-    numbers are evo's own: the same library ``evo_ape`` and ``evo_rpe`` run on.
+    TUM files and MCAP topics (``log.mcap:/topic``) are associated by timestamp
+    (``max_difference_s``); KITTI files pose by pose. The numbers are evo's own: the same library
+    ``evo_ape`` and ``evo_rpe`` run on.
     """
     from evo.core import metrics, sync
     from evo.core.trajectory import PoseTrajectory3D

@@ -71,3 +71,21 @@ def test_clear_errors_for_no_overlap_and_bad_files(tmp_path: Path) -> None:
     static.write_text("".join(f"{t} 0 0 0 0 0 0 1\n" for t in range(10)))
     with pytest.raises(BadDataError, match="cannot align"):
         evaluate(static, static, EvaluationOptions(align="sim3"))
+
+
+@pytest.mark.realdata
+def test_mcap_topics_equal_evo_on_the_real_turtlebot_log(tmp_path: Path) -> None:
+    log = shared_file("trajectories/nav2_turtlebot.mcap")
+    ours = evaluate(f"{log}:/odom", f"{log}:/amcl_pose", EvaluationOptions(max_difference_s=0.05))
+    out = tmp_path / "ape.zip"
+    subprocess.run([str(EVO_BIN / "evo_ape"), "bag2", str(log), "/amcl_pose", "/odom", "-a", "--t_max_diff", "0.05",
+                    "--save_results", str(out), "--no_warnings"], check=True, capture_output=True, timeout=300)
+    with zipfile.ZipFile(out) as z:
+        theirs = json.loads(z.read("stats.json"))
+    assert ours["matched_poses"] == 134
+    for key in ("rmse", "mean", "max"):
+        assert ours["ape_m"][key] == pytest.approx(theirs[key], abs=1e-9)
+    with pytest.raises(BadDataError, match="carries tf2_msgs/msg/TFMessage, not poses"):
+        evaluate(f"{log}:/tf", f"{log}:/amcl_pose")
+    with pytest.raises(BadDataError, match="no messages on topic '/odm'; its topics are: /amcl_pose, /odom"):
+        evaluate(f"{log}:/odm", f"{log}:/amcl_pose")
