@@ -82,16 +82,13 @@ class EvaluationOptions:
     rpe_unit: str = "frames"  # frames or m
 
 
-_POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")
-
-
 def _read_mcap_topic(path: Path, topic: str) -> Any:
     """An evo trajectory from the poses on one topic of an MCAP log (header stamps)."""
     from evo.core.trajectory import PoseTrajectory3D
     from mcap_ros2.decoder import DecoderFactory
 
     from pipeline.geometry import quat_wxyz_from_matrix
-    from pipeline.ros2.convert import normalize_schema_name, to_pose_stamped, to_pose_with_covariance
+    from pipeline.ros2.convert import POSE_CONVERTERS, normalize_schema_name
     from pipeline.sources.mcap_records import McapMessageStream
 
     stream = McapMessageStream(path)
@@ -101,12 +98,11 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
         if message.channel.topic != topic:
             continue
         name = normalize_schema_name(message.schema.name) if message.schema else ""
-        if name not in _POSE_TYPES:
+        if name not in POSE_CONVERTERS:
             raise BadDataError(f"{path}:{topic} carries {name or 'schemaless messages'}, not poses "
-                               f"({', '.join(_POSE_TYPES)})")
+                               f"({', '.join(POSE_CONVERTERS)})")
         decoded = factory.decoder_for(message.channel.message_encoding, message.schema)(bytes(message.data))
-        pose = (to_pose_stamped if name.endswith("PoseStamped") and "Covariance" not in name else to_pose_with_covariance)(
-            decoded, topic)
+        pose = POSE_CONVERTERS[name](decoded, topic)
         if stamps and pose.stamp_ns <= stamps[-1]:
             continue  # repeated or out-of-order stamps cannot be associated
         stamps.append(pose.stamp_ns)
@@ -114,7 +110,7 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
     if not poses:
         raise BadDataError(f"{path}: no messages on topic '{topic}'; its topics are: {', '.join(sorted(seen)) or 'none'}")
     T = np.stack(poses)
-    return PoseTrajectory3D(T[:, :3, 3], np.array([quat_wxyz_from_matrix(R) for R in T[:, :3, :3]]),
+    return PoseTrajectory3D(T[:, :3, 3], quat_wxyz_from_matrix(T[:, :3, :3]),
                             np.array(stamps, dtype=np.float64) / 1e9)
 
 

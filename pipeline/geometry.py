@@ -16,10 +16,24 @@ def pose_from_translation_quat(translation_xyz: np.ndarray, quat_wxyz: np.ndarra
     return T
 
 
+def planar_pose(x: float, y: float, theta: float) -> np.ndarray:
+    """The 4x4 pose of a planar (x, y, theta)."""
+    T = np.eye(4)
+    c, s = np.cos(theta), np.sin(theta)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = x, y
+    return T
+
+
+def planar_from_pose(T: np.ndarray) -> np.ndarray:
+    """(x, y, theta) of a 4x4 pose, theta being its yaw."""
+    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
 def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """The w, x, y, z unit quaternion of a rotation matrix, with w >= 0."""
+    """The w, x, y, z unit quaternion of a rotation matrix (or of each of (N, 3, 3)), with w >= 0."""
     q = Rotation.from_matrix(R).as_quat(scalar_first=True)
-    return q if q[0] >= 0 else -q
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
 def invert_pose(T: np.ndarray) -> np.ndarray:

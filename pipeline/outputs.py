@@ -36,10 +36,11 @@ def atomic_write(path: Path, write: Callable[[IO[str]], None]) -> Path:
 def write_tum(path: Path, trajectory: Trajectory) -> Path:
     """TUM: ``t x y z qx qy qz qw`` per line, t in seconds with nanosecond precision."""
 
+    quats = quat_wxyz_from_matrix(trajectory.poses[:, :3, :3]) if len(trajectory) else np.zeros((0, 4))
+
     def write(f: IO[str]) -> None:
         f.write("# timestamp tx ty tz qx qy qz qw\n")
-        for stamp, T in zip(trajectory.stamps_ns, trajectory.poses):
-            w, x, y, z = quat_wxyz_from_matrix(T[:3, :3])
+        for stamp, T, (w, x, y, z) in zip(trajectory.stamps_ns, trajectory.poses, quats):
             sec, nsec = divmod(int(stamp), 1_000_000_000)
             f.write(f"{sec}.{nsec:09d} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
 

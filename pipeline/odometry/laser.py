@@ -17,22 +17,11 @@ from scipy.spatial import cKDTree
 
 from backends.motion_models import wrap_angle
 from pipeline.errors import BadDataError
+from pipeline.geometry import planar_from_pose, planar_pose
 from pipeline.odometry.config import LaserMatcherConfig
 from pipeline.types import LaserScan, OdometryStep, SensorFrame
 
 _PLANAR_LOCKED_VARIANCE = 1e-8  # z, roll, pitch of planar odometry: known, not estimated
-
-
-def _matrix(pose: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:2, 3] = pose[:2]
-    return T
-
-
-def _planar(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
 
 
 def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -92,7 +81,7 @@ class LaserOdometry:
 
     def _prediction(self, frame: SensorFrame) -> tuple[np.ndarray, str]:
         if frame.wheel_odometry:
-            odometry = _planar(frame.wheel_odometry[-1].T_odom_base)
+            odometry = planar_from_pose(frame.wheel_odometry[-1].T_odom_base)
             previous, self._last_odometry = self._last_odometry, odometry
             if previous is not None:
                 return _between(previous, odometry), "wheel_odometry"
@@ -133,7 +122,8 @@ class LaserOdometry:
             self._last_keyframe = pose
         cov6 = np.diag([0.0, 0.0, _PLANAR_LOCKED_VARIANCE, _PLANAR_LOCKED_VARIANCE, _PLANAR_LOCKED_VARIANCE, 0.0])
         cov6[np.ix_([0, 1, 5], [0, 1, 5])] = covariance
-        step = OdometryStep(self._index, frame.stamp_ns, _matrix(pose), _matrix(self._last_delta), cov6, False, guess)
+        step = OdometryStep(self._index, frame.stamp_ns, planar_pose(*pose), planar_pose(*self._last_delta), cov6, False,
+                            guess)
         self._index += 1
         return step
 

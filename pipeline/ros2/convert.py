@@ -172,9 +172,6 @@ def to_pose_with_covariance(msg: Any, topic: str) -> PoseStamped:
     )
 
 
-# nav_msgs/Odometry carries its pose as a PoseWithCovariance too: ground truth published as
-# Odometry reads the same way.
-odometry_as_pose = to_pose_with_covariance
 
 
 def _transform(t: Any, static: bool) -> TransformStamped:
@@ -198,6 +195,14 @@ def to_transform(msg: Any, topic: str) -> list[TransformStamped]:
 
 
 Converter = Callable[[Any, str], Any]
+
+# The messages a pose can be read from (ground truth, evaluation); nav_msgs/Odometry carries its
+# pose as a PoseWithCovariance, so it reads like PoseWithCovarianceStamped.
+POSE_CONVERTERS: dict[str, Converter] = {
+    "geometry_msgs/msg/PoseStamped": to_pose_stamped,
+    "geometry_msgs/msg/PoseWithCovarianceStamped": to_pose_with_covariance,
+    "nav_msgs/msg/Odometry": to_pose_with_covariance,
+}
 
 CONVERTERS: dict[str, Converter] = {
     "sensor_msgs/msg/PointCloud2": to_pointcloud,

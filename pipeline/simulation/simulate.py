@@ -24,6 +24,7 @@ import numpy as np
 
 from backends.motion_models import VelocityNoise, velocity_motion
 from pipeline.errors import BadConfigError
+from pipeline.geometry import planar_pose
 from pipeline.ros2.writer import Ros2LogWriter
 from pipeline.simulation.config import CameraConfig, SimulationConfig
 from pipeline.simulation.sensors import (
@@ -101,13 +102,6 @@ def wheel_odometry(track: PoseTrack, config: SimulationConfig, rng: np.random.Ge
         cth, sth = np.cos(poses[i, 2]), np.sin(poses[i, 2])
         poses[i + 1] = poses[i] + (scale * (cth * forward - sth * left), scale * (sth * forward + cth * left), dtheta)
     return poses
-
-
-def _planar_matrix(x: float, y: float, theta: float) -> np.ndarray:
-    T = np.eye(4)
-    T[:2, :2] = [[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]
-    T[:2, 3] = x, y
-    return T
 
 
 def _times(rate_hz: float, duration_s: float, span_s: float = 0.0) -> np.ndarray:
@@ -198,7 +192,7 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
                 for t in _times(odometry.rate_hz, duration):
                     def emit(t: float = t) -> None:
                         i = int(round(t * TRACK_RATE_HZ))
-                        T = _planar_matrix(*planar[min(i, len(planar) - 1)])
+                        T = planar_pose(*planar[min(i, len(planar) - 1)])
                         v, omega = (0.0, 0.0) if commanded is None else commanded[min(i, len(commanded) - 1)]
                         cov = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.01])  # planar: z, roll, pitch unknown
                         w.write_odometry(odometry.topic, WheelOdometry(ns(t), "odom", "base_link", T, np.array([v, 0, 0]),

@@ -21,6 +21,7 @@ from typing import IO
 import numpy as np
 
 from pipeline.errors import BadLogError
+from pipeline.geometry import planar_from_pose, planar_pose
 from pipeline.types import LaserScan, SensorFrame, SensorKind, WheelOdometry
 
 log = logging.getLogger(__name__)
@@ -45,14 +46,6 @@ def _open(path: Path) -> IO[str]:
     if suffix == ".bz2":
         return bz2.open(path, "rt")
     return open(path)
-
-
-def _planar(x: float, y: float, theta: float) -> np.ndarray:
-    T = np.eye(4)
-    c, s = np.cos(theta), np.sin(theta)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:2, 3] = x, y
-    return T
 
 
 @dataclass
@@ -127,7 +120,7 @@ class CarmenSource:
             return None
         increment = np.pi / (n - n % 2)  # 180 or 181 beams: 1 degree; 360 or 361: half a degree
         scan = LaserScan(stamp_ns, "laser", -np.pi / 2, increment, 0.01, _MAX_VALID_RANGE_M, ranges)
-        odometry = WheelOdometry(stamp_ns, "odom", "base_link", _planar(x, y, theta), np.zeros(3), np.zeros(3),
+        odometry = WheelOdometry(stamp_ns, "odom", "base_link", planar_pose(x, y, theta), np.zeros(3), np.zeros(3),
                                  np.eye(6), np.eye(6))
         return scan, odometry
 
@@ -136,7 +129,6 @@ def read_corrected_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Stamps (ns) and planar poses (x, y, theta) of every FLASER line of a (corrected) CARMEN log."""
     stamps, poses = [], []
     for frame in CarmenSource(path):
-        T = frame.wheel_odometry[0].T_odom_base
         stamps.append(frame.stamp_ns)
-        poses.append((T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])))
+        poses.append(planar_from_pose(frame.wheel_odometry[0].T_odom_base))
     return np.array(stamps, dtype=np.int64), np.array(poses)

@@ -23,7 +23,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.errors import BadConfigError, BadDataError, BadLogError
 from pipeline.geometry import interpolate_pose
-from pipeline.ros2.convert import CONVERTERS, normalize_schema_name, odometry_as_pose, stamp_ns
+from pipeline.ros2.convert import CONVERTERS, POSE_CONVERTERS, normalize_schema_name, stamp_ns
 from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
@@ -252,8 +252,8 @@ class McapSource:
                     raise BadLogError(f"{self.path}: topic {topic}: no ROS 2 decoder for this channel")
                 self._decoders[message.channel.id] = decoder
             decoded = decoder(bytes(message.data))
-            if topic == self.ground_truth_topic and name == "nav_msgs/msg/Odometry":
-                return odometry_as_pose(decoded, topic)
+            if topic == self.ground_truth_topic:
+                return POSE_CONVERTERS[name](decoded, topic)
             return CONVERTERS[name](decoded, topic)
         except (struct.error, IndexError, UnicodeDecodeError, ValueError, BadDataError, KeyError) as exc:
             where = f"{self.path}: topic {topic}, message {index} (log time {message.log_time} ns)"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import Enum
 
-from pipeline.ros2.convert import normalize_schema_name
+from pipeline.ros2.convert import POSE_CONVERTERS, normalize_schema_name
 
 
 class Role(str, Enum):
@@ -38,7 +38,6 @@ _ROLE_OF_TYPE: dict[str, Role] = {
     "geometry_msgs/msg/PoseStamped": Role.POSE,
     "geometry_msgs/msg/PoseWithCovarianceStamped": Role.POSE,
 }
-_POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 
 
 def role_of(topic: str, schema_name: str, message_encoding: str, ground_truth_topic: str) -> Role:
@@ -46,7 +45,7 @@ def role_of(topic: str, schema_name: str, message_encoding: str, ground_truth_to
     schema = normalize_schema_name(schema_name)
     if message_encoding != "cdr" or schema not in _ROLE_OF_TYPE:
         return Role.UNSUPPORTED
-    if topic == ground_truth_topic and schema in _POSE_TYPES:
+    if topic == ground_truth_topic and schema in POSE_CONVERTERS:
         return Role.GROUND_TRUTH
     role = _ROLE_OF_TYPE[schema]
     if role is Role.CAMERA and "depth" in topic.lower():
