@@ -203,3 +203,19 @@ def dead_reckon(pose: np.ndarray, covariance: np.ndarray, controls: list[tuple[f
         means.append(step.mean)
         covs.append(step.covariance)
     return np.array(means), np.array(covs)
+
+
+def compose_motion(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The pose after a relative motion (dx, dy, dtheta) given in the pose's own frame: x (+) u."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.array([pose[0] + c * delta[0] - s * delta[1], pose[1] + s * delta[0] + c * delta[1],
+                     float(wrap_angle(pose[2] + delta[2]))])
+
+
+def compose_jacobians(pose: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """G (with respect to the pose) and V (with respect to dx, dy, dtheta) of x (+) u: the model of
+    scan-matching odometry, whose steps come with their own covariance in the previous base frame."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    G = np.array([[1.0, 0.0, -s * delta[0] - c * delta[1]], [0.0, 1.0, c * delta[0] - s * delta[1]], [0.0, 0.0, 1.0]])
+    V = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return G, V

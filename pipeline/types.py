@@ -39,9 +39,9 @@ def _optional_array(owner: str, name: str, value: Any, dtype: Any, length: int) 
 def check_pose(owner: str, name: str, value: Any) -> np.ndarray:
     """Check that ``value`` is a 4x4 homogeneous transform and return it as float64."""
     T = _as_array(owner, name, value, np.float64, (4, 4))
-    if not np.all(np.isfinite(T)):
+    if not np.isfinite(T.sum()):  # one reduction: NaN or Inf anywhere makes the sum non-finite
         raise BadDataError(f"{owner}.{name}: pose has NaN or Inf entries")
-    if not np.allclose(T[3], (0.0, 0.0, 0.0, 1.0)):
+    if abs(T[3, 0]) + abs(T[3, 1]) + abs(T[3, 2]) + abs(T[3, 3] - 1.0) > 1e-8:
         raise BadDataError(f"{owner}.{name}: last row must be [0 0 0 1], got {T[3].tolist()}")
     return T
 
@@ -360,6 +360,7 @@ class SensorKind(str, Enum):
     LIDAR = "lidar"
     SCAN = "scan"
     CAMERA = "camera"
+    LANDMARKS = "landmarks"  # a log of controls and landmark observations (features already extracted)
 
 
 @dataclass
@@ -392,3 +393,48 @@ class SensorFrame:
             self.T_base_sensor = check_pose("SensorFrame", "T_base_sensor", self.T_base_sensor)
         if self.T_base_imu is not None:
             self.T_base_imu = check_pose("SensorFrame", "T_base_imu", self.T_base_imu)
+
+
+@dataclass(frozen=True)
+class LandmarkObservation:
+    """A landmark seen from the base: ``z`` its (x, y) in the base frame (metres), ``R`` their 2x2
+    covariance.
+
+    ``signature`` is an optional scalar that tells landmarks apart (a trunk's radius, ...) with its
+    variance; ``landmark_id`` is the log's id when it has one: the correspondence when it is known,
+    or the truth an unknown-correspondence run is scored against.
+    """
+
+    z: np.ndarray
+    R: np.ndarray
+    signature: float | None = None
+    signature_variance: float = 0.0
+    landmark_id: int | None = None
+
+    def __post_init__(self) -> None:
+        z = _as_array("LandmarkObservation", "z", self.z, np.float64, (2,))
+        R = _as_array("LandmarkObservation", "R", self.R, np.float64, (2, 2))
+        if not np.isfinite(z.sum() + R.sum()):
+            raise BadDataError("LandmarkObservation: z or R has NaN or Inf entries")
+        (a, b), (c, d) = R.tolist()
+        if abs(b - c) > 1e-9 * (abs(a) + abs(d)) or a <= 0 or a * d - b * c <= 0:  # 2x2: SPD iff a > 0, det > 0
+            raise BadDataError(f"LandmarkObservation.R: must be symmetric positive definite, got {R.tolist()}")
+        object.__setattr__(self, "z", z)
+        object.__setattr__(self, "R", R)
+
+
+@dataclass(frozen=True)
+class LandmarkFrame:
+    """One step of a landmark log: the control that reached this pose and what was seen from it.
+
+    ``control`` is an OdometryStep (its T_delta is u_t, its covariance that of u_t); ``scanned`` is
+    False when the sensor did not fire at this pose, so no landmark was expected to be seen.
+    ``ground_truth`` is the base's planar pose when the log has one.
+    """
+
+    index: int
+    stamp_ns: int
+    control: OdometryStep
+    observations: tuple[LandmarkObservation, ...] = ()
+    scanned: bool = True
+    ground_truth: np.ndarray | None = None

@@ -1,8 +1,9 @@
-"""Log sources: read a recording and yield SensorFrames in time order.
+"""Log sources: read a recording and yield frames in time order.
 
-``open_source`` picks the reader by the file: CARMEN text logs by their suffix, MCAP otherwise.
-Every source has ``primary_topic``, ``kind``, ``frame_count`` (None when unknown) and iterates
-SensorFrames.
+``open_source`` picks the reader by the file: CARMEN text logs by their suffix, GTSAM ``load2D``
+landmark logs (Victoria Park) by their first record, MCAP otherwise. Every source has
+``primary_topic``, ``kind``, ``frame_count`` (None when unknown) and iterates SensorFrames, or
+LandmarkFrames for a landmark log.
 """
 
 from __future__ import annotations
@@ -11,12 +12,16 @@ from pathlib import Path
 
 from pipeline.sources.carmen import CarmenSource, is_carmen
 from pipeline.sources.config import SourceConfig
+from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
 from pipeline.sources.mcap_source import McapSource
 
 
-def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource:
-    """The source for a log file: CARMEN (``.clf``, ``.log``, optionally compressed) or MCAP."""
+def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource | LandmarkLogSource:
+    """The source for a log file: CARMEN (``.clf``, ``.log``, optionally compressed), a landmark
+    log, or MCAP."""
     path = Path(path)
     if is_carmen(path):
         return CarmenSource(path)
+    if is_landmark_log(path):
+        return LandmarkLogSource(path)
     return McapSource(path, config)

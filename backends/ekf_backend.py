@@ -1,0 +1,251 @@
+"""EKF-SLAM as a pipeline stage: controls and observations in, a trajectory, a map and metrics out.
+
+Per frame: predict with the control (x (+) u with the control's own covariance, plus the odometry
+motion model's alpha noise when configured), associate each
+observation (the log's ids, or maximum likelihood / JCBB on Mahalanobis distance), correct, start
+landmarks for new observations, and run landmark probation: a landmark's existence log-odds rises
+with each sighting and falls on each scan where it was expected in view but not seen; a candidate is
+confirmed after ``min_sightings``, and a candidate falling below ``existence_remove`` before that is
+removed. Confirmed landmarks are never removed: trees and poles are missed often (occlusion, a
+detector's misses), and removing a real landmark throws away the loop closures it would give.
+With known correspondence no landmark is removed (the ids are trusted). NEES (against truth, when
+given) and NIS (per correction) are kept so a run can tell whether its filter is consistent.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+from backends import association as assoc
+from backends import point_landmark
+from backends.config import BackendConfig
+from backends.ekf_slam import EkfSlam, joint_innovation
+from backends.motion_models import (OdometryNoise, compose_jacobians, compose_motion, odometry_control,
+                                    odometry_jacobians, wrap_angle)
+from pipeline.geometry import planar_from_pose
+from pipeline.types import LandmarkObservation, OdometryStep
+
+_PLANAR = np.array([0, 1, 5])  # x, y, yaw rows of a 6x6 control covariance
+
+
+@dataclass
+class LandmarkRecord:
+    """What the map knows about one landmark besides its Gaussian."""
+
+    key: int  # stable id of the landmark in this run's map
+    first_frame: int
+    log_id: int | None = None  # the log's id under known correspondence
+    sightings: int = 0
+    existence: float = 0.0
+    signature: float | None = None
+    signature_variance: float = 0.0
+    true_ids: Counter = field(default_factory=Counter)  # the hidden ids of its observations (scoring)
+
+
+@dataclass
+class PoseRecord:
+    stamp_ns: int
+    pose: np.ndarray
+    covariance: np.ndarray
+
+
+class EkfSlamBackend:
+    """Drives an EkfSlam over frames and keeps the map's bookkeeping and the consistency record."""
+
+    def __init__(self, config: BackendConfig, known_correspondence: bool) -> None:
+        self.config = config
+        self.known = known_correspondence
+        self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians)
+        self._odometry_noise = OdometryNoise(*config.odometry_alphas) if any(config.odometry_alphas) else None
+        self.records: list[LandmarkRecord] = []
+        self.by_log_id: dict[int, int] = {}
+        self.trajectory: list[PoseRecord] = []
+        self.nees: list[float] = []
+        self.nis: list[float] = []
+        self.observation_log: list[tuple[int, int | None]] = []  # (hidden id, landmark key or None)
+        self.removed = 0
+        self.discarded = 0
+        self._next_key = 0
+        self._gate = assoc.chi2_threshold(config.gate_probability, 2)
+        self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
+        self._signature_gate = assoc.chi2_threshold(config.gate_probability, 1)
+
+    def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
+                scanned: bool = True, truth: np.ndarray | None = None) -> None:
+        """One frame: predict, associate, correct, add, probation."""
+        self._predict(control)
+        if self.config.observation_covariance_scale != 1.0:
+            scale = self.config.observation_covariance_scale
+            observations = tuple(replace(o, R=o.R * scale) for o in observations)
+        if observations:
+            pairing = self._associate(observations)
+            seen = self._correct(index, observations, pairing)
+        else:
+            seen = set()
+        if scanned and not self.known:
+            self._probation(seen)
+        pose, cov = self.filter.pose, self.filter.pose_covariance
+        self.trajectory.append(PoseRecord(stamp_ns, pose, cov))
+        if truth is not None:
+            error = truth - pose
+            error[2] = wrap_angle(error[2])
+            self.nees.append(float(error @ np.linalg.solve(cov, error)) if np.linalg.det(cov) > 0 else np.nan)
+
+    def _predict(self, control: OdometryStep) -> None:
+        u = planar_from_pose(control.T_delta)
+        Q = control.covariance[np.ix_(_PLANAR, _PLANAR)] * self.config.control_covariance_scale
+        if self._odometry_noise is not None:  # the odometry motion model's noise, mapped to (dx, dy, dtheta)
+            delta = odometry_control(np.zeros(3), u)
+            _, V_delta = odometry_jacobians(np.zeros(3), delta)
+            Q = Q + V_delta @ np.diag(self._odometry_noise.variances(*delta)) @ V_delta.T
+        pose = self.filter.pose
+        G, V = compose_jacobians(pose, u)
+        self.filter.predict(compose_motion(pose, u), G, V, Q)
+
+    def _associate(self, observations: tuple[LandmarkObservation, ...]) -> list[int]:
+        if self.known:
+            return [self.by_log_id.get(o.landmark_id, assoc.NEW) if o.landmark_id is not None else assoc.DISCARD
+                    for o in observations]
+        N = self.filter.n_landmarks
+        d2 = np.empty((len(observations), N))
+        log_det = np.empty((len(observations), N))
+        for i, obs in enumerate(observations):
+            d2[i], log_det[i] = self.filter.gate_all(obs.z, obs.R)
+            self._add_signature_distance(obs, d2[i])
+        if self.config.joint_compatibility:
+            def joint_d2(pairs: list[tuple[int, int]]) -> float:
+                nu, S = joint_innovation(self.filter, [(j, observations[i].z, observations[i].R) for i, j in pairs])
+                return float(nu @ np.linalg.solve(S, nu))
+            return assoc.joint_compatibility(d2, self._gate, self._new, self.config.joint_probability, joint_d2)
+        return assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+
+    def _add_signature_distance(self, obs: LandmarkObservation, d2_row: np.ndarray) -> None:
+        """Landmarks whose signature disagrees with the observation's leave the gate."""
+        if not self.config.use_signature or obs.signature is None:
+            return
+        for j, record in enumerate(self.records):
+            if record.signature is not None:
+                s2 = (obs.signature - record.signature) ** 2 / (obs.signature_variance + record.signature_variance + 1e-12)
+                if s2 > self._signature_gate:
+                    d2_row[j] = np.inf
+
+    def _correct(self, index: int, observations: tuple[LandmarkObservation, ...], pairing: list[int]) -> set[int]:
+        seen: set[int] = set()
+        new: list[LandmarkObservation] = []
+        for obs, j in zip(observations, pairing):
+            if j >= 0:
+                nu, S = self.filter.update(j, obs.z, obs.R)
+                self.nis.append(float(nu @ np.linalg.solve(S, nu)))
+                self._sighted(self.records[j], obs)
+                seen.add(j)
+            elif j == assoc.NEW:
+                new.append(obs)
+            else:
+                self.discarded += 1
+                self.observation_log.append((obs.landmark_id, None))
+        for obs in new:  # after the corrections, so new landmarks start from the corrected pose
+            j = self.filter.add_landmark(obs.z, obs.R)
+            record = LandmarkRecord(self._next_key, index, log_id=obs.landmark_id if self.known else None)
+            self._next_key += 1
+            self.records.append(record)
+            if record.log_id is not None:
+                self.by_log_id[record.log_id] = j
+            self._sighted(record, obs)
+            seen.add(j)
+        return seen
+
+    def _sighted(self, record: LandmarkRecord, obs: LandmarkObservation) -> None:
+        record.sightings += 1
+        record.existence = min(record.existence + self.config.existence_hit, self.config.existence_max)
+        if obs.landmark_id is not None:
+            record.true_ids[obs.landmark_id] += 1
+        self.observation_log.append((obs.landmark_id, record.key))
+        if self.config.use_signature and obs.signature is not None:
+            if record.signature is None:
+                record.signature, record.signature_variance = obs.signature, obs.signature_variance
+            else:  # the scalar Kalman filter of a directly measured, constant signature
+                gain = record.signature_variance / (record.signature_variance + obs.signature_variance + 1e-12)
+                record.signature += gain * (obs.signature - record.signature)
+                record.signature_variance *= 1.0 - gain
+
+    def _probation(self, seen: set[int]) -> None:
+        """Negative information: landmarks expected in view but not seen lose existence; the
+        improbable ones are removed."""
+        N = self.filter.n_landmarks
+        if N == 0:
+            return
+        z, _, _ = point_landmark.predict_many(self.filter.pose, self.filter.landmarks())
+        in_view = (np.hypot(z[:, 0], z[:, 1]) < self.config.view_range_m) & (
+            np.abs(np.arctan2(z[:, 1], z[:, 0])) < np.radians(self.config.view_fov_deg) / 2)
+        doomed = []
+        for j in np.flatnonzero(in_view):
+            if j in seen:
+                continue
+            record = self.records[j]
+            record.existence -= self.config.existence_miss
+            if record.existence < self.config.existence_remove and record.sightings < self.config.min_sightings:
+                doomed.append(int(j))
+        if doomed:
+            self.filter.remove_landmarks(doomed)
+            gone = set(doomed)
+            self.records = [r for j, r in enumerate(self.records) if j not in gone]
+            self.removed += len(doomed)
+
+    def landmark_table(self) -> list[dict]:
+        """The map: one dict per landmark with its mean, covariance, existence and status."""
+        means, covs = self.filter.landmarks(), self.filter.landmark_covariances()
+        table = []
+        for record, mean, cov in zip(self.records, means, covs):
+            table.append({
+                "id": record.key, "log_id": record.log_id, "x": float(mean[0]), "y": float(mean[1]),
+                "cov_xx": float(cov[0, 0]), "cov_xy": float(cov[0, 1]), "cov_yy": float(cov[1, 1]),
+                "sightings": record.sightings, "existence": float(1.0 / (1.0 + np.exp(-record.existence))),
+                "confirmed": record.sightings >= self.config.min_sightings or self.known,
+                "signature": record.signature,
+            })
+        return table
+
+    def metrics(self) -> dict:
+        """Map size, association quality against hidden ids, and NEES/NIS consistency."""
+        confirmed = sum(1 for r in self.records if r.sightings >= self.config.min_sightings or self.known)
+        out: dict = {"landmarks": len(self.records), "confirmed_landmarks": confirmed,
+                     "removed_landmarks": self.removed, "discarded_observations": self.discarded,
+                     "association": "known" if self.known else
+                     ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
+        out.update(self._association_scores())
+        out.update(_consistency("nees", self.nees, 3))
+        out.update(_consistency("nis", self.nis, 2))
+        return out
+
+    def _association_scores(self) -> dict:
+        """Precision and recall of the association against the log's ids (when the filter did not use them).
+
+        Each map landmark stands for the id most of its observations had; an observation is right when it
+        went to a landmark standing for its own id. Precision: right over observations given to a
+        landmark; recall: right over all observations with an id.
+        """
+        if self.known:
+            return {}
+        labelled = [(true, key) for true, key in self.observation_log if true is not None]
+        if not labelled:
+            return {}
+        majority = {r.key: r.true_ids.most_common(1)[0][0] for r in self.records if r.true_ids}
+        assigned = [(true, key) for true, key in labelled if key is not None]
+        right = sum(1 for true, key in assigned if majority.get(key) == true)
+        true_ids = {true for true, _ in labelled}
+        return {"association_precision": right / max(len(assigned), 1), "association_recall": right / len(labelled),
+                "true_landmarks": len(true_ids)}
+
+
+def _consistency(name: str, values: list[float], dof: int) -> dict:
+    """Mean of a chi-square statistic and the share of values inside its two-sided 95% band."""
+    data = np.asarray([v for v in values if np.isfinite(v)])
+    if data.size == 0:
+        return {}
+    low, high = chi2.ppf(0.025, dof), chi2.ppf(0.975, dof)
+    return {f"{name}_mean": float(data.mean()), f"{name}_dof": dof,
+            f"{name}_in_95_band": float(np.mean((data >= low) & (data <= high))), f"{name}_count": int(data.size)}

@@ -1,0 +1,220 @@
+"""The EKF-SLAM filter: a planar pose and N point landmarks in one Gaussian.
+
+The state is (x, y, theta, m1x, m1y, ..., mNx, mNy) with its covariance P, one contiguous array
+(reallocated when a landmark is added or removed, which is rarer than an update and costs the same
+O(N^2); a strided view into a larger buffer made every update twice as slow). Every operation touches
+only the rows and columns it must: a prediction changes the pose block and the pose-landmark
+cross-covariances (O(N)); a correction builds P H^T from the pose and landmark columns (n x 2) and
+applies the Joseph form as one rank-6 update of P (O(N^2)), never a full (2N+3)^2 Jacobian product
+(``benchmarks/ekf.py`` measures both). Landmark signatures are filtered outside P: a signature is
+measured directly and depends on nothing else, so in the joint filter its cross-covariances stay
+exactly zero, and a scalar Kalman filter per landmark is the same estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+from backends import point_landmark
+from backends.motion_models import wrap_angle
+
+_SYMMETRIZE_EVERY = 64  # updates between two symmetrizing passes
+
+
+class EkfSlam:
+    """The filter's state and its three operations: predict, correct, add (and remove) landmarks."""
+
+    def __init__(self, pose: np.ndarray | None = None, pose_covariance: np.ndarray | None = None,
+                 first_estimates: bool = True) -> None:
+        self._x = np.zeros(3) if pose is None else np.array(pose, dtype=float)
+        self._P = np.zeros((3, 3)) if pose_covariance is None else np.array(pose_covariance, dtype=float)
+        self._scratch = np.empty_like(self._P)  # the update's n x n product, kept to avoid a fresh allocation each time
+        self.n_landmarks = 0
+        self.first_estimates = first_estimates
+        self._first = self._x.copy()  # each landmark's mean when it was added (its first estimate)
+        self._pose_prior = self._x[:3].copy()  # the pose as last predicted, before the corrections
+        self._updates = 0
+
+    @property
+    def size(self) -> int:
+        return 3 + 2 * self.n_landmarks
+
+    @property
+    def x(self) -> np.ndarray:
+        """The state mean (the filter's own array)."""
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:
+        """The state covariance (the filter's own array)."""
+        return self._P
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._x[:3].copy()
+
+    @property
+    def pose_covariance(self) -> np.ndarray:
+        return self._P[:3, :3].copy()
+
+    def landmarks(self) -> np.ndarray:
+        """Landmark means, (N, 2)."""
+        return self._x[3:].reshape(-1, 2).copy()
+
+    def landmark_covariances(self) -> np.ndarray:
+        """The 2x2 marginal covariance of each landmark, (N, 2, 2)."""
+        rows = 3 + 2 * np.arange(self.n_landmarks)
+        P = self._P
+        return np.stack((np.stack((P[rows, rows], P[rows, rows + 1]), -1),
+                         np.stack((P[rows + 1, rows], P[rows + 1, rows + 1]), -1)), -2)
+
+    def predict(self, pose: np.ndarray, G: np.ndarray, V: np.ndarray, M: np.ndarray) -> None:
+        """Move the pose to a motion model's mean ``pose`` with Jacobians G, V and control noise M.
+
+        With first-estimate Jacobians (Huang, Mourikis and Roumeliotis, 2008) G is evaluated at the
+        previous prediction instead of the corrected pose, for a motion composed in the pose's frame:
+        the linearized filter then keeps the unobservability of the global pose and heading, which
+        is what makes plain EKF-SLAM overconfident (NEES far above its dof after a loop).
+        """
+        n = self.size
+        if self.first_estimates:
+            G = G.copy()
+            G[0, 2], G[1, 2] = -(pose[1] - self._pose_prior[1]), pose[0] - self._pose_prior[0]
+        self._pose_prior = np.array(pose, dtype=float)
+        P = self._P
+        pose_block = G @ P[:3, :3] @ G.T + V @ M @ V.T
+        P[:3, :3] = 0.5 * (pose_block + pose_block.T)
+        if n > 3:
+            P[:3, 3:n] = G @ P[:3, 3:n]
+            P[3:n, :3] = P[:3, 3:n].T
+        self._x[:3] = pose
+        self._x[2] = wrap_angle(pose[2])
+
+    def _jacobians(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """h at the current estimate, and H_x, H_m at the first estimates (or the current ones)."""
+        h, H_x, H_m = point_landmark.predict(self._x[:3], self._x[k:k + 2])
+        if self.first_estimates:
+            _, H_x, H_m = point_landmark.predict(self._pose_prior, self._first[k:k + 2])
+        return h, H_x, H_m
+
+    def innovation(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """nu = z - h and S = H P H^T + R of observing landmark ``j`` as ``z``."""
+        k = 3 + 2 * j
+        h, H_x, H_m = self._jacobians(k)
+        P = self._P
+        HPHt = (H_x @ P[:3, :3] @ H_x.T + H_m @ P[k:k + 2, k:k + 2] @ H_m.T
+                + H_x @ P[:3, k:k + 2] @ H_m.T + H_m @ P[k:k + 2, :3] @ H_x.T)
+        return z - h, HPHt + R
+
+    def gate_all(self, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Squared Mahalanobis distance of ``z`` to every landmark and ln det S of each, (N,) and (N,).
+
+        Vectorized over landmarks: S_j needs the pose block, the pose-landmark cross block and the
+        landmark's own 2x2 block, gathered for all j at once.
+        """
+        N = self.n_landmarks
+        if N == 0:
+            return np.empty(0), np.empty(0)
+        n = self.size
+        h, H_x, H_m = point_landmark.predict_many(self._x[:3], self._x[3:n].reshape(-1, 2))
+        if self.first_estimates:
+            _, H_x, H_m = point_landmark.predict_many(self._pose_prior, self._first[3:n].reshape(-1, 2))
+        P = self._P
+        rows = 3 + 2 * np.arange(N)
+        P_xm = P[:3, 3:n].reshape(3, N, 2).transpose(1, 0, 2)  # (N, 3, 2)
+        P_mm = np.stack((np.stack((P[rows, rows], P[rows, rows + 1]), -1),
+                         np.stack((P[rows + 1, rows], P[rows + 1, rows + 1]), -1)), -2)
+        cross = H_x @ P_xm @ H_m.T
+        S = H_x @ P[:3, :3] @ H_x.transpose(0, 2, 1) + cross + cross.transpose(0, 2, 1) + H_m @ P_mm @ H_m.T + R
+        nu = z - h
+        a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+        det = a * d - b * b
+        d2 = (d * nu[:, 0] ** 2 - 2 * b * nu[:, 0] * nu[:, 1] + a * nu[:, 1] ** 2) / det
+        return d2, np.log(det)
+
+    def update(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Correct with landmark ``j`` observed as ``z``; returns the innovation and its S (for NIS)."""
+        k = 3 + 2 * j
+        x, P = self._x, self._P
+        h, H_x, H_m = self._jacobians(k)
+        PHt = P[:, :3] @ H_x.T + P[:, k:k + 2] @ H_m.T  # n x 2, the only columns of P the update needs
+        S = H_x @ PHt[:3] + H_m @ PHt[k:k + 2] + R
+        S = 0.5 * (S + S.T)
+        nu = z - h
+        factor = cho_factor(S, lower=True)
+        K = cho_solve(factor, PHt.T).T
+        x += K @ nu
+        x[2] = wrap_angle(x[2])
+        # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only the n x 2 blocks P H^T
+        # and K appear: P - K (PH^T)^T - (PH^T) K^T + (K L)(K L)^T with S = L L^T, applied as one
+        # product of n x 6 blocks into a kept buffer (a fresh n x n temporary costs page faults).
+        KL = K @ np.tril(factor[0])
+        np.matmul(np.hstack((KL, -K, -PHt)), np.hstack((KL, PHt, K)).T, out=self._scratch)
+        P += self._scratch
+        self._updates += 1
+        if self._updates % _SYMMETRIZE_EVERY == 0:
+            self.symmetrize()
+        return nu, S
+
+    def symmetrize(self) -> None:
+        """Remove the rounding asymmetry the updates leave (the sum of a product and its transpose
+        is not bitwise symmetric); done every few updates, it keeps P symmetric to rounding."""
+        np.add(self._P, self._P.T, out=self._scratch)
+        np.multiply(self._scratch, 0.5, out=self._P)
+
+    def add_landmark(self, z: np.ndarray, R: np.ndarray) -> int:
+        """Initialize a landmark from the inverse measurement model; returns its index.
+
+        Its covariance is G_x P_xx G_x^T + G_z R G_z^T and its cross-covariance with the rest of
+        the state G_x P_x,: (the new landmark is as uncertain as the pose it was seen from).
+        """
+        n = self.size
+        m, G_x, G_z = point_landmark.inverse(self._x[:3], z)
+        P = np.empty((n + 2, n + 2))
+        P[:n, :n] = self._P
+        cross = G_x @ self._P[:3, :]  # 2 x n
+        P[n:, :n] = cross
+        P[:n, n:] = cross.T
+        block = G_x @ self._P[:3, :3] @ G_x.T + G_z @ R @ G_z.T
+        P[n:, n:] = 0.5 * (block + block.T)
+        self._set(np.concatenate((self._x, m)), P, np.concatenate((self._first, m)))
+        self.n_landmarks += 1
+        return self.n_landmarks - 1
+
+    def remove_landmarks(self, indices: list[int]) -> None:
+        """Drop landmarks (marginalizing a Gaussian is deleting its rows and columns)."""
+        if not indices:
+            return
+        keep = np.setdiff1d(np.arange(self.n_landmarks), indices)
+        rows = np.concatenate((np.arange(3), (3 + 2 * keep[:, None] + np.arange(2)).ravel()))
+        self._set(self._x[rows], self._P[np.ix_(rows, rows)], self._first[rows])
+        self.n_landmarks = len(keep)
+
+    def _set(self, x: np.ndarray, P: np.ndarray, first: np.ndarray) -> None:
+        self._x, self._P, self._first = x, np.ascontiguousarray(P), first
+        self._scratch = np.empty_like(self._P)
+
+
+def joint_innovation(filter_: EkfSlam, pairs: list[tuple[int, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """The stacked innovation and its joint covariance for several (landmark, z, R) pairings at once:
+    what joint compatibility tests. Only the pose and the paired landmarks' rows of P are read."""
+    P = filter_._P
+    H_rows, nus, Rs, columns = [], [], [], []
+    for j, z, R in pairs:
+        k = 3 + 2 * j
+        h, H_x, H_m = filter_._jacobians(k)
+        H_rows.append((H_x, H_m, k))
+        nus.append(z - h)
+        Rs.append(R)
+        columns.extend((k, k + 1))
+    index = np.concatenate((np.arange(3), np.unique(columns)))
+    position = {c: i for i, c in enumerate(index)}
+    H = np.zeros((2 * len(pairs), len(index)))
+    for row, (H_x, H_m, k) in enumerate(H_rows):
+        H[2 * row:2 * row + 2, :3] = H_x
+        H[2 * row:2 * row + 2, [position[k], position[k + 1]]] = H_m
+    S = H @ P[np.ix_(index, index)] @ H.T
+    for row, R in enumerate(Rs):
+        S[2 * row:2 * row + 2, 2 * row:2 * row + 2] += R
+    return np.concatenate(nus), S

@@ -1,0 +1,87 @@
+"""Planar landmark SLAM as a GTSAM factor graph, solved in batch: the reference for the filters.
+
+Poses are Pose2 (x, y, theta), landmarks Point2; each control is a BetweenFactorPose2 with its own
+covariance, each observation a BearingRangeFactor2D. An observation comes as a point (x, y) in the
+robot frame with a 2x2 covariance; its bearing-range covariance is J R J^T with J the Jacobian of
+(atan2(y, x), hypot(x, y)), which for the isotropic R of Victoria Park is exactly the same model
+the EKF uses. Landmarks are keyed by the log's ids (known correspondence).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from backends.motion_models import compose_motion
+from pipeline.geometry import planar_from_pose
+from pipeline.types import LandmarkFrame
+
+_PLANAR = np.array([0, 1, 5])
+_PRIOR_SIGMA = 1e-6  # the first pose is the origin, as the filters start
+
+
+def bearing_range_covariance(z: np.ndarray, R: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Bearing, range and their 2x2 covariance for a robot-frame point z with covariance R."""
+    x, y = z
+    r2 = x * x + y * y
+    r = np.sqrt(r2)
+    J = np.array([[-y / r2, x / r2], [x / r, y / r]])
+    return float(np.arctan2(y, x)), float(r), J @ R @ J.T
+
+
+@dataclass
+class GraphSolution:
+    """Optimized poses (F, 3) in frame order, landmarks by log id, and the graph's final error."""
+
+    poses: np.ndarray
+    landmarks: dict[int, np.ndarray]
+    initial_error: float
+    final_error: float
+    iterations: int
+
+
+def solve_landmark_log(frames: Iterable[LandmarkFrame], initial_poses: np.ndarray | None = None,
+                       initial_landmarks: dict[int, np.ndarray] | None = None, max_iterations: int = 100) -> GraphSolution:
+    """Build the graph of a landmark log and solve it with Levenberg-Marquardt.
+
+    Initial values are ``initial_poses`` (F, 3) and ``initial_landmarks`` when given (a filter's
+    estimate: Victoria Park's dead reckoning is too far off for LM to converge from), else dead
+    reckoning and each landmark's first sighting.
+    """
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+    graph.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, _PRIOR_SIGMA)))
+    pose = np.zeros(3)
+    count = 0
+    for frame in frames:
+        i = frame.index
+        if i > 0:
+            u = planar_from_pose(frame.control.T_delta)
+            Q = frame.control.covariance[np.ix_(_PLANAR, _PLANAR)]
+            graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(*u), gtsam.noiseModel.Gaussian.Covariance(Q)))
+            pose = compose_motion(pose, u)
+        initial.insert(X(i), gtsam.Pose2(*(pose if initial_poses is None else initial_poses[i])))
+        for obs in frame.observations:
+            bearing, rng, cov = bearing_range_covariance(obs.z, obs.R)
+            graph.add(gtsam.BearingRangeFactor2D(X(i), L(obs.landmark_id), gtsam.Rot2(bearing), rng,
+                                                 gtsam.noiseModel.Gaussian.Covariance(cov)))
+            if not initial.exists(L(obs.landmark_id)):
+                if initial_landmarks is not None and obs.landmark_id in initial_landmarks:
+                    initial.insert(L(obs.landmark_id), gtsam.Point2(*initial_landmarks[obs.landmark_id]))
+                    continue
+                c, s = np.cos(pose[2]), np.sin(pose[2])
+                initial.insert(L(obs.landmark_id), gtsam.Point2(pose[0] + c * obs.z[0] - s * obs.z[1],
+                                                                pose[1] + s * obs.z[0] + c * obs.z[1]))
+        count = i + 1
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    result = optimizer.optimize()
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(count))])
+    landmarks = {int(gtsam.Symbol(key).index()): np.asarray(result.atPoint2(key))
+                 for key in result.keys() if gtsam.Symbol(key).chr() == ord("l")}
+    return GraphSolution(poses, landmarks, graph.error(initial), graph.error(result), optimizer.iterations())

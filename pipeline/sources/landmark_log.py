@@ -1,0 +1,117 @@
+"""Landmark logs in GTSAM's ``load2D`` text format (Victoria Park) as LandmarkFrames.
+
+``ODOMETRY i j dx dy dtheta c11 c12 c13 c22 c23 c33`` is the motion from pose i to pose j in the
+frame of pose i with the upper triangle of its covariance; ``LANDMARK i l x y c11 c12 c22`` is
+landmark l seen from pose i at (x, y) in the robot frame with its covariance. Poses and landmarks
+share one id space. The file has no times: frame k is stamped k seconds. It has no scan marker
+either, so a pose counts as scanned when something was seen from it (negative information is only
+applied there). Read line by line; a malformed line is an error naming the file and the line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import BadDataError, BadLogError
+from pipeline.geometry import planar_pose
+from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorKind
+
+_KEYWORDS = ("ODOMETRY", "LANDMARK")
+_FIELDS = {"ODOMETRY": 11, "LANDMARK": 7}
+_FLAT_VARIANCE = 1e-12  # z, roll and pitch of a planar control: known, but kept positive definite
+
+
+def is_landmark_log(path: Path) -> bool:
+    """Whether ``path`` is a text file whose first record is an ODOMETRY or LANDMARK line."""
+    if path.suffix.lower() not in (".txt", ".graph") or not path.is_file():
+        return False
+    with open(path, errors="replace") as handle:
+        for line in handle:
+            if line.strip():
+                return line.split()[0] in _KEYWORDS
+    return False
+
+
+def planar_control_covariance(c11: float, c12: float, c13: float, c22: float, c23: float, c33: float) -> np.ndarray:
+    """The 6x6 (x, y, z, roll, pitch, yaw) covariance of a planar control's upper-triangle (x, y, theta) entries."""
+    f = _FLAT_VARIANCE
+    return np.array([[c11, c12, 0, 0, 0, c13], [c12, c22, 0, 0, 0, c23], [0, 0, f, 0, 0, 0],
+                     [0, 0, 0, f, 0, 0], [0, 0, 0, 0, f, 0], [c13, c23, 0, 0, 0, c33]])
+
+
+class LandmarkLogSource:
+    """LandmarkFrames of a ``load2D`` file: frame 0 is the first pose, then one per ODOMETRY line."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise BadLogError(f"{self.path}: no such file")
+        self.primary_topic = "ODOMETRY+LANDMARK"
+        self.kind = SensorKind.LANDMARKS
+        self.frame_count: int | None = None
+        self.pose_ids: list[int] = []  # the file's pose id of each frame
+
+    def __iter__(self) -> Iterator[LandmarkFrame]:
+        self.pose_ids = []
+        index, pose_id = 0, None
+        control = OdometryStep(0, 0, np.eye(4), np.eye(4), np.zeros((6, 6)))
+        observations: list[LandmarkObservation] = []
+        with open(self.path, errors="replace") as handle:
+            for number, line in enumerate(handle, start=1):
+                parts = line.split()
+                if not parts:
+                    continue
+                values = self._values(parts, number)
+                if parts[0] == "ODOMETRY":
+                    i, j = int(values[0]), int(values[1])
+                    if pose_id is None:
+                        pose_id = i
+                    elif i != pose_id:
+                        raise BadLogError(f"{self.path}:{number}: ODOMETRY starts at pose {i}, but the chain is at "
+                                          f"pose {pose_id}; only a single odometry chain is supported")
+                    yield self._frame(index, pose_id, control, observations)
+                    index, pose_id = index + 1, j
+                    T = planar_pose(*values[2:5])
+                    control = OdometryStep(index, index * 1_000_000_000, np.eye(4), T,
+                                           planar_control_covariance(*values[5:11]))
+                    observations = []
+                else:
+                    i, landmark = int(values[0]), int(values[1])
+                    if pose_id is None:
+                        pose_id = i
+                    if i != pose_id:
+                        raise BadLogError(f"{self.path}:{number}: LANDMARK seen from pose {i}, but the last ODOMETRY "
+                                          f"reached pose {pose_id}; observations must follow the motion to their pose")
+                    c11, c12, c22 = values[4:7]
+                    try:
+                        observations.append(LandmarkObservation(values[2:4], [[c11, c12], [c12, c22]],
+                                                                landmark_id=landmark))
+                    except BadDataError as exc:
+                        raise BadLogError(f"{self.path}:{number}: {exc}") from exc
+        if pose_id is None:
+            raise BadLogError(f"{self.path}: no ODOMETRY or LANDMARK lines")
+        yield self._frame(index, pose_id, control, observations)
+        self.frame_count = index + 1
+
+    def _values(self, parts: list[str], number: int) -> list[float]:
+        keyword = parts[0]
+        if keyword not in _FIELDS:
+            raise BadLogError(f"{self.path}:{number}: unknown record '{keyword}'; this reader knows "
+                              f"{', '.join(_KEYWORDS)} (GTSAM load2D landmark format)")
+        if len(parts) - 1 != _FIELDS[keyword]:
+            raise BadLogError(f"{self.path}:{number}: {keyword} needs {_FIELDS[keyword]} numbers, got {len(parts) - 1}")
+        try:
+            values = [float(p) for p in parts[1:]]
+        except ValueError as exc:
+            raise BadLogError(f"{self.path}:{number}: {keyword}: {exc}") from exc
+        if not np.all(np.isfinite(values)):
+            raise BadLogError(f"{self.path}:{number}: {keyword} has NaN or Inf values")
+        return values
+
+    def _frame(self, index: int, pose_id: int, control: OdometryStep,
+               observations: list[LandmarkObservation]) -> LandmarkFrame:
+        self.pose_ids.append(pose_id)
+        return LandmarkFrame(index, index * 1_000_000_000, control, tuple(observations), scanned=bool(observations))
