@@ -167,7 +167,7 @@ def show_config(
 @app.command("run")
 def run_log(
     log: Annotated[Path, typer.Argument(help="MCAP or CARMEN log")],
-    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none")] = "none",
+    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none or ekf")] = "none",
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
     skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
@@ -188,10 +188,27 @@ def run_log(
     if "kitti_drift_percent" in m:
         summary += f", KITTI drift {m['kitti_drift_percent']:.2f}% over {m['kitti_segments']} segments"
     console.print(summary, highlight=False)
+    if "estimator" in m:
+        console.print(_estimator_summary(m["estimator"]), highlight=False)
     console.print(f"run folder: {result.folder}", highlight=False)
     if result.interrupted:
         err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed")
         raise typer.Exit(130 if result.interrupted.startswith("interrupted") else 1)
+
+
+def _estimator_summary(e: dict) -> str:
+    """One line on the estimator: map size, association quality, consistency."""
+    text = f"EKF-SLAM ({e['association']} correspondence): {e['landmarks']} landmarks ({e['confirmed_landmarks']} confirmed)"
+    if "association_precision" in e:
+        text += (f"; association precision {e['association_precision']:.3f}, recall {e['association_recall']:.3f} "
+                 f"against the log's ids ({e['true_landmarks']} landmarks)")
+    if "nees_mean" in e:
+        text += f"; NEES mean {e['nees_mean']:.2f} (dof 3), {100 * e['nees_in_95_band']:.0f}% of frames in the 95% band"
+    if "nis_mean" in e:
+        text += f"; NIS mean {e['nis_mean']:.2f} (dof 2)"
+    if "position_rmse_m" in e:
+        text += f"; position RMSE {e['position_rmse_m']:.3f} m"
+    return text
 
 
 @app.command("eval")

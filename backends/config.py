@@ -22,12 +22,18 @@ class BackendConfig(BaseModel):
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays consistent")
     association: Literal["auto", "known", "unknown"] = Field(
         "auto", description="Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)")
+    known_gate_probability: float | None = Field(
+        None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "
+        "landmark as a wrong id (off by default: after a long loop true revisits reach D^2 of 80)")
     joint_compatibility: bool = Field(False, description="Unknown correspondence by JCBB instead of one-by-one maximum likelihood")
     gate_probability: float = Field(0.999, gt=0, lt=1, description="Chi-square gate: an observation may pair with a landmark inside this quantile")
     new_landmark_probability: float = Field(
         0.999999, gt=0, lt=1, description="alpha: beyond this chi-square quantile of every landmark an observation starts a new one")
     joint_probability: float = Field(0.99, gt=0, lt=1, description="JCBB: chi-square quantile a joint hypothesis must stay inside")
     min_sightings: int = Field(2, ge=1, description="Probation: sightings before a candidate landmark counts as confirmed")
+    candidate_sightings: int = Field(
+        3, ge=1, description="Ambiguous observations (between the gate and alpha) wait outside the map until this many agree")
+    candidate_max_age: int = Field(30, ge=1, description="Frames an ambiguous candidate waits for its next sighting before it expires")
     existence_hit: float = Field(1.0, gt=0, description="Existence log-odds added per sighting")
     existence_miss: float = Field(0.35, ge=0, description="Existence log-odds taken per scan where the landmark was expected in view but not seen")
     existence_max: float = Field(4.0, gt=0, description="Cap on the existence log-odds (so a landmark that vanishes is removed in time)")

@@ -8,7 +8,8 @@ with each sighting and falls on each scan where it was expected in view but not 
 confirmed after ``min_sightings``, and a candidate falling below ``existence_remove`` before that is
 removed. Confirmed landmarks are never removed: trees and poles are missed often (occlusion, a
 detector's misses), and removing a real landmark throws away the loop closures it would give.
-With known correspondence no landmark is removed (the ids are trusted). NEES (against truth, when
+With known correspondence no landmark is removed; an optional wide gate rejects observations whose
+id looks wrong (Victoria Park has a few, with innovations of 5-10 m). NEES (against truth, when
 given) and NIS (per correction) are kept so a run can tell whether its filter is consistent.
 """
 
@@ -22,6 +23,7 @@ from scipy.stats import chi2
 
 from backends import association as assoc
 from backends import point_landmark
+from backends.candidates import Candidate, CandidateBuffer
 from backends.config import BackendConfig
 from backends.ekf_slam import EkfSlam, joint_innovation
 from backends.motion_models import (OdometryNoise, compose_jacobians, compose_motion, odometry_control,
@@ -69,10 +71,14 @@ class EkfSlamBackend:
         self.observation_log: list[tuple[int, int | None]] = []  # (hidden id, landmark key or None)
         self.removed = 0
         self.discarded = 0
+        self.rejected = 0  # known-correspondence observations whose id failed the gate
         self._next_key = 0
         self._gate = assoc.chi2_threshold(config.gate_probability, 2)
         self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
         self._signature_gate = assoc.chi2_threshold(config.gate_probability, 1)
+        self.candidates = CandidateBuffer(self._gate, config.candidate_sightings, config.candidate_max_age)
+        self._known_gate = (np.inf if config.known_gate_probability is None
+                            else assoc.chi2_threshold(config.known_gate_probability, 2))
 
     def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
                 scanned: bool = True, truth: np.ndarray | None = None) -> None:
@@ -108,8 +114,7 @@ class EkfSlamBackend:
 
     def _associate(self, observations: tuple[LandmarkObservation, ...]) -> list[int]:
         if self.known:
-            return [self.by_log_id.get(o.landmark_id, assoc.NEW) if o.landmark_id is not None else assoc.DISCARD
-                    for o in observations]
+            return [self._known_pairing(o) for o in observations]
         N = self.filter.n_landmarks
         d2 = np.empty((len(observations), N))
         log_det = np.empty((len(observations), N))
@@ -122,6 +127,21 @@ class EkfSlamBackend:
                 return float(nu @ np.linalg.solve(S, nu))
             return assoc.joint_compatibility(d2, self._gate, self._new, self.config.joint_probability, joint_d2)
         return assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+
+    def _known_pairing(self, obs: LandmarkObservation) -> int:
+        """The landmark of the observation's id, unless the gate says the id is wrong."""
+        if obs.landmark_id is None:
+            return assoc.DISCARD
+        j = self.by_log_id.get(obs.landmark_id)
+        if j is None:
+            return assoc.NEW
+        if not np.isfinite(self._known_gate):
+            return j
+        nu, S = self.filter.innovation(j, obs.z, obs.R)
+        if float(nu @ np.linalg.solve(S, nu)) > self._known_gate:
+            self.rejected += 1
+            return assoc.DISCARD
+        return j
 
     def _add_signature_distance(self, obs: LandmarkObservation, d2_row: np.ndarray) -> None:
         """Landmarks whose signature disagrees with the observation's leave the gate."""
@@ -143,20 +163,48 @@ class EkfSlamBackend:
                 self._sighted(self.records[j], obs)
                 seen.add(j)
             elif j == assoc.NEW:
-                new.append(obs)
-            else:
+                new.append((obs, None))
+            elif self.known:
                 self.discarded += 1
                 self.observation_log.append((obs.landmark_id, None))
-        for obs in new:  # after the corrections, so new landmarks start from the corrected pose
+            else:
+                ripe = self._offer_candidate(index, obs)
+                if ripe is not None:
+                    new.append((obs, ripe))
+        for obs, candidate in new:  # after the corrections, so new landmarks start from the corrected pose
             j = self.filter.add_landmark(obs.z, obs.R)
             record = LandmarkRecord(self._next_key, index, log_id=obs.landmark_id if self.known else None)
             self._next_key += 1
             self.records.append(record)
             if record.log_id is not None:
                 self.by_log_id[record.log_id] = j
+            if candidate is not None:  # its earlier sightings count for the landmark it became
+                self._absorb(record, candidate, obs)
             self._sighted(record, obs)
             seen.add(j)
+        for candidate in self.candidates.expire(index):
+            self._drop_candidate(candidate)
         return seen
+
+    def _offer_candidate(self, index: int, obs: LandmarkObservation) -> Candidate | None:
+        """An ambiguous observation goes to the candidate buffer, in the world frame."""
+        mean, G_x, G_z = point_landmark.inverse(self.filter.pose, obs.z)
+        covariance = G_x @ self.filter.pose_covariance @ G_x.T + G_z @ obs.R @ G_z.T
+        return self.candidates.offer(index, mean, covariance, obs.landmark_id)
+
+    def _absorb(self, record: LandmarkRecord, candidate: Candidate, last: LandmarkObservation) -> None:
+        earlier = candidate.true_ids.copy()
+        if last.landmark_id is not None:
+            earlier[last.landmark_id] -= 1  # the last sighting is logged by _sighted
+        for true_id, count in earlier.items():
+            record.true_ids[true_id] += count
+            self.observation_log.extend([(true_id, record.key)] * count)
+        record.sightings += candidate.hits - 1
+
+    def _drop_candidate(self, candidate: Candidate) -> None:
+        self.discarded += candidate.hits
+        for true_id, count in candidate.true_ids.items():
+            self.observation_log.extend([(true_id, None)] * count)
 
     def _sighted(self, record: LandmarkRecord, obs: LandmarkObservation) -> None:
         record.sightings += 1
@@ -214,6 +262,7 @@ class EkfSlamBackend:
         confirmed = sum(1 for r in self.records if r.sightings >= self.config.min_sightings or self.known)
         out: dict = {"landmarks": len(self.records), "confirmed_landmarks": confirmed,
                      "removed_landmarks": self.removed, "discarded_observations": self.discarded,
+                     "rejected_by_gate": self.rejected,
                      "association": "known" if self.known else
                      ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
         out.update(self._association_scores())
@@ -230,7 +279,8 @@ class EkfSlamBackend:
         """
         if self.known:
             return {}
-        labelled = [(true, key) for true, key in self.observation_log if true is not None]
+        pending = [(true, None) for c in self.candidates.items for true, n in c.true_ids.items() for _ in range(n)]
+        labelled = [(true, key) for true, key in self.observation_log + pending if true is not None]
         if not labelled:
             return {}
         majority = {r.key: r.true_ids.most_common(1)[0][0] for r in self.records if r.true_ids}

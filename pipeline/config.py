@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from backends.config import BackendConfig
 from pipeline.errors import BadConfigError
 from pipeline.odometry.config import OdometryConfig
 from pipeline.sources.config import SourceConfig
@@ -26,6 +27,7 @@ class SlamkitConfig(BaseModel):
 
     source: SourceConfig = Field(default_factory=SourceConfig, description="Reading the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
+    backend: BackendConfig = Field(default_factory=BackendConfig, description="The estimator (EKF-SLAM)")
 
 
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:

@@ -1,4 +1,5 @@
-"""Writers of the run folder: trajectories (TUM, KITTI), the resolved config, metrics.
+"""Writers of the run folder: trajectories (TUM, KITTI, CSV), landmark maps (CSV, JSON, PLY), the
+resolved config, metrics.
 
 Every file is written to a temporary name and renamed into place, so an interrupted run never
 leaves a half-written file behind.
@@ -55,6 +56,50 @@ def write_kitti(path: Path, trajectory: Trajectory) -> Path:
             f.write(" ".join(f"{v:.12e}" for v in T[:3, :4].reshape(-1)) + "\n")
 
     return atomic_write(path, write)
+
+
+def write_trajectory_csv(path: Path, trajectory: Trajectory, planar_covariances: np.ndarray | None = None) -> Path:
+    """CSV with a header: time, position, quaternion and, when given, the planar (x, y, yaw)
+    covariance's six upper-triangle entries per pose."""
+    quats = quat_wxyz_from_matrix(trajectory.poses[:, :3, :3]) if len(trajectory) else np.zeros((0, 4))
+    columns = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    if planar_covariances is not None:
+        columns += ["cov_xx", "cov_xy", "cov_xyaw", "cov_yy", "cov_yyaw", "cov_yawyaw"]
+    upper = np.triu_indices(3)
+
+    def write(f: IO[str]) -> None:
+        f.write(",".join(columns) + "\n")
+        for i, (stamp, T, (w, x, y, z)) in enumerate(zip(trajectory.stamps_ns, trajectory.poses, quats)):
+            row = [f"{int(stamp) / 1e9:.9f}", *(f"{v:.9f}" for v in T[:3, 3]), *(f"{v:.12f}" for v in (x, y, z, w))]
+            if planar_covariances is not None:
+                row += [f"{v:.9e}" for v in planar_covariances[i][upper]]
+            f.write(",".join(row) + "\n")
+
+    return atomic_write(path, write)
+
+
+LANDMARK_COLUMNS = ("id", "log_id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "sightings", "existence", "confirmed", "signature")
+
+
+def write_landmarks(folder: Path, landmarks: list[dict[str, Any]], stem: str = "landmarks") -> list[Path]:
+    """The landmark map as CSV, JSON and PLY (x, y, z=0 with the covariance and existence as vertex properties)."""
+    def write_csv(f: IO[str]) -> None:
+        f.write(",".join(LANDMARK_COLUMNS) + "\n")
+        for lm in landmarks:
+            f.write(",".join("" if lm[c] is None else str(lm[c]) for c in LANDMARK_COLUMNS) + "\n")
+
+    def write_ply(f: IO[str]) -> None:
+        f.write("ply\nformat ascii 1.0\ncomment slamkit landmark map\n"
+                f"element vertex {len(landmarks)}\nproperty double x\nproperty double y\nproperty double z\n"
+                "property double cov_xx\nproperty double cov_xy\nproperty double cov_yy\nproperty double existence\n"
+                "property int id\nend_header\n")
+        for lm in landmarks:
+            f.write(f"{lm['x']:.6f} {lm['y']:.6f} 0 {lm['cov_xx']:.6e} {lm['cov_xy']:.6e} {lm['cov_yy']:.6e} "
+                    f"{lm['existence']:.6f} {lm['id']}\n")
+
+    return [atomic_write(folder / f"{stem}.csv", write_csv),
+            write_json(folder / f"{stem}.json", {"landmarks": landmarks}),
+            atomic_write(folder / f"{stem}.ply", write_ply)]
 
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:

@@ -2,6 +2,8 @@
 
 ``run`` streams the log, times each stage, reports progress through a callback, and writes the
 run folder at the end, or with whatever was computed when it is interrupted or a stage fails.
+A landmark log (controls and observations, e.g. Victoria Park) skips odometry: its controls are
+integrated as the odometry-only trajectory and fed to the backend with the observations.
 """
 
 from __future__ import annotations
@@ -15,18 +17,21 @@ from pathlib import Path
 
 import numpy as np
 
+from backends.ekf_backend import EkfSlamBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import kitti_drift
-from pipeline.geometry import invert_pose
+from pipeline.geometry import invert_pose, planar_from_pose, planar_pose
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
-from pipeline.outputs import make_run_folder, write_json, write_kitti, write_text, write_tum
+from pipeline.outputs import (make_run_folder, write_json, write_kitti, write_landmarks, write_text,
+                              write_trajectory_csv, write_tum)
+from pipeline.plots import plot_map
 from pipeline.sources import open_source
-from pipeline.types import OdometryStep, SensorFrame, SensorKind, Trajectory
+from pipeline.types import LandmarkFrame, OdometryStep, SensorFrame, SensorKind, Trajectory
 
 log = logging.getLogger(__name__)
-BACKENDS = ("none",)
+BACKENDS = ("none", "ekf")
 
 
 @dataclass
@@ -38,6 +43,7 @@ class RunResult:
     truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
     interrupted: str | None = None
+    estimator: EkfSlamBackend | None = None
 
 
 def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]) -> dict:
@@ -68,15 +74,20 @@ def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]
 
 
 def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_root: str | Path = "runs",
-        progress: Callable[[Iterator[SensorFrame], int | None], Iterator[SensorFrame]] | None = None) -> RunResult:
+        progress: Callable[[Iterator, int | None], Iterator] | None = None) -> RunResult:
     """Run the pipeline over one log and write its run folder."""
     if backend not in BACKENDS:
-        raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)} "
-                             "(EKF-SLAM and graph SLAM are not built yet)")
+        raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)} (graph SLAM is not built yet)")
     log_path = Path(log_path)
     source = open_source(log_path, config.source)
-    odometry: KissOdometry | LaserOdometry
-    if source.kind is SensorKind.LIDAR:
+    odometry: KissOdometry | LaserOdometry | ControlIntegrator
+    if source.kind is SensorKind.LANDMARKS:
+        odometry = ControlIntegrator()
+    elif backend == "ekf":
+        raise BadConfigError(f"--backend ekf needs landmark observations; {source.primary_topic} is a "
+                             f"{source.kind.value} topic and landmark extraction from it is not built yet "
+                             "(run a landmark log such as victoria_park.txt, or --backend none)")
+    elif source.kind is SensorKind.LIDAR:
         odometry = KissOdometry(config.odometry)
     elif source.kind is SensorKind.SCAN:
         odometry = LaserOdometry(config.odometry.laser)
@@ -85,8 +96,11 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
                              "pick a PointCloud2 or LaserScan topic with --topic")
     folder = make_run_folder(Path(out_root), log_path)
     result = RunResult(folder)
+    if backend == "ekf":
+        known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
+        result.estimator = EkfSlamBackend(config.backend, known_correspondence=known)
     write_text(folder / "config.yaml", config_as_yaml(config))
-    frames: Iterator[SensorFrame] = iter(source)
+    frames: Iterator = iter(source)
     if progress is not None:
         frames = progress(frames, source.frame_count)
     started = time.perf_counter()
@@ -94,7 +108,13 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         for frame in frames:
             step = odometry.step(frame)
             result.steps.append(step)
-            if frame.ground_truth is not None and frame.T_base_sensor is not None:
+            if isinstance(frame, LandmarkFrame):
+                if result.estimator is not None:
+                    result.estimator.process(frame.index, frame.stamp_ns, frame.control, frame.observations,
+                                             frame.scanned, frame.ground_truth)
+                if frame.ground_truth is not None:
+                    result.truth.append((step.stamp_ns, planar_pose(*frame.ground_truth)))
+            elif frame.ground_truth is not None and frame.T_base_sensor is not None:
                 result.truth.append((step.stamp_ns, frame.ground_truth.T))
     except KeyboardInterrupt:
         result.interrupted = "interrupted by the user"
@@ -108,10 +128,36 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         **_deskew_metrics(odometry),
         "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
     }
+    if result.estimator is not None:
+        result.metrics["estimator"] = result.estimator.metrics()
+        estimate = [(p.stamp_ns, planar_pose(*p.pose)) for p in result.estimator.trajectory]
+        if estimate and result.truth:
+            result.metrics["estimator"].update(_estimate_errors(estimate, result.truth))
     _write(result)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
     return result
+
+
+class ControlIntegrator:
+    """The odometry stage of a landmark log: its controls composed into the odometry-only trajectory."""
+
+    def __init__(self) -> None:
+        self.T = np.eye(4)
+
+    def step(self, frame: LandmarkFrame) -> OdometryStep:
+        self.T = self.T @ frame.control.T_delta
+        return OdometryStep(frame.index, frame.stamp_ns, self.T, frame.control.T_delta, frame.control.covariance,
+                            guess="log_control")
+
+
+def _estimate_errors(estimate: list[tuple[int, np.ndarray]], truth: list[tuple[int, np.ndarray]]) -> dict:
+    """Position error of the estimator against truth at the same stamps (no alignment: both start at the truth's origin)."""
+    truth_at = dict(truth)
+    errors = np.array([np.linalg.norm(T[:2, 3] - truth_at[stamp][:2, 3]) for stamp, T in estimate if stamp in truth_at])
+    if errors.size == 0:
+        return {}
+    return {"position_rmse_m": float(np.sqrt(np.mean(errors ** 2))), "final_error_m": float(errors[-1])}
 
 
 def _deskew_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
@@ -122,14 +168,49 @@ def _deskew_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
 
 def _write(result: RunResult) -> None:
     folder = result.folder
+    odometry = None
     if result.steps:
-        trajectory = Trajectory(np.array([s.stamp_ns for s in result.steps]), np.stack([s.T_odom_base for s in result.steps]),
-                                "odom")
-        write_tum(folder / "odometry.tum", trajectory)
-        write_kitti(folder / "odometry.kitti", trajectory)
+        odometry = Trajectory(np.array([s.stamp_ns for s in result.steps]), np.stack([s.T_odom_base for s in result.steps]),
+                              "odom")
+        write_tum(folder / "odometry.tum", odometry)
+        write_kitti(folder / "odometry.kitti", odometry)
+    truth = None
     if result.truth:
         stamps, poses = zip(*result.truth)
         truth = Trajectory(np.array(stamps), np.stack(poses), "map")
         write_tum(folder / "ground_truth.tum", truth)
         write_kitti(folder / "ground_truth.kitti", truth)
+    estimator = result.estimator
+    landmarks = estimator.landmark_table() if estimator is not None else []
+    if estimator is not None and estimator.trajectory:
+        records = estimator.trajectory
+        estimate = Trajectory(np.array([r.stamp_ns for r in records]), np.stack([planar_pose(*r.pose) for r in records]), "map")
+        write_trajectory_csv(folder / "trajectory.csv", estimate, np.stack([r.covariance for r in records]))
+        write_landmarks(folder, landmarks)
+        write_consistency(folder / "consistency.csv", estimator)
+    else:
+        estimate = odometry
+        if estimate is not None:
+            write_trajectory_csv(folder / "trajectory.csv", estimate)
+    if estimate is not None:
+        write_tum(folder / "trajectory.tum", estimate)
+        write_kitti(folder / "trajectory.kitti", estimate)
+        _plot(folder, estimate, odometry if estimator is not None else None, truth, landmarks)
     write_json(folder / "metrics.json", result.metrics)
+
+
+def write_consistency(path: Path, estimator: EkfSlamBackend) -> Path:
+    """NEES per frame (when truth was given) and NIS per correction, one column each."""
+    rows = max(len(estimator.nees), len(estimator.nis))
+    lines = ["index,nees,nis"] + [
+        f"{i},{estimator.nees[i] if i < len(estimator.nees) else ''},{estimator.nis[i] if i < len(estimator.nis) else ''}"
+        for i in range(rows)]
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def _plot(folder: Path, estimate: Trajectory, odometry: Trajectory | None, truth: Trajectory | None,
+          landmarks: list[dict]) -> None:
+    xy = lambda t: None if t is None else np.array([planar_from_pose(T)[:2] for T in t.poses])  # noqa: E731
+    means = np.array([[lm["x"], lm["y"]] for lm in landmarks]) if landmarks else None
+    covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in landmarks]) if landmarks else None
+    plot_map(folder / "trajectory.png", xy(estimate), xy(odometry), xy(truth), means, covs)

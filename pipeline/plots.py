@@ -1,0 +1,75 @@
+"""PNG figures of a run: the trajectories and the landmark map from above, the error over time."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import EllipseCollection  # noqa: E402
+
+_ELLIPSE_SIGMA = float(np.sqrt(5.991))  # the 95% region of a 2D Gaussian
+
+
+def covariance_ellipses(covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Widths, heights and angles (degrees) of the 95% ellipses of (N, 2, 2) covariances."""
+    values, vectors = np.linalg.eigh(covariances)
+    values = np.clip(values, 0.0, None)
+    widths = 2 * _ELLIPSE_SIGMA * np.sqrt(values[:, 1])
+    heights = 2 * _ELLIPSE_SIGMA * np.sqrt(values[:, 0])
+    angles = np.degrees(np.arctan2(vectors[:, 1, 1], vectors[:, 0, 1]))
+    return widths, heights, angles
+
+
+def plot_map(path: Path, estimate: np.ndarray, odometry: np.ndarray | None = None, truth: np.ndarray | None = None,
+             landmarks: np.ndarray | None = None, landmark_covariances: np.ndarray | None = None,
+             true_landmarks: np.ndarray | None = None, title: str = "") -> Path:
+    """Trajectories (N, 2) from above with the landmarks and their 95% covariance ellipses."""
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    if truth is not None and len(truth):
+        ax.plot(truth[:, 0], truth[:, 1], color="0.2", lw=1.2, label="ground truth")
+    if odometry is not None and len(odometry):
+        ax.plot(odometry[:, 0], odometry[:, 1], color="tab:orange", lw=0.9, alpha=0.8, label="odometry only")
+    ax.plot(estimate[:, 0], estimate[:, 1], color="tab:blue", lw=1.2, label="estimate")
+    if true_landmarks is not None and len(true_landmarks):
+        ax.scatter(true_landmarks[:, 0], true_landmarks[:, 1], marker="x", s=14, color="0.3", label="true landmarks")
+    if landmarks is not None and len(landmarks):
+        ax.scatter(landmarks[:, 0], landmarks[:, 1], s=6, color="tab:red", label=f"landmarks ({len(landmarks)})")
+        if landmark_covariances is not None:
+            widths, heights, angles = covariance_ellipses(landmark_covariances)
+            ax.add_collection(EllipseCollection(widths, heights, angles, units="xy", offsets=landmarks,
+                                                offset_transform=ax.transData, facecolors="none",
+                                                edgecolors="tab:red", linewidths=0.6, alpha=0.7))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or "trajectory and map (ellipses: 95%)")
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_errors(path: Path, times_s: np.ndarray, errors: dict[str, np.ndarray], ylabel: str = "position error [m]") -> Path:
+    """Error curves over time, one per estimate."""
+    fig, ax = plt.subplots(figsize=(9, 3.5), dpi=110)
+    for name, values in errors.items():
+        ax.plot(times_s, values, lw=1.0, label=name)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    """Save under a temporary name, then rename: an interrupted run never leaves half a PNG."""
+    fig.tight_layout()
+    temporary = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(temporary)
+    plt.close(fig)
+    os.replace(temporary, path)
+    return path

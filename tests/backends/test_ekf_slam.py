@@ -1,0 +1,204 @@
+"""EKF-SLAM: Jacobians, the linear Kalman case, numerics over many updates, consistency, association."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from backends import point_landmark
+from backends.config import BackendConfig
+from backends.ekf_backend import EkfSlamBackend
+from backends.ekf_slam import EkfSlam, joint_innovation
+from backends.motion_models import compose_jacobians, compose_motion
+from tests.backends.landmark_sim import circle_world
+from tests.backends.test_motion_models import numeric_jacobian
+
+POSE = np.array([1.0, -2.0, 0.7])
+LANDMARK = np.array([6.0, 3.5])
+
+
+def plain_numeric(f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    return np.column_stack([(f(x + e) - f(x - e)) / (2 * eps) for e in np.eye(len(x)) * eps])
+
+
+def test_point_landmark_jacobians_match_finite_differences() -> None:
+    z, H_x, H_m = point_landmark.predict(POSE, LANDMARK)
+    np.testing.assert_allclose(H_x, plain_numeric(lambda p: point_landmark.predict(p, LANDMARK)[0], POSE), atol=1e-7)
+    np.testing.assert_allclose(H_m, plain_numeric(lambda m: point_landmark.predict(POSE, m)[0], LANDMARK), atol=1e-7)
+    m, G_x, G_z = point_landmark.inverse(POSE, z)
+    np.testing.assert_allclose(m, LANDMARK, atol=1e-12)  # the inverse model inverts the model
+    np.testing.assert_allclose(G_x, plain_numeric(lambda p: point_landmark.inverse(p, z)[0], POSE), atol=1e-7)
+    np.testing.assert_allclose(G_z, plain_numeric(lambda zz: point_landmark.inverse(POSE, zz)[0], z), atol=1e-7)
+    zs, H_xs, H_ms = point_landmark.predict_many(POSE, np.stack((LANDMARK, LANDMARK + 1)))
+    np.testing.assert_allclose(zs[0], z)
+    np.testing.assert_allclose(H_xs[0], H_x)
+    np.testing.assert_allclose(H_ms, H_m)
+
+
+def test_compose_jacobians_match_finite_differences() -> None:
+    delta = np.array([0.8, -0.2, 0.3])
+    G, V = compose_jacobians(POSE, delta)
+    np.testing.assert_allclose(G, numeric_jacobian(lambda p: compose_motion(p, delta), POSE), atol=1e-7)
+    np.testing.assert_allclose(V, numeric_jacobian(lambda u: compose_motion(POSE, u), delta), atol=1e-7)
+
+
+def test_linear_case_equals_the_kalman_filter() -> None:
+    """Heading fixed at zero (no heading noise) makes motion and observation linear: the EKF must
+    then be the Kalman filter, written here as the textbook writes it, with full matrices."""
+    rng = np.random.default_rng(3)
+    ekf = EkfSlam(first_estimates=False)
+    R = np.array([[0.2, 0.05], [0.05, 0.3]])
+    Q = np.diag([0.01, 0.02, 0.0])
+    truth = rng.uniform(-5, 5, (3, 2))
+    for z in truth:
+        ekf.add_landmark(z, R)
+    x, P = ekf.x.copy(), ekf.P.copy()
+    n = len(x)
+    for _ in range(40):
+        u = rng.normal(0, 1, 3) * [1, 1, 0]
+        G, V = compose_jacobians(ekf.pose, u)
+        ekf.predict(compose_motion(ekf.pose, u), G, V, Q)
+        F = np.eye(n)
+        x[:2] += u[:2]
+        P = F @ P @ F.T
+        P[:3, :3] += Q
+        for j in range(3):
+            z = truth[j] - x[:2] + rng.normal(0, 0.3, 2)
+            ekf.update(j, z, R)
+            H = np.zeros((2, n))
+            H[:, :2] = -np.eye(2)
+            H[:, 3 + 2 * j:5 + 2 * j] = np.eye(2)
+            K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            x = x + K @ (z - H @ x)
+            P = (np.eye(n) - K @ H) @ P
+    np.testing.assert_allclose(ekf.x, x, atol=1e-9)
+    np.testing.assert_allclose(ekf.P, P, atol=1e-9)
+
+
+def test_covariance_stays_symmetric_positive_definite_over_many_updates() -> None:
+    rng = np.random.default_rng(5)
+    ekf = EkfSlam()
+    R = np.eye(2) * 0.05
+    landmarks = rng.uniform(-20, 20, (8, 2))
+    for m in landmarks:
+        ekf.add_landmark(m, R)
+    pose = np.zeros(3)
+    Q = np.diag([1e-3, 1e-3, 1e-4])
+    updates = 0
+    while updates < 100_000:
+        u = np.array([0.3, 0.0, 0.05])
+        pose = compose_motion(pose, u)
+        G, V = compose_jacobians(ekf.pose, u)
+        ekf.predict(compose_motion(ekf.pose, u), G, V, Q)
+        for j in range(len(landmarks)):
+            z = point_landmark.predict(pose, landmarks[j])[0] + rng.normal(0, 0.2, 2)
+            ekf.update(j, z, R)
+            updates += 1
+        if updates % 20_000 < len(landmarks):
+            assert np.linalg.eigvalsh(0.5 * (ekf.P + ekf.P.T))[0] > 0
+    P = ekf.P
+    assert np.abs(P - P.T).max() <= 1e-12 * np.abs(P).max()
+    assert np.linalg.eigvalsh(0.5 * (P + P.T))[0] > 0
+    assert np.all(np.isfinite(ekf.x))
+
+
+def test_new_landmark_is_correlated_with_the_pose_it_was_seen_from() -> None:
+    P_xx = np.diag([0.5, 0.4, 0.1])
+    ekf = EkfSlam(pose=POSE, pose_covariance=P_xx)
+    z, R = np.array([4.0, 1.0]), np.eye(2) * 0.01
+    j = ekf.add_landmark(z, R)
+    _, G_x, G_z = point_landmark.inverse(POSE, z)
+    block = ekf.P[3 + 2 * j:5 + 2 * j]
+    np.testing.assert_allclose(block[:, :3], G_x @ P_xx)  # the cross-covariance, never zero
+    np.testing.assert_allclose(block[:, 3:], G_x @ P_xx @ G_x.T + G_z @ R @ G_z.T)
+    assert np.abs(block[:, 2]).min() > 0.1  # heading uncertainty moves the landmark
+    assert np.linalg.eigvalsh(ekf.P)[0] > -1e-12
+
+
+def test_joint_innovation_of_one_pairing_is_the_single_one() -> None:
+    ekf = EkfSlam(pose=POSE, pose_covariance=np.diag([0.5, 0.4, 0.1]))
+    ekf.add_landmark(np.array([4.0, 1.0]), np.eye(2) * 0.1)
+    ekf.add_landmark(np.array([2.0, -3.0]), np.eye(2) * 0.1)
+    z, R = np.array([4.2, 0.8]), np.eye(2) * 0.1
+    nu, S = joint_innovation(ekf, [(0, z, R)])
+    nu1, S1 = ekf.innovation(0, z, R)
+    np.testing.assert_allclose(nu, nu1)
+    np.testing.assert_allclose(S, S1, atol=1e-12)
+    d2, _ = ekf.gate_all(z, R)
+    np.testing.assert_allclose(d2[0], nu1 @ np.linalg.solve(S1, nu1))
+
+
+def run_backend(frames, config: BackendConfig, known: bool) -> EkfSlamBackend:
+    backend = EkfSlamBackend(config, known)
+    for f in frames:
+        backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned, f.ground_truth)
+    return backend
+
+
+def test_nees_is_consistent_on_a_simulated_loop() -> None:
+    """Three loops among 60 landmarks: with first-estimate Jacobians the NEES stays in its chi-square
+    band; plain EKF-SLAM grows overconfident over many loops (its known inconsistency)."""
+    frames, _ = circle_world(900)
+    fej = run_backend(frames, BackendConfig(), known=True).metrics()
+    assert fej["nees_in_95_band"] >= 0.9, fej
+    assert 2.0 < fej["nees_mean"] < 4.5
+    assert abs(fej["nis_mean"] - 2.0) < 0.2
+    # Eight loops with a noisy heading and half of each loop blind: where linearization errors show.
+    fej_nees, plain_nees = [], []
+    for seed in (1, 2, 3):
+        frames, _ = circle_world(2400, seed=seed, heading_variance=4e-4, around_loop=False)
+        fej_nees.append(run_backend(frames, BackendConfig(), known=True).metrics()["nees_mean"])
+        plain_nees.append(run_backend(frames, BackendConfig(first_estimate_jacobians=False), known=True).metrics()["nees_mean"])
+    assert np.mean(fej_nees) < 4.5, fej_nees
+    assert np.mean(plain_nees) > 1.5 * np.mean(fej_nees), (plain_nees, fej_nees)
+
+
+def test_unknown_correspondence_matches_the_hidden_ids() -> None:
+    frames, world = circle_world(600)
+    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
+    m = backend.metrics()
+    assert m["association_precision"] >= 0.99 and m["association_recall"] >= 0.97, m
+    assert m["confirmed_landmarks"] == m["true_landmarks"]
+
+
+def test_jcbb_agrees_with_the_hidden_ids() -> None:
+    frames, _ = circle_world(300, seed=4)
+    m = run_backend(frames, BackendConfig(association="unknown", joint_compatibility=True), known=False).metrics()
+    assert m["association"] == "joint_compatibility"
+    assert m["association_precision"] >= 0.99 and m["association_recall"] >= 0.97, m
+
+
+def test_spurious_observation_is_removed_by_probation() -> None:
+    """One clutter point seen once, then expected in view for many scans: it is removed, and the
+    real landmarks stay."""
+    frames, _ = circle_world(200, clutter=[(20, np.array([6.0, 0.5]))])
+    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
+    m = backend.metrics()
+    assert m["removed_landmarks"] >= 1
+    assert all(-1 not in r.true_ids for r in backend.records)
+    assert m["association_precision"] >= 0.99
+
+
+def test_wrong_association_is_rejected_by_the_gate() -> None:
+    """An observation 3 m from the landmark it is closest to, with 0.1 m noise: the gate refuses the
+    pairing (it becomes a candidate landmark), and the pose is not pulled."""
+    frames, world = circle_world(50)
+    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
+    pose = backend.filter.pose
+    j = 0
+    z = point_landmark.predict(pose, backend.filter.landmarks()[j])[0] + np.array([3.0, 0.0])
+    d2, _ = backend.filter.gate_all(z, np.eye(2) * 0.1)
+    assert d2.min() > chi2.ppf(0.999, 2)
+    from pipeline.types import LandmarkObservation
+    count = backend.filter.n_landmarks
+    backend.process(50, 0, frames[0].control, (LandmarkObservation(z, np.eye(2) * 0.1),))
+    assert backend.filter.n_landmarks == count + 1
+    np.testing.assert_allclose(backend.filter.pose, pose, atol=1e-12)
+
+
+@pytest.mark.parametrize("known", [True, False])
+def test_landmark_table_has_covariance_and_existence(known: bool) -> None:
+    frames, world = circle_world(120)
+    table = run_backend(frames, BackendConfig(), known=known).landmark_table()
+    assert table and all(row["cov_xx"] > 0 and row["cov_yy"] > 0 and 0 < row["existence"] < 1 for row in table)
