@@ -211,6 +211,44 @@ def _estimator_summary(e: dict) -> str:
     return text
 
 
+EXPORT_FILES = {"tum": ["trajectory.tum"], "kitti": ["trajectory.kitti"], "ply": ["map.ply"], "pcd": ["map.pcd"],
+                "g2o": ["pose_graph.g2o"], "mcap": ["results.mcap"], "occupancy": ["occupancy.pgm", "occupancy.yaml"]}
+
+
+@app.command("export")
+def export_run(
+    run_folder: Annotated[Path, typer.Argument(help="A run folder (runs/latest, runs/<log>-<time>)")],
+    file_format: Annotated[str, typer.Option("--format", help="ply, pcd, tum, kitti, g2o, mcap or occupancy")],
+    out: Annotated[Path | None, typer.Option("--out", help="Folder to write into (default: the run folder)")] = None,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Write one output of a finished run again, e.g. a finer occupancy grid with --set mapping.grid_resolution_m=0.05."""
+    import shutil
+    import tempfile
+
+    from pipeline.run_folder import load_record, write_outputs
+
+    if file_format not in EXPORT_FILES:
+        raise BadConfigError(f"--format {file_format}: choose one of {', '.join(EXPORT_FILES)}")
+    if not run_folder.is_dir():
+        raise BadConfigError(f"{run_folder}: no such run folder")
+    cfg = _config(config, overrides)
+    record = load_record(run_folder)
+    if file_format in ("ply", "pcd", "occupancy") and (record.scans is None or not record.scans.scans):
+        raise BadConfigError(f"{run_folder}: the run kept no scans (a landmark log, or mapping.enabled=false); "
+                             f"there is no {file_format} map to export")
+    target = out or run_folder
+    target.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target) as scratch:
+        written = write_outputs(Path(scratch), record, cfg.mapping, [file_format])
+        wanted = [p for p in written if p.name in EXPORT_FILES[file_format]]
+        for path in wanted:
+            shutil.move(str(path), target / path.name)
+    for path in wanted:
+        console.print(f"wrote {target / path.name}", highlight=False)
+
+
 @app.command("eval")
 def evaluate_trajectory(
     estimate: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM or KITTI)")],

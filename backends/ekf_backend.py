@@ -69,6 +69,7 @@ class EkfSlamBackend:
         self.nees: list[float] = []
         self.nis: list[float] = []
         self.observation_log: list[tuple[int, int | None]] = []  # (hidden id, landmark key or None)
+        self.associations: list[tuple[int, int, LandmarkObservation]] = []  # (frame, landmark key, observation) used
         self.removed = 0
         self.discarded = 0
         self.rejected = 0  # known-correspondence observations whose id failed the gate
@@ -161,6 +162,7 @@ class EkfSlamBackend:
                 nu, S = self.filter.update(j, obs.z, obs.R)
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
                 self._sighted(self.records[j], obs)
+                self.associations.append((index, self.records[j].key, obs))
                 seen.add(j)
             elif j == assoc.NEW:
                 new.append((obs, None))
@@ -181,6 +183,7 @@ class EkfSlamBackend:
             if candidate is not None:  # its earlier sightings count for the landmark it became
                 self._absorb(record, candidate, obs)
             self._sighted(record, obs)
+            self.associations.append((index, record.key, obs))
             seen.add(j)
         for candidate in self.candidates.expire(index):
             self._drop_candidate(candidate)

@@ -20,13 +20,14 @@ import numpy as np
 from backends.ekf_backend import EkfSlamBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
-from pipeline.evaluation import kitti_drift
-from pipeline.geometry import invert_pose, planar_from_pose, planar_pose
+from pipeline.evaluation import evaluate, kitti_drift
+from pipeline.geometry import invert_pose, planar_pose
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
-from pipeline.outputs import (make_run_folder, write_json, write_kitti, write_landmarks, write_text,
-                              write_trajectory_csv, write_tum)
-from pipeline.plots import plot_map
+from pipeline.mapping.scan_store import ScanStore
+from pipeline.outputs import make_run_folder, write_json, write_text
+from pipeline.report import write_report
+from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.types import LandmarkFrame, OdometryStep, SensorFrame, SensorKind, Trajectory
 
@@ -44,6 +45,8 @@ class RunResult:
     metrics: dict = field(default_factory=dict)
     interrupted: str | None = None
     estimator: EkfSlamBackend | None = None
+    scans: ScanStore | None = None
+    planar: bool = False
 
 
 def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]) -> dict:
@@ -95,7 +98,9 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         raise BadConfigError(f"primary topic {source.primary_topic} is a camera; visual odometry is not built yet: "
                              "pick a PointCloud2 or LaserScan topic with --topic")
     folder = make_run_folder(Path(out_root), log_path)
-    result = RunResult(folder)
+    result = RunResult(folder, planar=source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
+    if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
+        result.scans = ScanStore(config.mapping.frame_voxel_m)
     if backend == "ekf":
         known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
         result.estimator = EkfSlamBackend(config.backend, known_correspondence=known)
@@ -107,6 +112,8 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     try:
         for frame in frames:
             step = odometry.step(frame)
+            if result.scans is not None and odometry.last_points_base is not None:
+                result.scans.add(len(result.steps), odometry.last_points_base, odometry.sensor_origin_base, result.planar)
             result.steps.append(step)
             if isinstance(frame, LandmarkFrame):
                 if result.estimator is not None:
@@ -133,7 +140,7 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         estimate = [(p.stamp_ns, planar_pose(*p.pose)) for p in result.estimator.trajectory]
         if estimate and result.truth:
             result.metrics["estimator"].update(_estimate_errors(estimate, result.truth))
-    _write(result)
+    _write(result, config)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
     return result
@@ -166,51 +173,40 @@ def _deskew_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
     return {}
 
 
-def _write(result: RunResult) -> None:
-    folder = result.folder
-    odometry = None
-    if result.steps:
-        odometry = Trajectory(np.array([s.stamp_ns for s in result.steps]), np.stack([s.T_odom_base for s in result.steps]),
-                              "odom")
-        write_tum(folder / "odometry.tum", odometry)
-        write_kitti(folder / "odometry.kitti", odometry)
-    truth = None
-    if result.truth:
-        stamps, poses = zip(*result.truth)
-        truth = Trajectory(np.array(stamps), np.stack(poses), "map")
-        write_tum(folder / "ground_truth.tum", truth)
-        write_kitti(folder / "ground_truth.kitti", truth)
+def record_of(result: RunResult) -> RunRecord:
+    """What the run folder's outputs are made from."""
+    record = RunRecord(result.steps, result.planar, truth=result.truth, scans=result.scans, metrics=result.metrics)
     estimator = result.estimator
-    landmarks = estimator.landmark_table() if estimator is not None else []
-    if estimator is not None and estimator.trajectory:
-        records = estimator.trajectory
-        estimate = Trajectory(np.array([r.stamp_ns for r in records]), np.stack([planar_pose(*r.pose) for r in records]), "map")
-        write_trajectory_csv(folder / "trajectory.csv", estimate, np.stack([r.covariance for r in records]))
-        write_landmarks(folder, landmarks)
-        write_consistency(folder / "consistency.csv", estimator)
-    else:
-        estimate = odometry
-        if estimate is not None:
-            write_trajectory_csv(folder / "trajectory.csv", estimate)
-    if estimate is not None:
-        write_tum(folder / "trajectory.tum", estimate)
-        write_kitti(folder / "trajectory.kitti", estimate)
-        _plot(folder, estimate, odometry if estimator is not None else None, truth, landmarks)
-    write_json(folder / "metrics.json", result.metrics)
+    if estimator is not None and len(estimator.trajectory) == len(result.steps):
+        record.estimate_poses = np.stack([planar_pose(*r.pose) for r in estimator.trajectory])
+        record.estimate_covariances = np.stack([r.covariance for r in estimator.trajectory])
+        record.landmarks = estimator.landmark_table()
+        record.observations = estimator.associations
+        record.nees, record.nis = estimator.nees, estimator.nis
+    return record
 
 
-def write_consistency(path: Path, estimator: EkfSlamBackend) -> Path:
-    """NEES per frame (when truth was given) and NIS per correction, one column each."""
-    rows = max(len(estimator.nees), len(estimator.nis))
-    lines = ["index,nees,nis"] + [
-        f"{i},{estimator.nees[i] if i < len(estimator.nees) else ''},{estimator.nis[i] if i < len(estimator.nis) else ''}"
-        for i in range(rows)]
-    return write_text(path, "\n".join(lines) + "\n")
+def _write(result: RunResult, config: SlamkitConfig) -> None:
+    """Every output, the record for ``slamkit export``, then metrics.json last: a folder with
+    metrics.json is complete."""
+    record = record_of(result)
+    started = time.perf_counter()
+    write_outputs(result.folder, record, config.mapping)
+    save_record(result.folder, record)
+    if record.truth and record.steps:
+        result.metrics["evaluation"] = _evaluation(result.folder)
+    result.metrics["output_seconds"] = time.perf_counter() - started
+    if record.scans is not None:
+        result.metrics["map_points_kept"] = record.scans.point_count
+    write_report(result.folder, result.metrics)
+    write_json(result.folder / "metrics.json", result.metrics)
 
 
-def _plot(folder: Path, estimate: Trajectory, odometry: Trajectory | None, truth: Trajectory | None,
-          landmarks: list[dict]) -> None:
-    xy = lambda t: None if t is None else np.array([planar_from_pose(T)[:2] for T in t.poses])  # noqa: E731
-    means = np.array([[lm["x"], lm["y"]] for lm in landmarks]) if landmarks else None
-    covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in landmarks]) if landmarks else None
-    plot_map(folder / "trajectory.png", xy(estimate), xy(odometry), xy(truth), means, covs)
+def _evaluation(folder: Path) -> dict:
+    """evo's APE (SE(3)-aligned) and the KITTI drift of the estimate against the log's ground truth."""
+    try:
+        report = evaluate(folder / "trajectory.tum", folder / "ground_truth.tum")
+    except SlamkitError as exc:
+        return {"error": str(exc)}
+    return {"ape_rmse_m": report["ape_m"]["rmse"], "ape_max_m": report["ape_m"]["max"], "matched_poses": report["matched_poses"],
+            "kitti_drift_percent": report["kitti"]["drift_percent"], "kitti_segments": report["kitti"]["segments"]}

@@ -162,6 +162,8 @@ class KissOdometry:
         self._velocity: tuple[np.ndarray, int] | None = None  # latest sensor motion and its duration (ns)
         self._T_base_sensor: np.ndarray | None = None
         self._index = 0
+        self.last_points_base: np.ndarray | None = None  # the last frame, deskewed, in its base frame (for the maps)
+        self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
 
     # -- the parts of a step ---------------------------------------------------------------------
@@ -240,6 +242,7 @@ class KissOdometry:
             pose = self._registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
             self._threshold.update_model_deviation(invert_pose(initial) @ pose)
         self._map.update(frame_points, pose)
+        self._frame_points, self._pose_end = frame_points, pose
         if self._last_end_ns is not None:
             self._last_period_ns = end_ns - self._last_end_ns
             self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
@@ -263,9 +266,15 @@ class KissOdometry:
         # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.
         covariance = _base_covariance(np.linalg.pinv(information + 1e-9 * np.eye(6)), T_bs)
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, deskew, guess)
+        self.last_points_base = _transform(invert_pose(T_odom_base) @ T_bs @ self._pose_end, self._frame_points)
+        self.sensor_origin_base = T_bs[:3, 3].copy()
         self._last_reported = T_odom_base
         self._index += 1
         return step
+
+
+def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def _base_covariance(cov_sensor: np.ndarray, T_base_sensor: np.ndarray) -> np.ndarray:

@@ -78,6 +78,8 @@ class LaserOdometry:
         self._last_delta = np.zeros(3)
         self._last_stamp: int | None = None
         self._index = 0
+        self.last_points_base: np.ndarray | None = None  # the last scan, deskewed, in its base frame (for the maps)
+        self.sensor_origin_base = np.zeros(3)
 
     def _prediction(self, frame: SensorFrame) -> tuple[np.ndarray, str]:
         if frame.wheel_odometry:
@@ -124,6 +126,8 @@ class LaserOdometry:
         cov6[np.ix_([0, 1, 5], [0, 1, 5])] = covariance
         step = OdometryStep(self._index, frame.stamp_ns, planar_pose(*pose), planar_pose(*self._last_delta), cov6, False,
                             guess)
+        self.last_points_base = np.column_stack((points, np.zeros(len(points))))
+        self.sensor_origin_base = (np.zeros(3) if frame.T_base_sensor is None else frame.T_base_sensor[:3, 3].copy())
         self._index += 1
         return step
 

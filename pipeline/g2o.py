@@ -1,0 +1,71 @@
+"""Writing pose graphs in g2o's text format: the run's poses as vertices, odometry (and landmark
+observations) as edges with their information matrices.
+
+Planar graphs use VERTEX_SE2 / EDGE_SE2 (dx dy dtheta, information upper triangle I11 I12 I13 I22
+I23 I33) and VERTEX_XY / EDGE_SE2_XY for landmarks; 3D graphs use VERTEX_SE3:QUAT / EDGE_SE3:QUAT,
+whose information is over (x, y, z, qx, qy, qz): a rotation-vector covariance is mapped through
+q_vec ~ r / 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from pipeline.geometry import planar_from_pose, quat_wxyz_from_matrix
+from pipeline.outputs import atomic_write
+from pipeline.types import LandmarkObservation, OdometryStep
+
+_PLANAR = np.array([0, 1, 5])
+_MIN_VARIANCE = 1e-12  # a control known exactly still needs a finite information
+
+
+def _information(covariance: np.ndarray) -> np.ndarray:
+    cov = 0.5 * (covariance + covariance.T)
+    return np.linalg.inv(cov + _MIN_VARIANCE * np.eye(len(cov)))
+
+
+def _upper(matrix: np.ndarray) -> str:
+    return " ".join(f"{v:.9g}" for v in matrix[np.triu_indices(len(matrix))])
+
+
+def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
+                       observations: list[tuple[int, int, LandmarkObservation]] | None = None,
+                       landmarks: dict[int, np.ndarray] | None = None) -> Path:
+    """Poses (F, 3) as VERTEX_SE2 0..F-1, step k > 0 as EDGE_SE2 k-1 -> k, and (frame, landmark, obs)
+    as EDGE_SE2_XY to VERTEX_XY F + landmark."""
+    base = len(poses)
+
+    def write(f: IO[str]) -> None:
+        for i, (x, y, theta) in enumerate(poses):
+            f.write(f"VERTEX_SE2 {i} {x:.9f} {y:.9f} {theta:.9f}\n")
+        for j, (x, y) in sorted((landmarks or {}).items()):
+            f.write(f"VERTEX_XY {base + j} {x:.9f} {y:.9f}\n")
+        for k, step in enumerate(steps[1:len(poses)], start=1):
+            dx, dy, dtheta = planar_from_pose(step.T_delta)
+            info = _information(step.covariance[np.ix_(_PLANAR, _PLANAR)])
+            f.write(f"EDGE_SE2 {k - 1} {k} {dx:.9f} {dy:.9f} {dtheta:.9f} {_upper(info)}\n")
+        for frame, landmark, obs in observations or []:
+            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {obs.z[0]:.9f} {obs.z[1]:.9f} {_upper(_information(obs.R))}\n")
+
+    return atomic_write(path, write)
+
+
+def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep]) -> Path:
+    """Poses (F, 4, 4) as VERTEX_SE3:QUAT and consecutive steps as EDGE_SE3:QUAT."""
+    quats = quat_wxyz_from_matrix(poses[:, :3, :3])
+    to_quaternion = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
+
+    def write(f: IO[str]) -> None:
+        for i, (T, (w, x, y, z)) in enumerate(zip(poses, quats)):
+            f.write(f"VERTEX_SE3:QUAT {i} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+        for k, step in enumerate(steps[1:len(poses)], start=1):
+            D = step.T_delta
+            w, x, y, z = quat_wxyz_from_matrix(D[:3, :3])
+            info = _information(to_quaternion @ step.covariance @ to_quaternion.T)
+            f.write(f"EDGE_SE3:QUAT {k - 1} {k} {D[0, 3]:.9f} {D[1, 3]:.9f} {D[2, 3]:.9f} "
+                    f"{x:.12f} {y:.12f} {z:.12f} {w:.12f} {_upper(info)}\n")
+
+    return atomic_write(path, write)

@@ -1,0 +1,122 @@
+"""An occupancy grid from the kept scans and the final poses, in the ROS map_server format.
+
+Each scan casts rays in the plane from the sensor to its obstacle hits (all hits of a 2D scan; the
+points of a 3D scan within a height band above the base), thinned to the nearest hit per half
+degree of bearing. Cells along a ray count as seen free, the end cell as seen occupied; the grid
+keeps log-odds and writes a trinary PGM (0 occupied, 254 free, 205 unknown) with its YAML. Written
+by hand: no maintained Python library builds map_server grids from arbitrary scans; the ray walk
+is vectorized (samples every half cell along all rays of a scan at once).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.mapping.config import MappingConfig
+from pipeline.mapping.scan_store import ScanStore
+from pipeline.outputs import atomic_write, atomic_write_bytes
+
+_L_OCCUPIED, _L_FREE = 0.85, -0.4  # log-odds per hit and per pass through a cell
+_OCCUPIED_THRESHOLD, _FREE_THRESHOLD = 0.65, 0.196  # map_server's defaults
+_BEARING_BIN_RAD = np.radians(0.5)
+
+
+@dataclass
+class OccupancyGrid:
+    """Log-odds per cell (row 0 is the lowest y), the cell size and the world position of cell (0, 0)'s corner."""
+
+    log_odds: np.ndarray
+    observed: np.ndarray
+    resolution: float
+    origin_xy: np.ndarray
+
+    def probabilities(self) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-self.log_odds))
+
+    def trinary(self) -> np.ndarray:
+        """map_server's pixel values, top row first (the image's first row is the largest y)."""
+        p = self.probabilities()
+        image = np.full(p.shape, 205, dtype=np.uint8)
+        image[self.observed & (p > _OCCUPIED_THRESHOLD)] = 0
+        image[self.observed & (p < _FREE_THRESHOLD)] = 254
+        return image[::-1]
+
+
+def _rays(scan_points: np.ndarray, origin: np.ndarray, planar: bool, config: MappingConfig) -> np.ndarray:
+    """The hits (K, 2) in the base frame that cast rays: the height band, nearest per bearing bin."""
+    pts = scan_points
+    if not planar:
+        pts = pts[(pts[:, 2] >= config.grid_min_height_m) & (pts[:, 2] <= config.grid_max_height_m)]
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    d = pts[:, :2].astype(np.float64) - origin[:2]
+    ranges = np.hypot(d[:, 0], d[:, 1])
+    bins = np.floor(np.arctan2(d[:, 1], d[:, 0]) / _BEARING_BIN_RAD).astype(np.int64)
+    order = np.lexsort((ranges, bins))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = bins[order][1:] != bins[order][:-1]
+    return pts[order[first], :2].astype(np.float64)
+
+
+def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingConfig) -> OccupancyGrid | None:
+    """The grid of every kept scan that has a final pose (None when no scan casts a ray)."""
+    rays = []
+    for scan in store.scans:
+        if scan.index not in poses:
+            continue
+        hits = _rays(scan.points, scan.origin, scan.planar, config)
+        if len(hits):
+            T = poses[scan.index]
+            start = T[:2, :2] @ scan.origin[:2] + T[:2, 3]
+            rays.append((start, hits @ T[:2, :2].T + T[:2, 3]))
+    if not rays:
+        return None
+    everything = np.concatenate([np.vstack((s, e)) for s, e in rays])
+    low, high = everything.min(axis=0) - 1.0, everything.max(axis=0) + 1.0
+    resolution = config.grid_resolution_m
+    while np.prod(np.ceil((high - low) / resolution)) > config.grid_max_cells:
+        resolution *= 2
+    shape = tuple(int(v) for v in np.ceil((high - low) / resolution)[::-1])  # rows (y), columns (x)
+    hits_count = np.zeros(shape[0] * shape[1], dtype=np.int64)
+    free_count = np.zeros_like(hits_count)
+    for start, ends in rays:
+        free, hit = _cells_of(start, ends, low, resolution, shape)
+        free_count += np.bincount(free, minlength=free_count.size)
+        hits_count += np.bincount(hit, minlength=hits_count.size)
+    log_odds = (_L_OCCUPIED * hits_count + _L_FREE * free_count).reshape(shape)
+    observed = ((hits_count + free_count) > 0).reshape(shape)
+    return OccupancyGrid(log_odds, observed, resolution, low)
+
+
+def _cells_of(start: np.ndarray, ends: np.ndarray, low: np.ndarray, resolution: float,
+              shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the cells the rays pass through (free) and end in (hit)."""
+    step = resolution / 2
+    lengths = np.linalg.norm(ends - start, axis=1)
+    samples = np.maximum(np.floor(lengths / step).astype(np.int64), 0)
+    ray_of = np.repeat(np.arange(len(ends)), samples)
+    position = np.arange(samples.sum()) - np.repeat(np.cumsum(samples) - samples, samples)
+    fraction = position * step / np.maximum(lengths[ray_of], 1e-9)
+    points = start + fraction[:, None] * (ends[ray_of] - start)
+
+    def flat(p: np.ndarray) -> np.ndarray:
+        cell = np.floor((p - low) / resolution).astype(np.int64)
+        return np.clip(cell[:, 1], 0, shape[0] - 1) * shape[1] + np.clip(cell[:, 0], 0, shape[1] - 1)
+
+    hit = np.unique(flat(ends))  # each cell counts once per scan
+    free = np.setdiff1d(flat(points), hit)  # a cell with an obstacle is not also seen free by its own scan
+    return free, hit
+
+
+def write_map_server(folder: Path, grid: OccupancyGrid, stem: str = "occupancy") -> list[Path]:
+    """``stem.pgm`` (binary P5) and ``stem.yaml`` as ROS map_server reads them."""
+    image = grid.trinary()
+    header = f"P5\n# slamkit occupancy grid, {grid.resolution} m per cell\n{image.shape[1]} {image.shape[0]}\n255\n"
+    pgm = atomic_write_bytes(folder / f"{stem}.pgm", header.encode() + image.tobytes())
+    yaml_text = (f"image: {stem}.pgm\nmode: trinary\nresolution: {grid.resolution}\n"
+                 f"origin: [{grid.origin_xy[0]:.6f}, {grid.origin_xy[1]:.6f}, 0.0]\nnegate: 0\n"
+                 f"occupied_thresh: {_OCCUPIED_THRESHOLD}\nfree_thresh: {_FREE_THRESHOLD}\n")
+    return [pgm, atomic_write(folder / f"{stem}.yaml", lambda f: f.write(yaml_text))]

@@ -1,0 +1,61 @@
+"""The run's short report: its figures as a table, then its plots (Markdown, ``report.md``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pipeline.outputs import write_text
+
+# (metric key, label, format) in the order the report shows them; missing keys are left out.
+_ROWS = [
+    ("frames", "frames", "{:d}"),
+    ("distance_m", "distance travelled (odometry) [m]", "{:.1f}"),
+    ("runtime_s", "runtime [s]", "{:.2f}"),
+    ("frames_per_second", "frames per second", "{:.1f}"),
+    ("final_error_m", "odometry: final error against ground truth [m]", "{:.3f}"),
+    ("drift_percent", "odometry: final error / distance [%]", "{:.2f}"),
+    ("kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),
+    ("estimator.landmarks", "map: landmarks", "{:d}"),
+    ("estimator.confirmed_landmarks", "map: confirmed landmarks", "{:d}"),
+    ("estimator.association_precision", "association precision (against the log's ids)", "{:.3f}"),
+    ("estimator.association_recall", "association recall (against the log's ids)", "{:.3f}"),
+    ("estimator.position_rmse_m", "estimator: position RMSE against ground truth [m]", "{:.3f}"),
+    ("estimator.nees_mean", "estimator: NEES mean (dof 3)", "{:.2f}"),
+    ("estimator.nees_in_95_band", "estimator: frames with NEES in the 95% band", "{:.1%}"),
+    ("estimator.nis_mean", "estimator: NIS mean (dof 2)", "{:.2f}"),
+    ("evaluation.ape_rmse_m", "estimate: ATE RMSE (SE(3)-aligned, evo) [m]", "{:.3f}"),
+    ("map_points_kept", "points kept for the maps", "{:d}"),
+]
+
+
+def _lookup(metrics: dict[str, Any], dotted: str) -> Any:
+    value: Any = metrics
+    for part in dotted.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
+def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
+    """(label, formatted value) for every figure the run has."""
+    rows = []
+    for key, label, fmt in _ROWS:
+        value = _lookup(metrics, key)
+        if value is not None:
+            rows.append((label, fmt.format(int(value) if fmt == "{:d}" else value)))
+    return rows
+
+
+def write_report(folder: Path, metrics: dict[str, Any]) -> Path:
+    """``report.md``: the log, the figures, the plots found in the folder."""
+    lines = [f"# slamkit run: {Path(str(metrics.get('log', ''))).name}", "",
+             f"Log `{metrics.get('log')}`, primary topic `{metrics.get('primary_topic')}`, backend `{metrics.get('backend')}`.", ""]
+    if metrics.get("interrupted"):
+        lines += [f"**Incomplete:** {metrics['interrupted']}; the outputs hold the {metrics.get('frames', 0)} frames processed.", ""]
+    lines += ["| figure | value |", "|---|---:|"] + [f"| {label} | {value} |" for label, value in metric_rows(metrics)] + [""]
+    for image, caption in (("trajectory.png", "Trajectory and map"), ("errors.png", "Position error over time")):
+        if (folder / image).is_file():
+            lines += [f"## {caption}", "", f"![{caption}]({image})", ""]
+    return write_text(folder / "report.md", "\n".join(lines))

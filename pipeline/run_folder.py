@@ -1,0 +1,210 @@
+"""The run folder: one RunRecord of what a run computed, every output written from it, and the
+record saved beside them (``record.npz``, ``scans.npz``) so ``slamkit export`` can write any output
+again, with other settings, without running the log again.
+
+Outputs: ``trajectory.{tum,kitti,csv}`` (the estimate; the CSV with the planar covariance when an
+estimator gives one), ``odometry.{tum,kitti}``, ``ground_truth.{tum,kitti}``, ``landmarks.{csv,json,ply}``,
+``map.{ply,pcd}``, ``occupancy.{pgm,yaml}``, ``pose_graph.g2o``, ``results.mcap``, ``consistency.csv``,
+``trajectory.png``, ``errors.png``, ``metrics.json`` and ``report.md``. Each file is complete or
+absent: all are written to a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import BadConfigError
+from pipeline.g2o import write_planar_graph, write_se3_graph
+from pipeline.geometry import planar_from_pose
+from pipeline.mapping.cloud_map import assemble, write_point_cloud
+from pipeline.mapping.config import MappingConfig
+from pipeline.mapping.occupancy import build_grid, write_map_server
+from pipeline.mapping.results_mcap import write_results_mcap
+from pipeline.mapping.scan_store import KeptScan, ScanStore
+from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_text,
+                              write_trajectory_csv, write_tum)
+from pipeline.plots import plot_errors, plot_map
+from pipeline.types import LandmarkObservation, OdometryStep, Trajectory
+
+FORMATS = ("tum", "kitti", "csv", "ply", "pcd", "occupancy", "g2o", "mcap", "landmarks", "plots")
+
+
+@dataclass
+class RunRecord:
+    """Everything the outputs are made from."""
+
+    steps: list[OdometryStep]
+    planar: bool  # the poses live in the plane (a 2D laser or a landmark log)
+    estimate_poses: np.ndarray | None = None  # (F, 4, 4) the estimator's poses (None: odometry is the estimate)
+    estimate_covariances: np.ndarray | None = None  # (F, 3, 3) planar covariance per pose
+    truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    landmarks: list[dict] = field(default_factory=list)
+    observations: list[tuple[int, int, LandmarkObservation]] = field(default_factory=list)  # (frame, landmark id, z)
+    nees: list[float] = field(default_factory=list)
+    nis: list[float] = field(default_factory=list)
+    scans: ScanStore | None = None
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def stamps(self) -> np.ndarray:
+        return np.array([s.stamp_ns for s in self.steps], dtype=np.int64)
+
+    def odometry(self) -> Trajectory:
+        return Trajectory(self.stamps, np.stack([s.T_odom_base for s in self.steps]), "odom")
+
+    def estimate(self) -> Trajectory:
+        poses = self.estimate_poses if self.estimate_poses is not None else np.stack([s.T_odom_base for s in self.steps])
+        return Trajectory(self.stamps, poses, "map")
+
+    def ground_truth(self) -> Trajectory | None:
+        if not self.truth:
+            return None
+        stamps, poses = zip(*self.truth)
+        return Trajectory(np.array(stamps), np.stack(poses), "map")
+
+
+def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, formats: Iterable[str] = FORMATS) -> list[Path]:
+    """Write the chosen outputs of ``record`` into ``folder``; returns the files written."""
+    formats = set(formats)
+    written: list[Path] = []
+    if not record.steps:
+        return written
+    estimate, odometry, truth = record.estimate(), record.odometry(), record.ground_truth()
+    if "tum" in formats:
+        written += [write_tum(folder / "trajectory.tum", estimate), write_tum(folder / "odometry.tum", odometry)]
+        written += [write_tum(folder / "ground_truth.tum", truth)] if truth is not None else []
+    if "kitti" in formats:
+        written += [write_kitti(folder / "trajectory.kitti", estimate), write_kitti(folder / "odometry.kitti", odometry)]
+        written += [write_kitti(folder / "ground_truth.kitti", truth)] if truth is not None else []
+    if "csv" in formats:
+        written.append(write_trajectory_csv(folder / "trajectory.csv", estimate, record.estimate_covariances))
+        if record.nees or record.nis:
+            written.append(_write_consistency(folder / "consistency.csv", record.nees, record.nis))
+    if "landmarks" in formats and record.landmarks:
+        written += write_landmarks(folder, record.landmarks)
+    poses = {i: T for i, T in enumerate(estimate.poses)}
+    cloud = grid = None
+    if record.scans is not None and record.scans.scans and formats & {"ply", "pcd", "mcap"}:
+        cloud = assemble(record.scans, poses, mapping.map_voxel_m)
+        written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
+    if record.scans is not None and record.scans.scans and formats & {"occupancy", "mcap"}:
+        grid = build_grid(record.scans, poses, mapping)
+        if grid is not None and "occupancy" in formats:
+            written += write_map_server(folder, grid)
+    if "g2o" in formats:
+        written.append(_write_graph(folder / "pose_graph.g2o", record, estimate))
+    if "mcap" in formats:
+        written.append(write_results_mcap(folder / "results.mcap", estimate, truth, record.landmarks, cloud, grid))
+    if "plots" in formats:
+        written += _plots(folder, record, estimate, odometry, truth)
+    return written
+
+
+def _write_graph(path: Path, record: RunRecord, estimate: Trajectory) -> Path:
+    if not record.planar:
+        return write_se3_graph(path, estimate.poses, record.steps)
+    planar = np.array([planar_from_pose(T) for T in estimate.poses])
+    landmarks = {lm["id"]: np.array([lm["x"], lm["y"]]) for lm in record.landmarks}
+    observations = [o for o in record.observations if o[1] in landmarks]
+    return write_planar_graph(path, planar, record.steps, observations, landmarks)
+
+
+def _write_consistency(path: Path, nees: list[float], nis: list[float]) -> Path:
+    """NEES per frame (when truth was given) and NIS per correction, one column each."""
+    rows = max(len(nees), len(nis))
+    lines = ["index,nees,nis"] + [f"{i},{nees[i] if i < len(nees) else ''},{nis[i] if i < len(nis) else ''}"
+                                  for i in range(rows)]
+    return write_text(path, "\n".join(lines) + "\n")
+
+
+def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
+           truth: Trajectory | None) -> list[Path]:
+    xy = lambda t: None if t is None else t.poses[:, :2, 3]  # noqa: E731
+    lms = record.landmarks
+    means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
+    covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
+    has_estimator = record.estimate_poses is not None
+    paths = [plot_map(folder / "trajectory.png", xy(estimate), xy(odometry) if has_estimator else None, xy(truth),
+                      means, covs)]
+    if truth is not None:
+        truth_at = dict(record.truth)
+        keep = [i for i, s in enumerate(record.stamps) if int(s) in truth_at]
+        if keep:
+            T_truth = np.stack([truth_at[int(record.stamps[i])] for i in keep])
+            times = (record.stamps[keep] - record.stamps[keep[0]]) / 1e9
+            curves = {"estimate": np.linalg.norm(estimate.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)}
+            if has_estimator:
+                curves["odometry only"] = np.linalg.norm(odometry.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)
+            paths.append(plot_errors(folder / "errors.png", times, curves))
+    return paths
+
+
+def save_record(folder: Path, record: RunRecord) -> list[Path]:
+    """``record.npz`` (steps, estimate, truth, observations, consistency), ``landmarks.json`` and
+    ``scans.npz`` (the kept points per frame): what ``load_record`` reads back."""
+    steps = record.steps
+    arrays = {
+        "stamps": record.stamps, "T_odom_base": np.stack([s.T_odom_base for s in steps]),
+        "T_delta": np.stack([s.T_delta for s in steps]), "covariance": np.stack([s.covariance for s in steps]),
+        "planar": np.array(record.planar), "nees": np.asarray(record.nees, float), "nis": np.asarray(record.nis, float),
+        "truth_stamps": np.array([t for t, _ in record.truth], dtype=np.int64),
+        "truth_poses": np.stack([T for _, T in record.truth]) if record.truth else np.zeros((0, 4, 4)),
+        "obs_frame": np.array([o[0] for o in record.observations], dtype=np.int64),
+        "obs_landmark": np.array([o[1] for o in record.observations], dtype=np.int64),
+        "obs_z": np.array([o[2].z for o in record.observations]).reshape(-1, 2),
+        "obs_R": np.array([o[2].R for o in record.observations]).reshape(-1, 2, 2),
+    }
+    if record.estimate_poses is not None:
+        arrays["estimate_poses"] = record.estimate_poses
+    if record.estimate_covariances is not None:
+        arrays["estimate_covariances"] = record.estimate_covariances
+    paths = [_save_npz(folder / "record.npz", arrays)]
+    if record.landmarks:
+        paths.append(write_json(folder / "landmarks.json", {"landmarks": record.landmarks}))
+    if record.scans is not None and record.scans.scans:
+        scans = record.scans.scans
+        paths.append(_save_npz(folder / "scans.npz", {
+            "index": np.array([s.index for s in scans]), "counts": np.array([len(s.points) for s in scans]),
+            "points": np.concatenate([s.points for s in scans]), "origins": np.stack([s.origin for s in scans]),
+            "planar": np.array([s.planar for s in scans]), "voxel_m": np.array(record.scans.voxel_m)}))
+    return paths
+
+
+def load_record(folder: Path) -> RunRecord:
+    """The record a run saved in ``folder`` (errors name the missing file)."""
+    path = folder / "record.npz"
+    if not path.is_file():
+        raise BadConfigError(f"{folder}: not a run folder of this version (no record.npz); run the log again with slamkit run")
+    with np.load(path) as data:
+        steps = [OdometryStep(i, int(t), T, D, C) for i, (t, T, D, C) in
+                 enumerate(zip(data["stamps"], data["T_odom_base"], data["T_delta"], data["covariance"]))]
+        record = RunRecord(steps, bool(data["planar"]), data["estimate_poses"] if "estimate_poses" in data else None,
+                           data["estimate_covariances"] if "estimate_covariances" in data else None,
+                           list(zip(data["truth_stamps"].tolist(), data["truth_poses"])), nees=data["nees"].tolist(),
+                           nis=data["nis"].tolist())
+        record.observations = [(int(f), int(j), LandmarkObservation(z, R)) for f, j, z, R in
+                               zip(data["obs_frame"], data["obs_landmark"], data["obs_z"], data["obs_R"])]
+    if (folder / "landmarks.json").is_file():
+        record.landmarks = json.loads((folder / "landmarks.json").read_text())["landmarks"]
+    if (folder / "metrics.json").is_file():
+        record.metrics = json.loads((folder / "metrics.json").read_text())
+    if (folder / "scans.npz").is_file():
+        with np.load(folder / "scans.npz") as data:
+            store = ScanStore(float(data["voxel_m"]))
+            starts = np.concatenate(([0], np.cumsum(data["counts"])))
+            store.scans = [KeptScan(int(i), data["points"][a:b], o, bool(p)) for i, a, b, o, p in
+                           zip(data["index"], starts[:-1], starts[1:], data["origins"], data["planar"])]
+        record.scans = store
+    return record
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return atomic_write_bytes(path, buffer.getvalue())
