@@ -17,6 +17,7 @@ from typing import Annotated, TypeVar
 import typer
 from rich.console import Console
 from rich.logging import RichHandler
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -175,6 +176,7 @@ def run_log(
     overrides: SetOption = None,
 ) -> None:
     """Run the pipeline over a log (MCAP or CARMEN) and write a run folder (runs/<log>-<time>/, runs/latest)."""
+    from pipeline.report import metric_rows
     from pipeline.runner import run
 
     cfg = _config(config, overrides, topic, skip_corrupt)
@@ -190,6 +192,10 @@ def run_log(
     console.print(summary, highlight=False)
     if "estimator" in m:
         console.print(_estimator_summary(m["estimator"]), highlight=False)
+    table = Table("figure", "value", title="run figures (report.md)", title_justify="left")
+    for label, value in metric_rows(m):
+        table.add_row(escape(label), value)
+    console.print(table)
     console.print(f"run folder: {result.folder}", highlight=False)
     if result.interrupted:
         err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed")
@@ -209,6 +215,37 @@ def _estimator_summary(e: dict) -> str:
     if "position_rmse_m" in e:
         text += f"; position RMSE {e['position_rmse_m']:.3f} m"
     return text
+
+
+@app.command("features")
+def extract_features(
+    log: Annotated[Path, typer.Argument(help="MCAP log")],
+    score: Annotated[bool, typer.Option("--score", help="Precision and recall against the log's true landmarks")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with the count of every frame)")] = False,
+    topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
+    config: ConfigOption = None,
+    overrides: SetOption = None,
+) -> None:
+    """Run the feature extractors over a log: counts per extractor and per frame; --score on a simulated log."""
+    import json
+
+    from pipeline.feature_survey import survey
+
+    result = survey(log, _config(config, overrides, topic), score,
+                    progress=lambda frames, total: _progress(frames, total, "features"))
+    if as_json:
+        console.print_json(json.dumps(result))
+        return
+    table = Table("extractor", "total", "per frame (min / mean / max)", "precision", "recall", "error RMS (m)",
+                  "normalized error variance", title=f"{result['frames']} frames of {result['primary_topic']}, "
+                  f"{result['extract_ms_per_frame']:.1f} ms per frame", title_justify="left")
+    for name, e in result["extractors"].items():
+        s = e.get("score", {})
+        table.add_row(name, str(e["total"]), f"{e['per_frame_min']} / {e['per_frame_mean']:.1f} / {e['per_frame_max']}",
+                      f"{s['precision']:.3f}" if s else "", f"{s['recall']:.3f}" if s else "",
+                      f"{s['error_rms_m']:.3f}" if "error_rms_m" in s else "",
+                      " / ".join(f"{v:.2f}" for v in s.get("normalized_error_variance", [])))
+    console.print(table)
 
 
 EXPORT_FILES = {"tum": ["trajectory.tum"], "kitti": ["trajectory.kitti"], "ply": ["map.ply"], "pcd": ["map.pcd"],

@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from backends.config import BackendConfig
+from features.config import FeaturesConfig
 from pipeline.errors import BadConfigError
 from pipeline.mapping.config import MappingConfig
 from pipeline.odometry.config import OdometryConfig
@@ -28,6 +29,7 @@ class SlamkitConfig(BaseModel):
 
     source: SourceConfig = Field(default_factory=SourceConfig, description="Reading the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
+    features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="Landmark extraction")
     backend: BackendConfig = Field(default_factory=BackendConfig, description="The estimator (EKF-SLAM)")
     mapping: MappingConfig = Field(default_factory=MappingConfig, description="Point-cloud map and occupancy grid")
 

@@ -166,6 +166,10 @@ class KissOdometry:
         self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
 
+    def deskewed_points_base(self) -> np.ndarray:
+        """The last frame's points at full resolution, deskewed and range-limited, in its reported base frame."""
+        return _transform(self._T_base_scan, self._deskewed)
+
     # -- the parts of a step ---------------------------------------------------------------------
     def _sweep_times(self, cloud: PointCloud) -> tuple[np.ndarray | None, int, int]:
         """Usable per-point times (or None, with the reason counted), the sweep's start and end ns."""
@@ -242,7 +246,7 @@ class KissOdometry:
             pose = self._registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
             self._threshold.update_model_deviation(invert_pose(initial) @ pose)
         self._map.update(frame_points, pose)
-        self._frame_points, self._pose_end = frame_points, pose
+        self._frame_points, self._deskewed, self._pose_end = frame_points, points, pose
         if self._last_end_ns is not None:
             self._last_period_ns = end_ns - self._last_end_ns
             self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
@@ -266,7 +270,8 @@ class KissOdometry:
         # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.
         covariance = _base_covariance(np.linalg.pinv(information + 1e-9 * np.eye(6)), T_bs)
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, deskew, guess)
-        self.last_points_base = _transform(invert_pose(T_odom_base) @ T_bs @ self._pose_end, self._frame_points)
+        self._T_base_scan = invert_pose(T_odom_base) @ T_bs @ self._pose_end  # the deskewed scan in the reported base
+        self.last_points_base = _transform(self._T_base_scan, self._frame_points)
         self.sensor_origin_base = T_bs[:3, 3].copy()
         self._last_reported = T_odom_base
         self._index += 1

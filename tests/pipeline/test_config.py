@@ -31,7 +31,7 @@ def test_unknown_key_names_key_and_valid_keys(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: min_range_m"):
         load_config(None, ["odometry.voxel_size=1"])
-    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry, backend, mapping\)"):
+    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry, features, backend, mapping\)"):
         load_config(None, ["mapper.resolution=1"])
 
 

@@ -1,0 +1,208 @@
+"""Poles and tree trunks in 3D point clouds: vertical clusters fitted with circles.
+
+Steps (all vectorized over the points of a frame): the ground height per 2 m cell (the lowest
+point below 1 m, else the base plane), a band of heights above it where trunks stand below the
+crowns, clusters of that band on a 0.1 m grid (connected cells), then per cluster a test of shape
+(tall enough, narrow enough, enough points) and a least-squares circle fit to its points seen from
+above. The circle's centre is the landmark (its covariance from the fit's Jacobian, plus a small floor
+for what a fit does not see), the radius is the signature. Written by hand: Open3D and PCL-style libraries segment planes and clusters but
+have no trunk detector; the circle fit is a few lines of Gauss-Newton.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy import ndimage
+
+from features.base import register
+from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
+
+
+class PoleConfig(BaseModel):
+    """Pole and trunk detection in 3D clouds."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_range_m: float = Field(30.0, gt=0, description="Only points nearer than this (in the plane) are searched")
+    band_low_m: float = Field(0.5, description="Lowest height above the ground of the trunk band")
+    band_high_m: float = Field(2.4, description="Highest height above the ground of the trunk band (below the crowns)")
+    cell_m: float = Field(0.1, gt=0, description="Cell size of the clustering grid")
+    min_points: int = Field(8, ge=3, description="Fewest points of a cluster")
+    min_vertical_extent_m: float = Field(1.0, gt=0, description="A cluster must span at least this height")
+    max_width_m: float = Field(1.2, gt=0, description="A cluster wider than this is not a trunk (a wall, a car)")
+    min_radius_m: float = Field(0.04, gt=0, description="Smallest fitted radius accepted")
+    max_radius_m: float = Field(0.6, gt=0, description="Largest fitted radius accepted")
+    min_arc_width_m: float = Field(0.1, gt=0, description="The visible arc must be at least this wide across the line of sight")
+    max_fit_rms_m: float = Field(0.06, gt=0, description="Largest RMS distance of the points to the fitted circle")
+    point_sigma_m: float = Field(0.03, gt=0, description="Standard deviation of a point's distance to its trunk's circle")
+    radius_prior_m: tuple[float, float] = Field((0.25, 0.15), description="Mean and standard deviation of trunk radii")
+    position_floor_m: float = Field(
+        0.035, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
+    far_start_m: float = Field(17.5, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
+    far_radial_sigma_per_m: float = Field(
+        0.0125, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
+
+
+_GROUND_CELL_M = 2.0
+_GROUND_MAX_Z_M = 1.0  # only points lower than this (base frame) can be ground
+
+
+def fit_circle(xy: np.ndarray, point_sigma: float, radius_prior: tuple[float, float] | None = None,
+               iterations: int = 10) -> tuple[np.ndarray, float, np.ndarray, float]:
+    """Centre, radius, the 3x3 covariance of (cx, cy, r) and the RMS residual of a circle through ``xy``.
+
+    Gauss-Newton on the geometric distances (each with ``point_sigma``), started from the algebraic
+    (Kasa) fit. A far trunk shows a few points of its near side, which fix its near surface well
+    but its radius, and so its centre, badly: ``radius_prior`` (mean, sigma) adds the weak knowledge
+    of how thick trunks are, and the covariance, (J^T W J)^-1, carries it.
+    """
+    A = np.column_stack((2 * xy, np.ones(len(xy))))
+    b = (xy ** 2).sum(axis=1)
+    (cx, cy, c), *_ = np.linalg.lstsq(A, b, rcond=None)
+    radius = float(np.sqrt(max(c + cx * cx + cy * cy, 1e-12)))
+    if radius_prior is not None and not radius_prior[0] / 4 < radius < 4 * radius_prior[0]:
+        radius = radius_prior[0]  # the algebraic fit of a short, flat arc: start from a typical trunk
+    # Start behind the visible arc: from a flat arc Gauss-Newton can as well reach the mirror
+    # circle in front of it, on the sensor's side, which no trunk can be.
+    params = np.array([*(xy.mean(axis=0) + radius * _away_from_sensor(xy)), radius])
+
+    def system(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = xy - p[:2]
+        dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        residual = (dist - p[2]) / point_sigma
+        J = np.column_stack((-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(xy)))) / point_sigma
+        if radius_prior is not None:
+            residual = np.append(residual, (p[2] - radius_prior[0]) / radius_prior[1])
+            J = np.vstack((J, [0.0, 0.0, 1.0 / radius_prior[1]]))
+        return residual, J
+
+    for _ in range(iterations):
+        residual, J = system(params)
+        step, *_ = np.linalg.lstsq(J, -residual, rcond=None)
+        params += step
+        if np.abs(step).max() < 1e-6:
+            break
+    residual, J = system(params)
+    geometric = residual[:len(xy)] * point_sigma
+    return params[:2], float(params[2]), np.linalg.pinv(J.T @ J), float(np.sqrt(np.mean(geometric ** 2)))
+
+
+def _away_from_sensor(xy: np.ndarray) -> np.ndarray:
+    """The unit direction from the sensor (the origin) to the points' centroid."""
+    centroid = xy.mean(axis=0)
+    return centroid / max(float(np.linalg.norm(centroid)), 1e-9)
+
+
+def base_points(frame: SensorFrame) -> np.ndarray:
+    """The frame's points in its base frame."""
+    cloud = frame.data
+    assert isinstance(cloud, PointCloud)
+    T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
+    return cloud.points_xyz @ T[:3, :3].T + T[:3, 3]
+
+
+def ground_height(points: np.ndarray) -> np.ndarray:
+    """Per point, the ground under it: the lowest low point of its 2 m cell (0 where there is none)."""
+    cells = np.floor(points[:, :2] / _GROUND_CELL_M).astype(np.int64)
+    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    lowest = np.full(len(keys), np.inf)
+    low = points[:, 2] < _GROUND_MAX_Z_M
+    np.minimum.at(lowest, inverse[low], points[low, 2])
+    lowest[~np.isfinite(lowest)] = 0.0
+    return lowest[inverse]
+
+
+@register("poles")
+class PoleExtractor:
+    """Vertical clusters fitted with circles: their centres as landmarks, radii as signatures."""
+
+    name = "poles"
+    kinds = (SensorKind.LIDAR,)
+
+    def __init__(self, config: PoleConfig) -> None:
+        self.config = config
+
+    def extract(self, frame: SensorFrame) -> list[LandmarkObservation]:
+        return self.extract_points(base_points(frame))
+
+    def extract_points(self, points: np.ndarray) -> list[LandmarkObservation]:
+        """Observations from points already in the base frame (the odometry's deskewed ones)."""
+        cfg = self.config
+        if len(points) == 0:
+            return []
+        points = points[np.hypot(points[:, 0], points[:, 1]) < cfg.max_range_m]
+        if len(points) == 0:
+            return []
+        height = points[:, 2] - ground_height(points)
+        band = points[(height > cfg.band_low_m) & (height < cfg.band_high_m)]
+        if len(band) < cfg.min_points:
+            return []
+        cell = np.floor(band[:, :2] / cfg.cell_m).astype(np.int64)
+        lo = cell.min(axis=0)
+        cell -= lo
+        shape = cell.max(axis=0) + 1
+        image = np.zeros(shape, dtype=bool)
+        image[cell[:, 0], cell[:, 1]] = True
+        labels, count = ndimage.label(image, structure=np.ones((3, 3)))
+        point_label = labels[cell[:, 0], cell[:, 1]] - 1
+        sizes = np.bincount(point_label, minlength=count)
+        z_min = np.full(count, np.inf)
+        z_max = np.full(count, -np.inf)
+        np.minimum.at(z_min, point_label, band[:, 2])
+        np.maximum.at(z_max, point_label, band[:, 2])
+        slices = ndimage.find_objects(labels)
+        observations = []
+        for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)):
+            rows, cols = slices[k]
+            if max(rows.stop - rows.start, cols.stop - cols.start) * cfg.cell_m > cfg.max_width_m:
+                continue
+            observation = self._fit(band[point_label == k, :2])
+            if observation is not None:
+                observations.append(observation)
+        return observations
+
+    def visible(self, points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """Which true trunks (centres (N, 2) and radii in the base frame) this frame's points show well
+        enough to be found: in range, with ``min_points`` band points on them spanning ``min_arc_width_m``."""
+        cfg = self.config
+        near = np.hypot(centres[:, 0], centres[:, 1]) < cfg.max_range_m
+        height = points[:, 2] - ground_height(points)
+        band = points[(height > cfg.band_low_m) & (height < cfg.band_high_m), :2]
+        seen = np.zeros(len(centres), dtype=bool)
+        for j in np.flatnonzero(near):
+            on = band[np.hypot(*(band - centres[j]).T) < radii[j] + 0.05]
+            if len(on) >= cfg.min_points:
+                across = np.array([-1.0, 1.0]) * _away_from_sensor(on)[::-1]
+                seen[j] = np.ptp(on @ across) >= cfg.min_arc_width_m
+        return seen
+
+    def _fit(self, xy: np.ndarray) -> LandmarkObservation | None:
+        cfg = self.config
+        across = np.array([-1.0, 1.0]) * _away_from_sensor(xy)[::-1]
+        if np.ptp(xy @ across) < cfg.min_arc_width_m:  # one column of points: no circle to fit
+            return None
+        centroid = xy.mean(axis=0)
+        centre, radius, cov, rms = fit_circle(xy, cfg.point_sigma_m, cfg.radius_prior_m)
+        if np.linalg.norm(centre) < np.linalg.norm(centroid) or radius < cfg.min_radius_m:
+            # A far, flat arc whose noise bends it the wrong way: the free fit lands in front of the
+            # points with a tiny radius. Fix the radius at the prior's mean instead; its spread
+            # then becomes the centre's uncertainty along the line of sight.
+            centre, radius, cov, rms = fit_circle(xy, cfg.point_sigma_m, (cfg.radius_prior_m[0], 1e-3))
+            ray = centre / max(float(np.linalg.norm(centre)), 1e-9)
+            cov[:2, :2] += cfg.radius_prior_m[1] ** 2 * np.outer(ray, ray)
+            cov[2, 2] = cfg.radius_prior_m[1] ** 2
+        if not (cfg.min_radius_m <= radius <= cfg.max_radius_m) or rms > cfg.max_fit_rms_m:
+            return None
+        if np.linalg.norm(centre - centroid) > 2 * radius + cfg.cell_m:  # a fit far from its points
+            return None
+        if np.linalg.norm(centre) < np.linalg.norm(centroid):  # the centre of a seen surface lies behind it
+            return None
+        # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): beyond ~17 m the visible arc
+        # spans two or three columns, the fitted radius comes out short and the centre near; the
+        # fit's own covariance does not see that bias, so it is added as variance along the ray.
+        ray = centre / max(float(np.linalg.norm(centre)), 1e-9)
+        far = cfg.far_radial_sigma_per_m * max(0.0, float(np.linalg.norm(centre)) - cfg.far_start_m)
+        R = cov[:2, :2] + np.eye(2) * cfg.position_floor_m ** 2 + far ** 2 * np.outer(ray, ray)
+        return LandmarkObservation(centre, R, signature=radius, signature_variance=float(cov[2, 2]))

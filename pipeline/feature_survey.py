@@ -1,0 +1,68 @@
+"""``slamkit features LOG``: the extractors over a whole log, counted per extractor and per frame,
+and with ``score`` scored against the log's true landmarks (simulated logs)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from features.scoring import Score
+from pipeline.config import SlamkitConfig
+from pipeline.errors import BadConfigError, BadLogError
+from pipeline.feature_stage import FeatureStage
+from pipeline.odometry.kiss import KissOdometry
+from pipeline.sources import open_source
+from pipeline.sources.truth_landmarks import read_true_landmarks
+from pipeline.types import SensorKind
+
+
+def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
+           progress: Callable[[Iterator, int | None], Iterator] | None = None) -> dict:
+    """Counts per extractor (total and per frame), seconds per frame, and scores when asked."""
+    log_path = Path(log_path)
+    source = open_source(log_path, config.source)
+    if source.kind is SensorKind.LANDMARKS:
+        raise BadConfigError(f"{log_path}: a landmark log has its features extracted already")
+    stage = FeatureStage(config.features)
+    usable = [e.name for e in stage.extractors if source.kind in e.kinds]
+    if not usable:
+        raise BadConfigError(f"{source.primary_topic} is a {source.kind.value} topic; none of the extractors "
+                             f"{', '.join(config.features.extractors)} reads it")
+    truth = read_true_landmarks(log_path) if score else None
+    if score and truth is None:
+        raise BadLogError(f"{log_path}: --score needs the true landmarks of a simulated log (attachment landmarks.json)")
+    odometry = KissOdometry(config.odometry) if source.kind is SensorKind.LIDAR else None
+    counts: dict[str, list[int]] = {name: [] for name in usable}
+    scores = {name: Score() for name in usable}
+    seconds = 0.0
+    frames = iter(source) if progress is None else progress(iter(source), source.frame_count)
+    for frame in frames:
+        if odometry is not None:
+            odometry.step(frame)
+        started = time.perf_counter()
+        found = stage.observe(frame, odometry)
+        seconds += time.perf_counter() - started
+        for name, observations in found.items():
+            counts[name].append(len(observations))
+        if truth is not None and frame.ground_truth is not None:
+            in_base = truth.in_base(frame.ground_truth.T)
+            deskewed = stage.deskewed(frame, odometry)
+            for name, observations in found.items():
+                visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii)
+                if visible is not None:
+                    scores[name].add(observations, in_base[:, :2], visible)
+    frames_seen = max((len(c) for c in counts.values()), default=0)
+    out: dict = {"log": str(log_path), "primary_topic": source.primary_topic, "frames": frames_seen,
+                 "extract_ms_per_frame": 1000 * seconds / max(frames_seen, 1), "extractors": {}}
+    for name, per_frame in counts.items():
+        array = np.array(per_frame)
+        entry = {"total": int(array.sum()), "per_frame_mean": float(array.mean()) if len(array) else 0.0,
+                 "per_frame_min": int(array.min()) if len(array) else 0, "per_frame_max": int(array.max()) if len(array) else 0,
+                 "per_frame": per_frame}
+        if truth is not None:
+            entry["score"] = scores[name].summary()
+        out["extractors"][name] = entry
+    return out

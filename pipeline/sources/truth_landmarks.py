@@ -1,0 +1,50 @@
+"""The true landmarks a simulated log carries (attachment ``landmarks.json``, schema ``slamkit.landmarks/1``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from pipeline.errors import BadLogError
+
+SCHEMA = "slamkit.landmarks/1"
+
+
+@dataclass(frozen=True)
+class TrueLandmarks:
+    """Landmarks in the ground truth's frame: ids, kinds, positions (N, 3), radii (N,)."""
+
+    ids: np.ndarray
+    kinds: list[str]
+    positions: np.ndarray
+    radii: np.ndarray
+
+    def in_base(self, T_world_base: np.ndarray) -> np.ndarray:
+        """Positions (N, 3) in the base frame of a ground-truth pose."""
+        return (self.positions - T_world_base[:3, 3]) @ T_world_base[:3, :3]
+
+
+def read_true_landmarks(path: str | Path) -> TrueLandmarks | None:
+    """The log's true landmarks, or None when it has none (a real recording)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as stream:
+            for attachment in make_reader(stream).iter_attachments():
+                if attachment.name == "landmarks.json":
+                    data = json.loads(attachment.data)
+                    break
+            else:
+                return None
+    except (McapError, OSError, ValueError) as exc:
+        raise BadLogError(f"{path}: cannot read the landmarks attachment: {exc}") from exc
+    if data.get("schema") != SCHEMA:
+        raise BadLogError(f"{path}: landmarks.json has schema {data.get('schema')!r}, expected {SCHEMA!r}")
+    items = data["landmarks"]
+    return TrueLandmarks(np.array([i["id"] for i in items], dtype=np.int64), [i["kind"] for i in items],
+                         np.array([i["position"] for i in items], dtype=np.float64).reshape(-1, 3),
+                         np.array([i.get("radius", 0.0) for i in items], dtype=np.float64))

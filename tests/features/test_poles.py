@@ -1,0 +1,59 @@
+"""Pole and trunk detection: the circle fit, and precision/recall/R on a simulated park."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from features.poles import PoleConfig, PoleExtractor, fit_circle
+from pipeline.config import SlamkitConfig
+from pipeline.feature_survey import survey
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+
+
+def test_circle_fit_recovers_a_partial_arc_with_an_honest_covariance() -> None:
+    rng = np.random.default_rng(0)
+    centre, radius, sigma = np.array([12.0, 3.0]), 0.3, 0.01
+    errors = []
+    for _ in range(300):
+        angles = np.linspace(np.pi - 1.2, np.pi + 1.2, 25) + np.arctan2(3.0, 12.0)  # the side facing the sensor
+        xy = centre + radius * np.column_stack((np.cos(angles), np.sin(angles))) + rng.normal(0, sigma, (25, 2))
+        c, r, cov, rms = fit_circle(xy, sigma)
+        errors.append(np.linalg.solve(np.linalg.cholesky(cov[:2, :2]), c - centre))
+        assert abs(r - radius) < 0.05 and rms < 3 * sigma
+    assert 0.7 < np.var(errors) < 1.4  # unit variance: the covariance is the fit's real spread
+
+
+def test_a_wall_and_a_single_column_are_not_trunks() -> None:
+    rng = np.random.default_rng(1)
+    wall = np.column_stack((np.full(400, 8.0) + rng.normal(0, 0.01, 400), rng.uniform(-3, 3, 400), rng.uniform(0, 2.5, 400)))
+    column = np.column_stack((np.full(30, 15.0), np.full(30, 2.0), np.linspace(0.6, 2.3, 30)))
+    ground = np.column_stack((rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.normal(0, 0.01, 3000)))
+    extractor = PoleExtractor(PoleConfig())
+    assert extractor.extract_points(np.vstack((wall, column, ground))) == []
+
+
+def test_trunk_of_points_is_found_with_its_radius() -> None:
+    rng = np.random.default_rng(2)
+    angles = rng.uniform(np.pi / 2, 3 * np.pi / 2, 300)  # the near half of a trunk at (10, 0)
+    trunk = np.column_stack((10 + 0.25 * np.cos(angles), 0.25 * np.sin(angles), rng.uniform(0, 3, 300)))
+    ground = np.column_stack((rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.normal(0, 0.01, 3000)))
+    [obs] = PoleExtractor(PoleConfig()).extract_points(np.vstack((trunk, ground)))
+    np.testing.assert_allclose(obs.z, [10.0, 0.0], atol=0.03)
+    assert abs(obs.signature - 0.25) < 0.03 and obs.R[0, 0] < 0.01
+
+
+@pytest.mark.timeout(300)
+def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
+    """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m; the full 20 s
+    figures are in the issue's note (``slamkit features park.mcap --score``)."""
+    log = tmp_path / "park.mcap"
+    simulate(SimulationConfig(world="park", duration_s=6.0, seed=0), log)
+    config = SlamkitConfig()
+    config.source.primary_topic = "/lidar/points"
+    score = survey(log, config, score=True)["extractors"]["poles"]["score"]
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
+    assert all(0.7 < v < 1.3 for v in score["normalized_error_variance"]), score
