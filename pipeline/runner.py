@@ -17,11 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from backends.config import BackendConfig
 from backends.ekf_backend import EkfSlamBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import evaluate, kitti_drift
-from pipeline.geometry import invert_pose, planar_pose
+from pipeline.feature_stage import FeatureStage
+from pipeline.geometry import invert_pose, planar_from_pose, planar_pose
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
 from pipeline.mapping.scan_store import ScanStore
@@ -86,10 +88,10 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     odometry: KissOdometry | LaserOdometry | ControlIntegrator
     if source.kind is SensorKind.LANDMARKS:
         odometry = ControlIntegrator()
-    elif backend == "ekf":
+    elif backend == "ekf" and source.kind is not SensorKind.LIDAR:
         raise BadConfigError(f"--backend ekf needs landmark observations; {source.primary_topic} is a "
                              f"{source.kind.value} topic and landmark extraction from it is not built yet "
-                             "(run a landmark log such as victoria_park.txt, or --backend none)")
+                             "(run a LiDAR log, a landmark log such as victoria_park.txt, or --backend none)")
     elif source.kind is SensorKind.LIDAR:
         odometry = KissOdometry(config.odometry)
     elif source.kind is SensorKind.SCAN:
@@ -101,9 +103,12 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     result = RunResult(folder, planar=source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         result.scans = ScanStore(config.mapping.frame_voxel_m)
+    features = None
     if backend == "ekf":
         known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
-        result.estimator = EkfSlamBackend(config.backend, known_correspondence=known)
+        result.estimator = EkfSlamBackend(_backend_config(config, source.kind), known_correspondence=known)
+        if source.kind is SensorKind.LIDAR:
+            features = FeatureStage(config.features)
     write_text(folder / "config.yaml", config_as_yaml(config))
     frames: Iterator = iter(source)
     if progress is not None:
@@ -121,8 +126,13 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
                                              frame.scanned, frame.ground_truth)
                 if frame.ground_truth is not None:
                     result.truth.append((step.stamp_ns, planar_pose(*frame.ground_truth)))
-            elif frame.ground_truth is not None and frame.T_base_sensor is not None:
-                result.truth.append((step.stamp_ns, frame.ground_truth.T))
+            else:
+                if frame.ground_truth is not None and frame.T_base_sensor is not None:
+                    result.truth.append((step.stamp_ns, frame.ground_truth.T))
+                if features is not None and result.estimator is not None:
+                    observations = tuple(o for found in features.observe(frame, odometry).values() for o in found)
+                    result.estimator.process(len(result.steps) - 1, step.stamp_ns, step, observations, True,
+                                             _truth_in_odometry_frame(result.truth, frame))
     except KeyboardInterrupt:
         result.interrupted = "interrupted by the user"
     except SlamkitError as exc:
@@ -139,11 +149,33 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         result.metrics["estimator"] = result.estimator.metrics()
         estimate = [(p.stamp_ns, planar_pose(*p.pose)) for p in result.estimator.trajectory]
         if estimate and result.truth:
-            result.metrics["estimator"].update(_estimate_errors(estimate, result.truth))
+            origin = invert_pose(result.truth[0][1])
+            truth_here = [(stamp, origin @ T) for stamp, T in result.truth]
+            result.metrics["estimator"].update(_estimate_errors(estimate, truth_here))
     _write(result, config)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
     return result
+
+
+def _backend_config(config: SlamkitConfig, kind: SensorKind) -> BackendConfig:
+    """The backend's config; for a spinning LiDAR the view where landmarks are expected is all
+    around, out to a little short of the pole extractor's range, unless the user said otherwise."""
+    backend = config.backend
+    if kind is SensorKind.LIDAR:
+        given = backend.model_fields_set
+        changes = {"view_fov_deg": 360.0} if "view_fov_deg" not in given else {}
+        if "view_range_m" not in given:
+            changes["view_range_m"] = 0.8 * config.features.poles.max_range_m
+        backend = backend.model_copy(update=changes)
+    return backend
+
+
+def _truth_in_odometry_frame(truth: list[tuple[int, np.ndarray]], frame: SensorFrame) -> np.ndarray | None:
+    """The frame's true planar pose in the frame the estimator starts in (the base at the first truth)."""
+    if frame.ground_truth is None or not truth:
+        return None
+    return planar_from_pose(invert_pose(truth[0][1]) @ frame.ground_truth.T)
 
 
 class ControlIntegrator:

@@ -151,7 +151,10 @@ class KissOdometry:
         self._registration = get_registration(kiss)
         self._threshold = get_threshold_estimator(kiss)
         self._map = get_voxel_hash_map(kiss)
-        self._sigma = config.residual_sigma_m or 0.3 * self.voxel_size
+        # 1.2 voxel sizes: the information counts every point as independent, which they are not;
+        # on the simulated park (64 x 1024, 20 s) this makes the yaw standard deviation match the
+        # steps' real errors (0.3 voxel sizes understated them 4.5 times).
+        self._sigma = config.residual_sigma_m or 1.2 * self.voxel_size
         self._odometry = _OdometryHistory()
         self._gyro = _GyroHistory()
         self._last_pose = np.eye(4)  # of the sensor at its last sweep end, in the first sweep's frame
