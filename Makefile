@@ -24,11 +24,13 @@ system-deps:
 		exit 1; \
 	fi
 
+# The whole chain: read the embedded sample, simulate a park drive with exact truth, run odometry +
+# trunk extraction + EKF-SLAM on it (run folder in runs/latest), and evaluate the result with evo.
 demo: setup
-	$(VENV)/bin/slamkit info data/sample.mcap --frames --topic /lidar/points
-	$(VENV)/bin/slamkit simulate --world park --duration 10 --seed 0 --out runs/demo/park.mcap --plot runs/demo/park.png
-	$(VENV)/bin/slamkit info runs/demo/park.mcap
-	$(VENV)/bin/slamkit run runs/demo/park.mcap --out runs
+	$(VENV)/bin/slamkit info data/sample.mcap
+	$(VENV)/bin/slamkit simulate --world park --duration 10 --seed 0 --sensors lidar,imu,odometry --out runs/demo/park.mcap --plot runs/demo/park.png
+	$(VENV)/bin/slamkit run runs/demo/park.mcap --backend ekf --out runs
+	$(VENV)/bin/slamkit eval runs/latest/trajectory.tum runs/latest/ground_truth.tum
 
 test: setup
 	$(PY) -m pytest
@@ -37,6 +39,7 @@ bench: setup
 	$(PY) benchmarks/ingest.py
 	$(PY) benchmarks/simulate.py
 	$(PY) benchmarks/odometry.py
+	$(PY) benchmarks/ekf.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

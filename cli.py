@@ -204,7 +204,11 @@ def run_log(
 
 def _estimator_summary(e: dict) -> str:
     """One line on the estimator: map size, association quality, consistency."""
-    text = f"EKF-SLAM ({e['association']} correspondence): {e['landmarks']} landmarks ({e['confirmed_landmarks']} confirmed)"
+    if e.get("mode") == "localization":
+        text = (f"EKF localization ({e['association']} correspondence) on a map of {e['map_landmarks']} landmarks: "
+                f"{e['corrections']} corrections, {e['rejected_observations']} observations unmatched")
+    else:
+        text = f"EKF-SLAM ({e['association']} correspondence): {e['landmarks']} landmarks ({e['confirmed_landmarks']} confirmed)"
     if "association_precision" in e:
         text += (f"; association precision {e['association_precision']:.3f}, recall {e['association_recall']:.3f} "
                  f"against the log's ids ({e['true_landmarks']} landmarks)")
@@ -294,14 +298,14 @@ def evaluate_trajectory(
     align: Annotated[str, typer.Option("--align", help="se3, sim3, origin or none")] = "se3",
     max_diff: Annotated[float, typer.Option("--max-diff", help="Largest timestamp difference to pair poses (s)")] = 0.01,
     rpe_delta: Annotated[float, typer.Option("--delta", help="RPE step")] = 1.0,
-    rpe_unit: Annotated[str, typer.Option("--delta-unit", help="RPE step unit: frames or m")] = "frames",
+    rpe_unit: Annotated[str, typer.Option("--delta-unit", help="RPE step unit: frames, m or s")] = "frames",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON")] = False,
 ) -> None:
     """APE and RPE (evo's metrics) and the KITTI devkit drift of an estimate against a reference."""
     from pipeline.evaluation import EvaluationOptions, evaluate
 
     choices = {"--format": (file_format, ("auto", "tum", "kitti")), "--align": (align, ("se3", "sim3", "origin", "none")),
-               "--delta-unit": (rpe_unit, ("frames", "m"))}
+               "--delta-unit": (rpe_unit, ("frames", "m", "s"))}
     for flag, (value, allowed) in choices.items():
         if value not in allowed:
             raise BadConfigError(f"{flag} {value}: choose one of {', '.join(allowed)}")

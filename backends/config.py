@@ -12,6 +12,7 @@ class BackendConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping (EKF localization)")
     control_covariance_scale: float = Field(
         1.0, gt=0, description="Multiply every control covariance by this (logs that understate their odometry noise)")
     observation_covariance_scale: float = Field(

@@ -174,6 +174,10 @@ class EkfSlamBackend:
                 if ripe is not None:
                     new.append((obs, ripe))
         for obs, candidate in new:  # after the corrections, so new landmarks start from the corrected pose
+            if not self.known and self._overlaps_a_landmark(obs):
+                self.discarded += 1 if candidate is None else candidate.hits
+                self.observation_log.append((obs.landmark_id, None))
+                continue
             j = self.filter.add_landmark(obs.z, obs.R)
             record = LandmarkRecord(self._next_key, index, log_id=obs.landmark_id if self.known else None)
             self._next_key += 1
@@ -188,6 +192,16 @@ class EkfSlamBackend:
         for candidate in self.candidates.expire(index):
             self._drop_candidate(candidate)
         return seen
+
+    def _overlaps_a_landmark(self, obs: LandmarkObservation) -> bool:
+        """Whether a landmark with a signature (a radius) would overlap a mapped one: two trunks
+        cannot stand inside each other, so such an observation is of the mapped one, seen badly."""
+        if not self.config.use_signature or obs.signature is None or self.filter.n_landmarks == 0:
+            return False
+        mean, _, _ = point_landmark.inverse(self.filter.pose, obs.z)
+        distance = np.linalg.norm(self.filter.landmarks() - mean, axis=1)
+        radii = np.array([r.signature if r.signature is not None else 0.0 for r in self.records])
+        return bool(np.any(distance < radii + obs.signature))
 
     def _offer_candidate(self, index: int, obs: LandmarkObservation) -> Candidate | None:
         """An ambiguous observation goes to the candidate buffer, in the world frame."""

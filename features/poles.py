@@ -39,6 +39,7 @@ class PoleConfig(BaseModel):
     radius_prior_m: tuple[float, float] = Field((0.25, 0.15), description="Mean and standard deviation of trunk radii")
     position_floor_m: float = Field(
         0.035, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
+    radius_floor_m: float = Field(0.02, ge=0, description="Standard deviation added to the fitted radius's")
     far_start_m: float = Field(17.5, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
     far_radial_sigma_per_m: float = Field(
         0.0125, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
@@ -205,4 +206,6 @@ class PoleExtractor:
         ray = centre / max(float(np.linalg.norm(centre)), 1e-9)
         far = cfg.far_radial_sigma_per_m * max(0.0, float(np.linalg.norm(centre)) - cfg.far_start_m)
         R = cov[:2, :2] + np.eye(2) * cfg.position_floor_m ** 2 + far ** 2 * np.outer(ray, ray)
-        return LandmarkObservation(centre, R, signature=radius, signature_variance=float(cov[2, 2]))
+        # The radius shares the far bias (it is what makes the centre near) and a floor for the facets.
+        signature_variance = float(cov[2, 2]) + cfg.radius_floor_m ** 2 + far ** 2
+        return LandmarkObservation(centre, R, signature=radius, signature_variance=signature_variance)

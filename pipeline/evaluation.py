@@ -71,6 +71,42 @@ def kitti_drift(poses: np.ndarray, reference: np.ndarray, step: int = 10,
     return 100 * float(np.mean(t_errors)), float(np.mean(r_errors)), len(t_errors)
 
 
+def rpe_by_seconds(est: np.ndarray, ref: np.ndarray, stamps_s: np.ndarray, delta_s: float) -> dict[str, float]:
+    """RPE (translation) over pose pairs ``delta_s`` apart: evo's definition, |trans((Q_i^-1 Q_j)^-1 (P_i^-1 P_j))|,
+    with j the first pose at least ``delta_s`` after i and the next pair starting at j (evo's
+    consecutive pairs, ``all_pairs=False``). Written here because evo's RPE has no time unit (its
+    FilterException: "unsupported delta unit: Unit.seconds"); the statistics carry evo's names."""
+    pairs, i = [], 0
+    while True:
+        j = int(np.searchsorted(stamps_s, stamps_s[i] + delta_s - 1e-9))
+        if j >= len(stamps_s):
+            break
+        pairs.append((i, j))
+        i = j
+    if not pairs:
+        return {"error": f"no pose pairs {delta_s} s apart"}
+    i, j = (np.array(p) for p in zip(*pairs))
+    inv = np.linalg.inv
+    errors = np.linalg.norm((inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j]))[:, :3, 3], axis=1)
+    return {"rmse": float(np.sqrt(np.mean(errors ** 2))), "mean": float(errors.mean()), "median": float(np.median(errors)),
+            "std": float(errors.std()), "min": float(errors.min()), "max": float(errors.max()), "sse": float(errors @ errors)}
+
+
+def landmark_map_errors(estimated: np.ndarray, true: np.ndarray, radius: float = 1.0) -> dict:
+    """A landmark map (N, 2) against the true landmarks (M, 2) in the same frame: each estimate goes
+    to its nearest true landmark within ``radius``; duplicates are extra estimates of one landmark,
+    spurious ones have no true landmark near."""
+    if len(estimated) == 0 or len(true) == 0:
+        return {}
+    distance = np.linalg.norm(estimated[:, None, :] - true[None, :, :], axis=2)
+    nearest = distance.argmin(axis=1)
+    near = distance[np.arange(len(estimated)), nearest] <= radius
+    matched, counts = np.unique(nearest[near], return_counts=True)
+    errors = distance[np.arange(len(estimated)), nearest][near]
+    return {"mapped_true_landmarks": int(len(matched)), "duplicates": int((counts - 1).sum()),
+            "spurious": int((~near).sum()), "landmark_rms_m": float(np.sqrt(np.mean(errors ** 2))) if errors.size else None}
+
+
 @dataclass(frozen=True)
 class EvaluationOptions:
     """How ``slamkit eval`` compares an estimate with a reference."""
@@ -79,7 +115,7 @@ class EvaluationOptions:
     align: str = "se3"  # se3, sim3, origin or none
     max_difference_s: float = 0.01  # timestamp association (TUM)
     rpe_delta: float = 1.0
-    rpe_unit: str = "frames"  # frames or m
+    rpe_unit: str = "frames"  # frames, m or s
 
 
 def _read_mcap_topic(path: Path, topic: str) -> Any:
@@ -174,13 +210,19 @@ def evaluate(estimate: str | Path, reference: str | Path, options: EvaluationOpt
         raise BadDataError(f"cannot align {estimate} to {reference} ({options.align}): {exc}") from exc
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
-    unit = Unit.frames if options.rpe_unit == "frames" else Unit.meters
-    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=options.rpe_delta, delta_unit=unit, all_pairs=False)
-    try:
-        rpe.process_data((ref, est))
-        rpe_stats = rpe.get_all_statistics()
-    except metrics.MetricsException as exc:
-        rpe_stats = {"error": str(exc)}
+    if options.rpe_unit == "s":
+        if not isinstance(est, PoseTrajectory3D):
+            raise BadDataError(f"{estimate}: RPE by seconds needs timestamps; KITTI files have none (use frames or m)")
+        rpe_stats = rpe_by_seconds(np.array(est.poses_se3), np.array(ref.poses_se3), np.asarray(ref.timestamps),
+                                   options.rpe_delta)
+    else:
+        unit = Unit.frames if options.rpe_unit == "frames" else Unit.meters
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=options.rpe_delta, delta_unit=unit, all_pairs=False)
+        try:
+            rpe.process_data((ref, est))
+            rpe_stats = rpe.get_all_statistics()
+        except metrics.MetricsException as exc:
+            rpe_stats = {"error": str(exc)}
     kitti_t, kitti_r, segments = kitti_drift(np.array(est.poses_se3), np.array(ref.poses_se3))
     return {
         "estimate": str(estimate), "reference": str(reference), "matched_poses": est.num_poses, "align": options.align,

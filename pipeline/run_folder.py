@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline.errors import BadConfigError
 from pipeline.g2o import write_planar_graph, write_se3_graph
-from pipeline.geometry import planar_from_pose
+from pipeline.geometry import invert_pose, planar_from_pose
 from pipeline.mapping.cloud_map import assemble, write_point_cloud
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.occupancy import build_grid, write_map_server
@@ -126,6 +126,10 @@ def _write_consistency(path: Path, nees: list[float], nis: list[float]) -> Path:
 def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
            truth: Trajectory | None) -> list[Path]:
     xy = lambda t: None if t is None else t.poses[:, :2, 3]  # noqa: E731
+    # The estimate starts at the origin of the first frame; the truth is drawn from there too.
+    origin = invert_pose(record.truth[0][1]) if record.truth else np.eye(4)
+    if truth is not None:
+        truth = Trajectory(truth.stamps_ns, origin @ truth.poses, truth.frame_id)
     lms = record.landmarks
     means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
     covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
@@ -136,7 +140,7 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
         truth_at = dict(record.truth)
         keep = [i for i, s in enumerate(record.stamps) if int(s) in truth_at]
         if keep:
-            T_truth = np.stack([truth_at[int(record.stamps[i])] for i in keep])
+            T_truth = origin @ np.stack([truth_at[int(record.stamps[i])] for i in keep])
             times = (record.stamps[keep] - record.stamps[keep[0]]) / 1e9
             curves = {"estimate": np.linalg.norm(estimate.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)}
             if has_estimator:

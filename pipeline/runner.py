@@ -12,16 +12,17 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from backends.config import BackendConfig
 from backends.ekf_backend import EkfSlamBackend
+from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
-from pipeline.evaluation import evaluate, kitti_drift
+from pipeline.evaluation import evaluate, kitti_drift, landmark_map_errors
 from pipeline.feature_stage import FeatureStage
 from pipeline.geometry import invert_pose, planar_from_pose, planar_pose
 from pipeline.odometry.kiss import KissOdometry
@@ -31,10 +32,12 @@ from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.report import write_report
 from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
-from pipeline.types import LandmarkFrame, OdometryStep, SensorFrame, SensorKind, Trajectory
+from pipeline.sources.truth_landmarks import read_true_landmarks
+from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame, SensorKind, Trajectory
 
 log = logging.getLogger(__name__)
 BACKENDS = ("none", "ekf")
+_LIDAR_CONTROL_SCALE = 3.0
 
 
 @dataclass
@@ -46,7 +49,7 @@ class RunResult:
     truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
     interrupted: str | None = None
-    estimator: EkfSlamBackend | None = None
+    estimator: EkfSlamBackend | EkfLocalizationBackend | None = None
     scans: ScanStore | None = None
     planar: bool = False
 
@@ -104,9 +107,14 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         result.scans = ScanStore(config.mapping.frame_voxel_m)
     features = None
+    true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend == "ekf" else None
     if backend == "ekf":
         known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
-        result.estimator = EkfSlamBackend(_backend_config(config, source.kind), known_correspondence=known)
+        backend_config = _backend_config(config, source.kind)
+        if backend_config.map is not None:
+            result.estimator = EkfLocalizationBackend(backend_config, read_landmark_map(Path(backend_config.map)), known)
+        else:
+            result.estimator = EkfSlamBackend(backend_config, known_correspondence=known)
         if source.kind is SensorKind.LIDAR:
             features = FeatureStage(config.features)
     write_text(folder / "config.yaml", config_as_yaml(config))
@@ -131,6 +139,9 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
                     result.truth.append((step.stamp_ns, frame.ground_truth.T))
                 if features is not None and result.estimator is not None:
                     observations = tuple(o for found in features.observe(frame, odometry).values() for o in found)
+                    if true_landmarks is not None and frame.ground_truth is not None:
+                        observations = _label(observations, true_landmarks.in_base(frame.ground_truth.T)[:, :2],
+                                              true_landmarks.ids)
                     result.estimator.process(len(result.steps) - 1, step.stamp_ns, step, observations, True,
                                              _truth_in_odometry_frame(result.truth, frame))
     except KeyboardInterrupt:
@@ -152,6 +163,16 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
             origin = invert_pose(result.truth[0][1])
             truth_here = [(stamp, origin @ T) for stamp, T in result.truth]
             result.metrics["estimator"].update(_estimate_errors(estimate, truth_here))
+            odometry_only = _estimate_errors([(st.stamp_ns, st.T_odom_base) for st in result.steps], truth_here)
+            if odometry_only:
+                rmse = result.metrics["estimator"]["position_rmse_m"]
+                result.metrics["estimator"].update({"odometry_position_rmse_m": odometry_only["position_rmse_m"],
+                                                    "error_ratio_to_odometry": rmse / max(odometry_only["position_rmse_m"], 1e-9)})
+            if true_landmarks is not None:
+                table = result.estimator.landmark_table()
+                mapped = np.array([[lm["x"], lm["y"]] for lm in table]).reshape(-1, 2)
+                true_xy = (true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
+                result.metrics["estimator"].update(landmark_map_errors(mapped, true_xy))
     _write(result, config)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
@@ -167,8 +188,25 @@ def _backend_config(config: SlamkitConfig, kind: SensorKind) -> BackendConfig:
         changes = {"view_fov_deg": 360.0} if "view_fov_deg" not in given else {}
         if "view_range_m" not in given:
             changes["view_range_m"] = 0.8 * config.features.poles.max_range_m
+        if "control_covariance_scale" not in given:
+            # Each KISS-ICP step's covariance matches its own error, but consecutive errors are
+            # correlated, which a filter taking them as white noise does not know: on the simulated
+            # park (20 s) NEES fell from 6.6 to 2.5 (dof 3), 97% of frames in the band, with x3.
+            changes["control_covariance_scale"] = _LIDAR_CONTROL_SCALE
         backend = backend.model_copy(update=changes)
     return backend
+
+
+def _label(observations: tuple[LandmarkObservation, ...], true_xy: np.ndarray, ids: np.ndarray,
+           max_distance: float = 0.3) -> tuple[LandmarkObservation, ...]:
+    """Observations tagged with the id of the true landmark within ``max_distance`` (a simulated
+    log's truth), so an unknown-correspondence run can be scored; the filter does not read them."""
+    labelled = []
+    for obs in observations:
+        distance = np.linalg.norm(true_xy - obs.z, axis=1)
+        j = int(distance.argmin())
+        labelled.append(replace(obs, landmark_id=int(ids[j])) if distance[j] <= max_distance else obs)
+    return tuple(labelled)
 
 
 def _truth_in_odometry_frame(truth: list[tuple[int, np.ndarray]], frame: SensorFrame) -> np.ndarray | None:

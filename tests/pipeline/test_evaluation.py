@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.evaluation import aligned_ate_rmse, associate, kitti_drift
+from pipeline.evaluation import aligned_ate_rmse, associate, kitti_drift, landmark_map_errors, rpe_by_seconds
 
 
 def straight_line(n: int, step: float) -> np.ndarray:
@@ -50,3 +50,32 @@ def test_association_and_aligned_ate() -> None:
     assert aligned_ate_rmse(moved, reference) == pytest.approx(0.0, abs=1e-9)
     noisy = aligned_ate_rmse(moved + rng.normal(0, 0.1, moved.shape), reference)
     assert noisy == pytest.approx(0.1 * np.sqrt(2), rel=0.1)  # 0.1 m per axis in 2D
+
+
+def test_rpe_by_seconds_equals_evo_by_frames_at_a_steady_rate() -> None:
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+    from evo.core.units import Unit
+
+    rng = np.random.default_rng(0)
+    stamps = np.arange(200) * 0.1
+    ref = np.stack([np.eye(4)] * 200)
+    ref[:, 0, 3] = np.arange(200) * 0.5
+    est = ref.copy()
+    est[:, :3, 3] += np.cumsum(rng.normal(0, 0.01, (200, 3)), axis=0)
+    for k in range(200):
+        est[k, :3, :3] = Rotation.from_euler("z", 0.002 * k).as_matrix()
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=10, delta_unit=Unit.frames, all_pairs=False)
+    rpe.process_data((PoseTrajectory3D(poses_se3=list(ref), timestamps=stamps),
+                      PoseTrajectory3D(poses_se3=list(est), timestamps=stamps)))
+    ours = rpe_by_seconds(est, ref, stamps, 1.0)
+    assert ours["rmse"] == pytest.approx(rpe.get_statistic(metrics.StatisticsType.rmse), rel=1e-9)
+    assert ours["max"] == pytest.approx(rpe.get_statistic(metrics.StatisticsType.max), rel=1e-9)
+
+
+def test_landmark_map_errors_count_duplicates_and_spurious() -> None:
+    true = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]])
+    mapped = np.array([[0.1, 0.0], [0.0, 0.2], [10.0, 0.1], [50.0, 50.0]])
+    m = landmark_map_errors(mapped, true)
+    assert m["mapped_true_landmarks"] == 2 and m["duplicates"] == 1 and m["spurious"] == 1
+    assert m["landmark_rms_m"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.01) / 3))

@@ -1,0 +1,30 @@
+"""EKF-SLAM through the whole pipeline on a simulated park: KISS-ICP controls, trunk observations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_config
+from pipeline.runner import run
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+
+
+@pytest.mark.timeout(400)
+def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
+    """The 20 s figures are in the issue's note (NEES in band 96%, error ratio 0.086)."""
+    cfg = SimulationConfig(world="park", duration_s=8.0, seed=0)
+    cfg.laser.enabled = False
+    simulate(cfg, tmp_path / "park.mcap")
+    result = run(tmp_path / "park.mcap", load_config(), "ekf", tmp_path / "runs")
+    e = json.loads((result.folder / "metrics.json").read_text())["estimator"]
+    assert e["association"] == "maximum_likelihood"
+    assert e["nees_in_95_band"] >= 0.9, e
+    assert e["error_ratio_to_odometry"] <= 0.5, e
+    assert e["association_precision"] >= 0.99 and e["association_recall"] >= 0.95, e
+    assert e["duplicates"] <= 1 and e["spurious"] == 0, e
+    landmarks = json.loads((result.folder / "landmarks.json").read_text())["landmarks"]
+    assert len(landmarks) == e["landmarks"] and all(lm["signature"] > 0 for lm in landmarks)
