@@ -40,6 +40,7 @@ bench: setup
 	$(PY) benchmarks/simulate.py
 	$(PY) benchmarks/odometry.py
 	$(PY) benchmarks/ekf.py
+	$(PY) benchmarks/graph.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -22,6 +22,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from pipeline.config import SlamkitConfig, config_as_yaml, load_config
+from pipeline.outputs import write_text
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
 from pipeline.sources.mcap_source import McapSource
@@ -250,6 +251,43 @@ def extract_features(
                       f"{s['error_rms_m']:.3f}" if "error_rms_m" in s else "",
                       " / ".join(f"{v:.2f}" for v in s.get("normalized_error_variance", [])))
     console.print(table)
+
+
+@app.command("optimize")
+def optimize_graph(
+    graph: Annotated[Path, typer.Argument(help="Pose graph: g2o (2D or 3D) or TORO 2D (.graph)")],
+    out: Annotated[Path, typer.Option("--out", help="Where to write the solved graph (g2o)")],
+    method: Annotated[str, typer.Option("--method", help="lm, gn or isam2")] = "lm",
+    kernel: Annotated[str, typer.Option("--kernel", help="Robust kernel on every edge: none, huber or tukey")] = "none",
+    marginals: Annotated[Path | None, typer.Option("--marginals", help="CSV of every pose's marginal covariance")] = None,
+) -> None:
+    """Solve a pose graph with GTSAM and print its cost before and after."""
+    import numpy as np
+
+    from backends.pose_graph import load_graph, marginal_covariances, optimize, write_graph
+
+    for flag, value, allowed in (("--method", method, ("lm", "gn", "isam2")), ("--kernel", kernel, ("none", "huber", "tukey"))):
+        if value not in allowed:
+            raise BadConfigError(f"{flag} {value}: choose one of {', '.join(allowed)}")
+    pose_graph = load_graph(graph, kernel)  # type: ignore[arg-type]
+    solution = optimize(pose_graph, method)  # type: ignore[arg-type]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_graph(out, pose_graph, solution.values)
+    console.print(f"{graph}: {pose_graph.initial.size()} poses, {pose_graph.graph.size() - 1} edges "
+                  f"({pose_graph.file_format}, {'3D' if pose_graph.is3d else '2D'}); {method}, kernel {kernel}", highlight=False)
+    console.print(f"cost before {solution.initial_error:.6f}, after {solution.final_error:.6f} "
+                  f"(GTSAM's 0.5 sum of squared whitened residuals, gauge prior on the first pose included; "
+                  f"g2o's chi2 is twice this: {2 * solution.final_error:.6f}); "
+                  f"{solution.iterations} iterations, {solution.seconds:.2f} s", highlight=False)
+    if marginals is not None:
+        covariances = marginal_covariances(pose_graph, solution.values)
+        dim = 6 if pose_graph.is3d else 3
+        upper = np.triu_indices(dim)
+        lines = ["key," + ",".join(f"c{i}{j}" for i, j in zip(*upper))]
+        lines += [f"{key}," + ",".join(f"{v:.9e}" for v in cov[upper]) for key, cov in sorted(covariances.items())]
+        write_text(marginals, "\n".join(lines) + "\n")
+        console.print(f"marginal covariances: {marginals}", highlight=False)
+    console.print(f"wrote {out}", highlight=False)
 
 
 EXPORT_FILES = {"tum": ["trajectory.tum"], "kitti": ["trajectory.kitti"], "ply": ["map.ply"], "pcd": ["map.pcd"],

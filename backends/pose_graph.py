@@ -1,0 +1,159 @@
+"""Pose graphs from files (g2o 2D/3D, TORO 2D), solved by GTSAM: batch Levenberg-Marquardt or
+Gauss-Newton, or incrementally by iSAM2; marginal covariances; the result written as g2o.
+
+GTSAM reads the files (``readG2o``; ``load2D`` for TORO's VERTEX2/EDGE2, whose information entries
+it orders ``xx xy yy tt xt yt``). The first pose is held by a prior (the gauge), as GTSAM's own
+examples do. Costs are reported in GTSAM's convention, 0.5 sum of squared whitened residuals, and in
+g2o's, the chi^2 sum (twice GTSAM's).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+from pipeline.errors import BadLogError, EstimationError
+
+Method = Literal["lm", "gn", "isam2"]
+Kernel = Literal["none", "huber", "tukey"]
+_KERNELS = {"none": gtsam.KernelFunctionType.KernelFunctionTypeNONE, "huber": gtsam.KernelFunctionType.KernelFunctionTypeHUBER,
+            "tukey": gtsam.KernelFunctionType.KernelFunctionTypeTUKEY}
+_PRIOR_SIGMA = 1e-6
+
+
+@dataclass
+class PoseGraph:
+    graph: gtsam.NonlinearFactorGraph
+    initial: gtsam.Values
+    is3d: bool
+    file_format: str  # g2o or toro
+
+
+@dataclass
+class Solution:
+    values: gtsam.Values
+    initial_error: float
+    final_error: float
+    iterations: int
+    seconds: float
+
+
+def graph_format(path: Path) -> tuple[str, bool]:
+    """(format, 3D) of a pose-graph file by its first record."""
+    with open(path, errors="replace") as handle:
+        for line in handle:
+            tag = line.split()[0] if line.strip() else ""
+            if tag.startswith(("VERTEX_SE3", "EDGE_SE3")):
+                return "g2o", True
+            if tag.startswith(("VERTEX_SE2", "EDGE_SE2")):
+                return "g2o", False
+            if tag in ("VERTEX2", "EDGE2"):
+                return "toro", False
+            if tag in ("VERTEX3", "EDGE3"):
+                return "toro", True
+            if tag:
+                break
+    raise BadLogError(f"{path}: not a g2o or TORO pose graph (first record {tag!r}); expected VERTEX_SE2, "
+                      "EDGE_SE2, VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX2 or EDGE2")
+
+
+def load_graph(path: str | Path, kernel: Kernel = "none") -> PoseGraph:
+    """Read a pose graph and hold its first pose with a prior."""
+    path = Path(path)
+    if not path.is_file():
+        raise BadLogError(f"{path}: no such file")
+    file_format, is3d = graph_format(path)
+    if file_format == "toro" and is3d:
+        raise BadLogError(f"{path}: 3D TORO graphs (EDGE3) are not read; convert them to g2o EDGE_SE3:QUAT")
+    if file_format == "g2o":
+        graph, initial = gtsam.readG2o(str(path), is3d, _KERNELS[kernel])
+    else:
+        graph, initial = gtsam.load2D(str(path), noiseFormat=gtsam.NoiseFormat.NoiseFormatTORO,
+                                      kernelFunctionType=_KERNELS[kernel])
+    if initial.size() == 0:
+        raise BadLogError(f"{path}: no vertices read")
+    first = min(initial.keys())
+    if is3d:
+        graph.add(gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, _PRIOR_SIGMA)))
+    else:
+        graph.add(gtsam.PriorFactorPose2(first, initial.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, _PRIOR_SIGMA)))
+    return PoseGraph(graph, initial, is3d, file_format)
+
+
+def optimize(pose_graph: PoseGraph, method: Method = "lm", max_iterations: int = 100,
+             tolerance: float | None = None) -> Solution:
+    """Solve the graph; iSAM2 adds the factors in vertex order, one pose at a time."""
+    graph, initial = pose_graph.graph, pose_graph.initial
+    started = time.perf_counter()
+    if method == "isam2":
+        values, iterations = _isam2(graph, initial, pose_graph.is3d), 0
+    else:
+        params = gtsam.LevenbergMarquardtParams() if method == "lm" else gtsam.GaussNewtonParams()
+        params.setMaxIterations(max_iterations)
+        if tolerance is not None:  # GTSAM's defaults (1e-5 relative) stop a millimetre short on small graphs
+            params.setRelativeErrorTol(tolerance)
+            params.setAbsoluteErrorTol(tolerance)
+        optimizer = (gtsam.LevenbergMarquardtOptimizer(graph, initial, params) if method == "lm"
+                     else gtsam.GaussNewtonOptimizer(graph, initial, params))
+        values = optimizer.optimize()
+        iterations = optimizer.iterations()
+    seconds = time.perf_counter() - started
+    return Solution(values, graph.error(initial), graph.error(values), iterations, seconds)
+
+
+def _isam2(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool) -> gtsam.Values:
+    """Incremental: each pose joins with the factors whose variables are all known by then, its
+    initial value the current estimate of the previous pose composed with their odometry edge (a
+    file's own initial values can be far off: Manhattan's has 1e10 times the optimum's error)."""
+    between = gtsam.BetweenFactorPose3 if is3d else gtsam.BetweenFactorPose2
+    isam = gtsam.ISAM2()
+    keys = sorted(initial.keys())
+    position = {k: i for i, k in enumerate(keys)}
+    by_step: dict[int, list[int]] = {}
+    for index in range(graph.size()):
+        factor = graph.at(index)
+        by_step.setdefault(max(position[k] for k in factor.keys()), []).append(index)
+    for step, key in enumerate(keys):
+        new_factors = gtsam.NonlinearFactorGraph()
+        for index in by_step.get(step, []):
+            new_factors.add(graph.at(index))
+        guess = initial.atPose3(key) if is3d else initial.atPose2(key)
+        if step > 0:
+            previous = keys[step - 1]
+            for index in by_step.get(step, []):
+                factor = graph.at(index)
+                if isinstance(factor, between) and list(factor.keys()) == [previous, key]:
+                    estimate = isam.calculateEstimate()
+                    last = estimate.atPose3(previous) if is3d else estimate.atPose2(previous)
+                    guess = last.compose(factor.measured())
+                    break
+        new_values = gtsam.Values()
+        new_values.insert(key, guess)
+        try:
+            isam.update(new_factors, new_values)
+        except RuntimeError as exc:  # GTSAM's IndeterminateLinearSystemException
+            raise EstimationError(f"iSAM2 failed adding pose {key}: {str(exc).strip().splitlines()[0]} (an edge "
+                                  "with a near-singular information matrix?); batch --method lm damps such edges") from exc
+    return isam.calculateEstimate()
+
+
+def marginal_covariances(pose_graph: PoseGraph, values: gtsam.Values) -> dict[int, np.ndarray]:
+    """The marginal covariance of every pose (3x3 or 6x6, in GTSAM's tangent order)."""
+    marginals = gtsam.Marginals(pose_graph.graph, values)
+    return {int(k): marginals.marginalCovariance(k) for k in values.keys()}
+
+
+def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path:
+    """The graph with the solved values, as g2o (GTSAM's writer), to a temporary name then renamed."""
+    temporary = path.with_name(f".{path.name}.tmp")
+    without_prior = gtsam.NonlinearFactorGraph()
+    for index in range(pose_graph.graph.size() - 1):  # the gauge prior was ours, not the file's
+        without_prior.add(pose_graph.graph.at(index))
+    gtsam.writeG2o(without_prior, values, str(temporary))
+    temporary.replace(path)
+    return path

@@ -1,0 +1,76 @@
+"""Pose graphs through GTSAM: the same optimum as GTSAM run directly, the toy graph's given optimum,
+files written back readable, clear errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from backends.pose_graph import load_graph, marginal_covariances, optimize, write_graph
+from pipeline.errors import BadLogError
+from tests.conftest import run_cli, shared_file
+
+
+def bare_gtsam_cost(path: Path, is3d: bool) -> float:
+    graph, initial = gtsam.readG2o(str(path), is3d)
+    first = min(initial.keys())
+    prior = (gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)) if is3d
+             else gtsam.PriorFactorPose2(first, initial.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    graph.add(prior)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    return graph.error(gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize())
+
+
+@pytest.mark.parametrize("name,is3d", [("posegraphs/intel.g2o", False), ("posegraphs/manhattan.g2o", False),
+                                       ("posegraphs/pose3example-grid.txt", True)])
+def test_final_cost_equals_gtsam_run_directly(name: str, is3d: bool) -> None:
+    path = shared_file(name)
+    solution = optimize(load_graph(path))
+    assert solution.final_error == pytest.approx(bare_gtsam_cost(path, is3d), rel=1e-9)
+    assert solution.final_error < 0.5 * solution.initial_error
+
+
+def test_toy_graph_reaches_its_given_optimum(tmp_path: Path) -> None:
+    """GTSAM's file of the optimum was written by an older GTSAM: today's (ours and GTSAM's run
+    directly agree) lies within 3 mm of it and has no higher cost."""
+    graph = load_graph(shared_file("posegraphs/noisyToyGraph.txt"))
+    solved = optimize(graph, tolerance=1e-12).values
+    _, reference = gtsam.readG2o(str(shared_file("posegraphs/optimizedNoisyToyGraph.txt")), False)
+    for key in reference.keys():
+        a, b = solved.atPose2(key), reference.atPose2(key)
+        assert np.allclose([a.x(), a.y(), a.theta()], [b.x(), b.y(), b.theta()], atol=3e-3)
+    assert graph.graph.error(solved) <= graph.graph.error(reference) + 1e-9
+
+
+def test_written_graph_reads_back_and_isam2_agrees(tmp_path: Path) -> None:
+    graph = load_graph(shared_file("posegraphs/intel.g2o"))
+    batch = optimize(graph)
+    write_graph(tmp_path / "out.g2o", graph, batch.values)
+    again = load_graph(tmp_path / "out.g2o")
+    # GTSAM's writer rounds: the re-read graph's cost at the written values is the solution's to 1e-4
+    assert again.initial.size() == 1728 and again.graph.error(again.initial) == pytest.approx(batch.final_error, rel=1e-4)
+    incremental = optimize(graph, "isam2")
+    assert incremental.final_error == pytest.approx(batch.final_error, rel=1e-3)
+    covariances = marginal_covariances(graph, batch.values)
+    assert len(covariances) == 1728 and all(np.linalg.eigvalsh(c)[0] > 0 for c in covariances.values())
+
+
+def test_toro_graph_is_read() -> None:
+    graph = load_graph(shared_file("posegraphs/w100.graph"))
+    assert graph.file_format == "toro" and graph.initial.size() == 100
+    assert optimize(graph).final_error < 1.0
+
+
+def test_cli_prints_costs_and_bad_files_are_clear(tmp_path: Path) -> None:
+    result = run_cli("optimize", str(shared_file("posegraphs/pose2example.txt")), "--out", str(tmp_path / "r.g2o"))
+    assert result.returncode == 0, result.stderr
+    assert "cost before" in result.stdout and "g2o's chi2 is twice this" in result.stdout
+    (tmp_path / "bad.txt").write_text("POINT 1 2 3\n")
+    with pytest.raises(BadLogError, match="not a g2o or TORO pose graph"):
+        load_graph(tmp_path / "bad.txt")
+    bad = run_cli("optimize", str(tmp_path / "bad.txt"), "--out", str(tmp_path / "x.g2o"))
+    assert bad.returncode == 3 and "Traceback" not in bad.stderr
