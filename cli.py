@@ -228,6 +228,8 @@ def extract_features(
     score: Annotated[bool, typer.Option("--score", help="Precision and recall against the log's true landmarks")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON (with the count of every frame)")] = False,
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
+    plot: Annotated[Path | None, typer.Option("--plot", help="PNG of one 2D scan with its features")] = None,
+    plot_frame: Annotated[int, typer.Option("--plot-frame", help="Which scan --plot draws")] = 0,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
@@ -237,7 +239,7 @@ def extract_features(
     from pipeline.feature_survey import survey
 
     result = survey(log, _config(config, overrides, topic), score,
-                    progress=lambda frames, total: _progress(frames, total, "features"))
+                    progress=lambda frames, total: _progress(frames, total, "features"), plot=plot, plot_frame=plot_frame)
     if as_json:
         console.print_json(json.dumps(result))
         return

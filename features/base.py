@@ -21,6 +21,7 @@ class Extractor(Protocol):
 
     name: str
     kinds: tuple[SensorKind, ...]  # the frames it can read
+    point_landmarks: bool  # its observations are fixed points an estimator can map (lines' are not)
 
     def extract(self, frame: SensorFrame) -> list[LandmarkObservation]: ...
 
@@ -40,6 +41,9 @@ def register(name: str) -> Callable[[type], type]:
 
 def build_extractors(names: list[str], configs: BaseModel) -> list[Extractor]:
     """The named extractors, each with its section of ``configs``."""
+    import features.poles  # noqa: F401  (registers itself)
+    import features.scan2d  # noqa: F401
+
     unknown = [n for n in names if n not in REGISTRY]
     if unknown:
         raise BadConfigError(f"features.extractors: unknown extractor(s) {', '.join(unknown)}; "

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.poles import PoleConfig
+from features.scan2d import CornerConfig, LineConfig, MinimaConfig
 
 
 class FeaturesConfig(BaseModel):
@@ -12,5 +13,9 @@ class FeaturesConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    extractors: list[str] = Field(default_factory=lambda: ["poles"], description="Extractors to run, by name")
+    extractors: list[str] = Field(default_factory=lambda: ["poles", "lines", "corners", "minima"],
+                                  description="Extractors to run, by name (each reads only the sensors it can)")
     poles: PoleConfig = Field(default_factory=PoleConfig, description="Poles and trunks in 3D clouds")
+    lines: LineConfig = Field(default_factory=LineConfig, description="Line segments of 2D scans")
+    corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of 2D scans")
+    minima: MinimaConfig = Field(default_factory=MinimaConfig, description="Local minima of range (narrow objects) in 2D scans")

@@ -121,6 +121,7 @@ class PoleExtractor:
 
     name = "poles"
     kinds = (SensorKind.LIDAR,)
+    point_landmarks = True
 
     def __init__(self, config: PoleConfig) -> None:
         self.config = config

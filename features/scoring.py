@@ -18,6 +18,7 @@ from pipeline.types import LandmarkObservation
 @dataclass
 class Score:
     max_distance: float = 0.3
+    frames: int = 0  # frames scored
     detections: int = 0
     right: int = 0
     visible: int = 0
@@ -27,6 +28,7 @@ class Score:
 
     def add(self, observations: list[LandmarkObservation], truth_xy: np.ndarray, visible: np.ndarray) -> None:
         """One frame: the detections, the true landmarks in its base frame and which of them were visible."""
+        self.frames += 1
         self.detections += len(observations)
         self.visible += int(visible.sum())
         if len(truth_xy) == 0:

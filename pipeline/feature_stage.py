@@ -21,10 +21,13 @@ class FeatureStage:
     def __init__(self, config: FeaturesConfig) -> None:
         self.extractors: list[Extractor] = build_extractors(config.extractors, config)
 
-    def observe(self, frame: SensorFrame, odometry: object | None = None) -> dict[str, list[LandmarkObservation]]:
-        """Observations per extractor name; ``odometry`` (after its step on this frame) gives deskewed points."""
+    def observe(self, frame: SensorFrame, odometry: object | None = None,
+                landmarks_only: bool = False) -> dict[str, list[LandmarkObservation]]:
+        """Observations per extractor name; ``odometry`` (after its step on this frame) gives deskewed
+        points; ``landmarks_only`` skips extractors whose observations are not point landmarks."""
         frame = self.deskewed(frame, odometry)
-        return {e.name: e.extract(frame) for e in self.extractors if frame.kind in e.kinds}
+        return {e.name: e.extract(frame) for e in self.extractors
+                if frame.kind in e.kinds and (e.point_landmarks or not landmarks_only)}
 
     @staticmethod
     def deskewed(frame: SensorFrame, odometry: object | None) -> SensorFrame:
@@ -35,11 +38,16 @@ class FeatureStage:
             return replace(frame, data=cloud, T_base_sensor=np.eye(4))
         return frame
 
-    def visible(self, name: str, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray) -> np.ndarray | None:
-        """Which true landmarks the named extractor could have found in this (deskewed) frame."""
+    def visible(self, name: str, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray,
+                kinds: list[str]) -> np.ndarray | None:
+        """Which true landmarks (of the kinds the extractor finds) it could have found in this
+        (deskewed) frame; None where that is not known: lines are no landmarks, and the simulator's
+        corner list lacks the corners of its cabinets, which the corner extractor rightly finds."""
         for extractor in self.extractors:
-            if extractor.name == name and isinstance(extractor, PoleExtractor) and isinstance(frame.data, PointCloud):
+            if extractor.name != name:
+                continue
+            if isinstance(extractor, PoleExtractor) and isinstance(frame.data, PointCloud):
                 T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
                 points = frame.data.points_xyz @ T[:3, :3].T + T[:3, 3]
-                return extractor.visible(points, centres, radii)
+                return extractor.visible(points, centres, radii) & np.isin(kinds, ["pole", "trunk"])
         return None

@@ -19,9 +19,15 @@ from pipeline.sources.truth_landmarks import read_true_landmarks
 from pipeline.types import SensorKind
 
 
+# Precision counts a detection right near any true landmark of the kinds the extractor finds.
+_UNSCORED = {"poles": ["pole", "trunk"]}
+
+
 def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
-           progress: Callable[[Iterator, int | None], Iterator] | None = None) -> dict:
-    """Counts per extractor (total and per frame), seconds per frame, and scores when asked."""
+           progress: Callable[[Iterator, int | None], Iterator] | None = None,
+           plot: Path | None = None, plot_frame: int = 0) -> dict:
+    """Counts per extractor (total and per frame), seconds per frame, and scores when asked; with
+    ``plot``, a picture of frame ``plot_frame`` of a 2D scan log with its features."""
     log_path = Path(log_path)
     source = open_source(log_path, config.source)
     if source.kind is SensorKind.LANDMARKS:
@@ -47,13 +53,16 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
         seconds += time.perf_counter() - started
         for name, observations in found.items():
             counts[name].append(len(observations))
+        if plot is not None and frame.index == plot_frame and source.kind is SensorKind.SCAN:
+            _plot_scan(plot, frame, stage, found, log_path)
         if truth is not None and frame.ground_truth is not None:
             in_base = truth.in_base(frame.ground_truth.T)
             deskewed = stage.deskewed(frame, odometry)
             for name, observations in found.items():
-                visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii)
+                visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii, truth.kinds)
                 if visible is not None:
-                    scores[name].add(observations, in_base[:, :2], visible)
+                    wanted = visible | ~np.isin(truth.kinds, _UNSCORED.get(name, []))
+                    scores[name].add(observations, in_base[wanted, :2], visible[wanted])
     frames_seen = max((len(c) for c in counts.values()), default=0)
     out: dict = {"log": str(log_path), "primary_topic": source.primary_topic, "frames": frames_seen,
                  "extract_ms_per_frame": 1000 * seconds / max(frames_seen, 1), "extractors": {}}
@@ -62,7 +71,17 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
         entry = {"total": int(array.sum()), "per_frame_mean": float(array.mean()) if len(array) else 0.0,
                  "per_frame_min": int(array.min()) if len(array) else 0, "per_frame_max": int(array.max()) if len(array) else 0,
                  "per_frame": per_frame}
-        if truth is not None:
+        if truth is not None and scores[name].frames:
             entry["score"] = scores[name].summary()
         out["extractors"][name] = entry
     return out
+
+
+def _plot_scan(path: Path, frame, stage: FeatureStage, found: dict, log_path: Path) -> None:
+    from features.scan2d import LineExtractor, scan_points
+    from pipeline.plots import plot_scan_features
+
+    lines = next((e for e in stage.extractors if isinstance(e, LineExtractor)), None)
+    points, _ = scan_points(frame, 80.0)
+    segments = lines.segments(frame) if lines is not None else []
+    plot_scan_features(path, points, segments, found, f"{log_path.name}, scan {frame.index}")

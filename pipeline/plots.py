@@ -73,3 +73,30 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     plt.close(fig)
     os.replace(temporary, path)
     return path
+
+
+def plot_scan_features(path: Path, points: np.ndarray, segments: list, observations: dict[str, list], title: str) -> Path:
+    """One 2D scan from above: its points, line segments and the point features of each extractor."""
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    ax.scatter(points[:, 0], points[:, 1], s=3, color="0.5", label=f"scan ({len(points)} points)")
+    for k, seg in enumerate(segments):
+        ax.plot([seg.start[0], seg.end[0]], [seg.start[1], seg.end[1]], color="tab:blue", lw=2,
+                label=f"lines ({len(segments)})" if k == 0 else None)
+    markers = {"corners": ("s", "tab:red"), "minima": ("o", "tab:green")}
+    for name, found in observations.items():
+        if name in markers and found:
+            xy = np.array([o.z for o in found])
+            marker, color = markers[name]
+            ax.scatter(xy[:, 0], xy[:, 1], marker=marker, s=40, facecolors="none", edgecolors=color, lw=1.5,
+                       label=f"{name} ({len(found)})")
+            widths, heights, angles = covariance_ellipses(np.array([o.R for o in found]) * 9)  # 3x the 95% region, to be seen
+            ax.add_collection(EllipseCollection(widths, heights, angles, units="xy", offsets=xy,
+                                                offset_transform=ax.transData, facecolors="none", edgecolors=color, lw=0.5))
+    ax.scatter([0], [0], marker="^", s=60, color="k", label="robot")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m] (base frame)")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.grid(True, lw=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)

@@ -138,7 +138,8 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
                 if frame.ground_truth is not None and frame.T_base_sensor is not None:
                     result.truth.append((step.stamp_ns, frame.ground_truth.T))
                 if features is not None and result.estimator is not None:
-                    observations = tuple(o for found in features.observe(frame, odometry).values() for o in found)
+                    observations = tuple(o for found in features.observe(frame, odometry, landmarks_only=True).values()
+                                         for o in found)
                     if true_landmarks is not None and frame.ground_truth is not None:
                         observations = _label(observations, true_landmarks.in_base(frame.ground_truth.T)[:, :2],
                                               true_landmarks.ids)
