@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.poles import PoleConfig
-from features.scan2d import CornerConfig, LineConfig, MinimaConfig
+from features.scan2d import CornerConfig, LineConfig, MinimaConfig, SliceConfig
 
 
 class FeaturesConfig(BaseModel):
@@ -14,8 +14,10 @@ class FeaturesConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     extractors: list[str] = Field(default_factory=lambda: ["poles", "lines", "corners", "minima"],
-                                  description="Extractors to run, by name (each reads only the sensors it can)")
+                                  description="Extractors to run, by name (each reads only the sensors it can); "
+                                  "'slice' (corners and minima of a horizontal slice of 3D clouds) is available too")
     poles: PoleConfig = Field(default_factory=PoleConfig, description="Poles and trunks in 3D clouds")
     lines: LineConfig = Field(default_factory=LineConfig, description="Line segments of 2D scans")
     corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of 2D scans")
     minima: MinimaConfig = Field(default_factory=MinimaConfig, description="Local minima of range (narrow objects) in 2D scans")
+    slice: SliceConfig = Field(default_factory=SliceConfig, description="A horizontal slice of 3D clouds, as a 2D scan")

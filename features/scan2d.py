@@ -28,6 +28,9 @@ from features.base import register
 from pipeline.types import LandmarkObservation, LaserScan, SensorFrame, SensorKind
 
 
+_NO_RETURN_M = 1e6  # the range given to a beam without a return: far behind anything, and finite
+
+
 class LineConfig(BaseModel):
     """Split-and-merge line extraction."""
 
@@ -231,7 +234,7 @@ class MinimaExtractor:
         cfg = self.config
         scan = frame.data
         assert isinstance(scan, LaserScan)
-        ranges = np.where(scan.valid, scan.ranges, np.inf).astype(np.float64)
+        ranges = np.where(scan.valid, scan.ranges, _NO_RETURN_M).astype(np.float64)
         angles = scan.angles
         near = ranges <= cfg.max_range_m
         # Runs of beams on one object: neighbours within a small range step of each other.
@@ -262,3 +265,48 @@ class MinimaExtractor:
                 R = T[:2, :2] @ R @ T[:2, :2].T
             observations.append(LandmarkObservation(z, R, signature=diameter / 2, signature_variance=(r_min * scan.angle_increment) ** 2))
         return observations
+
+
+class SliceConfig(BaseModel):
+    """A horizontal slice of a 3D cloud, read as a 2D scan by the corner and minimum extractors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    height_m: float = Field(1.0, description="Height of the slice above the base frame's origin")
+    thickness_m: float = Field(0.2, gt=0, description="Points within half this of the height are in the slice")
+    bin_deg: float = Field(0.25, gt=0, description="Azimuth bin of the virtual scan (the nearest point per bin)")
+    corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of the slice")
+    minima: MinimaConfig = Field(default_factory=MinimaConfig, description="Local minima of the slice")
+
+
+def slice_scan(points: np.ndarray, config: SliceConfig, stamp_ns: int) -> LaserScan:
+    """The nearest point per azimuth bin of a horizontal band of ``points`` (base frame), as a LaserScan."""
+    band = points[np.abs(points[:, 2] - config.height_m) <= config.thickness_m / 2]
+    bins = int(round(360.0 / config.bin_deg))
+    increment = 2 * np.pi / bins
+    ranges = np.full(bins, np.inf)
+    if len(band):
+        index = np.floor((np.arctan2(band[:, 1], band[:, 0]) + np.pi) / increment).astype(np.int64) % bins
+        np.minimum.at(ranges, index, np.hypot(band[:, 0], band[:, 1]))
+    return LaserScan(stamp_ns, "base", -np.pi + increment / 2, increment, 0.0, 1e3, ranges)
+
+
+@register("slice")
+class SliceExtractor:
+    """Corners and local minima of a horizontal slice of a 3D cloud (the 2D extractors, reused)."""
+
+    name = "slice"
+    kinds = (SensorKind.LIDAR,)
+    point_landmarks = True
+
+    def __init__(self, config: SliceConfig) -> None:
+        self.config = config
+        self.corners = CornerExtractor(config.corners)
+        self.minima = MinimaExtractor(config.minima)
+
+    def extract(self, frame: SensorFrame) -> list[LandmarkObservation]:
+        from features.poles import base_points
+
+        scan = slice_scan(base_points(frame), self.config, frame.stamp_ns)
+        planar = SensorFrame(frame.index, frame.stamp_ns, frame.topic, SensorKind.SCAN, scan)
+        return self.corners.extract(planar) + self.minima.extract(planar)

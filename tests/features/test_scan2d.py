@@ -70,3 +70,19 @@ def test_intel_lab_every_scan_gets_lines_and_corners() -> None:
     lines, corners = result["extractors"]["lines"], result["extractors"]["corners"]
     assert result["frames"] == 13631 and len(lines["per_frame"]) == len(corners["per_frame"]) == 13631
     assert lines["per_frame_mean"] > 3 and corners["total"] > 3000
+
+
+def test_a_slice_of_a_3d_room_reads_as_a_2d_scan() -> None:
+    from features.scan2d import SliceConfig, SliceExtractor
+    from pipeline.types import PointCloud
+
+    angles = np.radians(np.arange(-180.0, 180.0, 0.2))
+    ranges = ray_cast(angles)
+    rows = [np.column_stack((ranges * np.cos(angles), ranges * np.sin(angles), np.full(len(angles), z)))
+            for z in np.linspace(0.2, 2.0, 10)]
+    cloud = PointCloud(0, "base", np.concatenate(rows))
+    found = SliceExtractor(SliceConfig()).extract(SensorFrame(0, 0, "/points", SensorKind.LIDAR, cloud))
+    corners = np.array([[ROOM[0], ROOM[2]], [ROOM[0], ROOM[3]], [ROOM[1], ROOM[2]], [ROOM[1], ROOM[3]]])
+    hits = {int(np.linalg.norm(corners - o.z, axis=1).argmin()) for o in found if np.linalg.norm(corners - o.z, axis=1).min() < 0.1}
+    assert hits == {0, 1, 2, 3}
+    assert any(np.linalg.norm(o.z - POLE) < 0.15 for o in found)  # the pole, as a local minimum
