@@ -32,8 +32,8 @@ from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.report import write_report
 from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
-from pipeline.sources.truth_landmarks import read_true_landmarks
-from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame, SensorKind, Trajectory
+from pipeline.sources.truth_landmarks import TrueLandmarks, read_true_landmarks
+from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame, SensorKind
 
 log = logging.getLogger(__name__)
 BACKENDS = ("none", "ekf")
@@ -158,26 +158,33 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
     }
     if result.estimator is not None:
-        result.metrics["estimator"] = result.estimator.metrics()
-        estimate = [(p.stamp_ns, planar_pose(*p.pose)) for p in result.estimator.trajectory]
-        if estimate and result.truth:
-            origin = invert_pose(result.truth[0][1])
-            truth_here = [(stamp, origin @ T) for stamp, T in result.truth]
-            result.metrics["estimator"].update(_estimate_errors(estimate, truth_here))
-            odometry_only = _estimate_errors([(st.stamp_ns, st.T_odom_base) for st in result.steps], truth_here)
-            if odometry_only:
-                rmse = result.metrics["estimator"]["position_rmse_m"]
-                result.metrics["estimator"].update({"odometry_position_rmse_m": odometry_only["position_rmse_m"],
-                                                    "error_ratio_to_odometry": rmse / max(odometry_only["position_rmse_m"], 1e-9)})
-            if true_landmarks is not None:
-                table = result.estimator.landmark_table()
-                mapped = np.array([[lm["x"], lm["y"]] for lm in table]).reshape(-1, 2)
-                true_xy = (true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
-                result.metrics["estimator"].update(landmark_map_errors(mapped, true_xy))
+        result.metrics["estimator"] = _estimator_metrics(result, true_landmarks)
     _write(result, config)
     if result.interrupted and not result.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", result.interrupted, folder, len(result.steps))
     return result
+
+
+def _estimator_metrics(result: RunResult, true_landmarks: TrueLandmarks | None) -> dict:
+    """The estimator's own figures, and against truth (in the frame it started in): its position
+    error beside the odometry's, and its map against the true landmarks."""
+    estimator = result.estimator
+    assert estimator is not None
+    metrics = estimator.metrics()
+    if not (estimator.trajectory and result.truth):
+        return metrics
+    origin = invert_pose(result.truth[0][1])
+    truth_here = [(stamp, origin @ T) for stamp, T in result.truth]
+    metrics.update(_estimate_errors([(p.stamp_ns, planar_pose(*p.pose)) for p in estimator.trajectory], truth_here))
+    odometry_only = _estimate_errors([(st.stamp_ns, st.T_odom_base) for st in result.steps], truth_here)
+    if odometry_only and "position_rmse_m" in metrics:
+        metrics.update({"odometry_position_rmse_m": odometry_only["position_rmse_m"],
+                        "error_ratio_to_odometry": metrics["position_rmse_m"] / max(odometry_only["position_rmse_m"], 1e-9)})
+    if true_landmarks is not None:
+        mapped = np.array([[lm["x"], lm["y"]] for lm in estimator.landmark_table()]).reshape(-1, 2)
+        true_xy = (true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
+        metrics.update(landmark_map_errors(mapped, true_xy))
+    return metrics
 
 
 def _backend_config(config: SlamkitConfig, kind: SensorKind) -> BackendConfig:

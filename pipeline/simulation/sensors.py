@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.simulation.config import CameraConfig, ImuConfig, LaserConfig, LidarConfig
 from pipeline.simulation.trajectory import PoseTrack
-from pipeline.simulation.world import Material, World
+from pipeline.simulation.world import World
 
 R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # optical axes in base axes
 GRAVITY = np.array([0.0, 0.0, -9.81])
