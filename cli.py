@@ -169,7 +169,7 @@ def show_config(
 @app.command("run")
 def run_log(
     log: Annotated[Path, typer.Argument(help="MCAP or CARMEN log")],
-    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none or ekf")] = "none",
+    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph")] = "none",
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
     skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
@@ -205,6 +205,9 @@ def run_log(
 
 def _estimator_summary(e: dict) -> str:
     """One line on the estimator: map size, association quality, consistency."""
+    if e.get("mode") == "graph":
+        return (f"graph SLAM (iSAM2, known correspondence): {e['landmarks']} landmarks, {e['factors']} factors, final cost "
+                f"{e['final_cost']:.2f}; {e['isam2_ms_per_step_mean']:.2f} ms per step (max {e['isam2_ms_per_step_max']:.1f})")
     if e.get("mode") == "localization":
         text = (f"EKF localization ({e['association']} correspondence) on a map of {e['map_landmarks']} landmarks: "
                 f"{e['corrections']} corrections, {e['rejected_observations']} observations unmatched")

@@ -20,6 +20,7 @@ import numpy as np
 from backends.config import BackendConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
+from backends.graph_backend import GraphSlamBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import evaluate, kitti_drift, landmark_map_errors
@@ -36,7 +37,7 @@ from pipeline.sources.truth_landmarks import TrueLandmarks, read_true_landmarks
 from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame, SensorKind
 
 log = logging.getLogger(__name__)
-BACKENDS = ("none", "ekf")
+BACKENDS = ("none", "ekf", "graph")
 _LIDAR_CONTROL_SCALE = 3.0
 
 
@@ -49,7 +50,7 @@ class RunResult:
     truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
     interrupted: str | None = None
-    estimator: EkfSlamBackend | EkfLocalizationBackend | None = None
+    estimator: EkfSlamBackend | EkfLocalizationBackend | GraphSlamBackend | None = None
     scans: ScanStore | None = None
     planar: bool = False
 
@@ -85,12 +86,15 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         progress: Callable[[Iterator, int | None], Iterator] | None = None) -> RunResult:
     """Run the pipeline over one log and write its run folder."""
     if backend not in BACKENDS:
-        raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)} (graph SLAM is not built yet)")
+        raise BadConfigError(f"--backend {backend}: available backends: {', '.join(BACKENDS)}")
     log_path = Path(log_path)
     source = open_source(log_path, config.source)
     odometry: KissOdometry | LaserOdometry | ControlIntegrator
     if source.kind is SensorKind.LANDMARKS:
         odometry = ControlIntegrator()
+    elif backend == "graph":
+        raise BadConfigError(f"--backend graph runs landmark logs (victoria_park.txt) so far; {source.primary_topic} is a "
+                             f"{source.kind.value} topic and LiDAR graph SLAM (loop closure) is not built yet: use --backend ekf")
     elif backend == "ekf" and source.kind is not SensorKind.LIDAR:
         raise BadConfigError(f"--backend ekf needs landmark observations; {source.primary_topic} is a "
                              f"{source.kind.value} topic and landmark extraction from it is not built yet "
@@ -108,8 +112,10 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         result.scans = ScanStore(config.mapping.frame_voxel_m)
     features = None
     true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend == "ekf" else None
+    known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
+    if backend == "graph":
+        result.estimator = GraphSlamBackend(config.backend, known_correspondence=known)
     if backend == "ekf":
-        known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
         backend_config = _backend_config(config, source.kind)
         if backend_config.map is not None:
             result.estimator = EkfLocalizationBackend(backend_config, read_landmark_map(Path(backend_config.map)), known)

@@ -13,6 +13,7 @@ from backends.config import BackendConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.landmark_graph import solve_landmark_log
 from pipeline.config import load_config
+from pipeline.errors import BadConfigError
 from pipeline.sources.landmark_log import LandmarkLogSource
 from tests.conftest import ROOT, run_cli, shared_file
 
@@ -75,3 +76,23 @@ def test_cli_run_writes_a_complete_run_folder(tmp_path) -> None:
     assert np.all(rows["cov_xx"] >= 0) and rows["cov_xx"][-1] > 0
     np.testing.assert_allclose(rows["x"], tum.positions_xyz[:, 0], atol=1e-6)
     assert (folder / "trajectory.png").stat().st_size > 10_000
+
+
+@pytest.mark.timeout(300)
+def test_graph_backend_reaches_the_batch_optimum_beside_the_ekf(frames: list) -> None:
+    """iSAM2 frame by frame, polished by batch LM: GTSAM's optimum of the file (cost 3173.49), and
+    landmarks 0.76 m RMS from the EKF's (the filter never revisits its past)."""
+    from backends.graph_backend import GraphSlamBackend
+
+    graph = GraphSlamBackend(BackendConfig(), known_correspondence=True)
+    for f in frames:
+        graph.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
+    m = graph.metrics()
+    assert m["final_cost"] == pytest.approx(3173.4869, rel=1e-5) and m["final_cost"] <= m["incremental_cost"]
+    ekf = run_filter(frames, BackendConfig(), known=True)
+    ekf_landmarks = {r.log_id: m for r, m in zip(ekf.records, ekf.filter.landmarks())}
+    errors = [np.hypot(lm["x"] - ekf_landmarks[lm["log_id"]][0], lm["y"] - ekf_landmarks[lm["log_id"]][1])
+              for lm in graph.landmark_table()]
+    assert len(errors) == 151 and np.sqrt(np.mean(np.square(errors))) <= 1.0
+    with pytest.raises(BadConfigError, match="needs the log's landmark ids"):
+        GraphSlamBackend(BackendConfig(), known_correspondence=False)
