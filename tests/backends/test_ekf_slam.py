@@ -202,3 +202,33 @@ def test_landmark_table_has_covariance_and_existence(known: bool) -> None:
     frames, world = circle_world(120)
     table = run_backend(frames, BackendConfig(), known=known).landmark_table()
     assert table and all(row["cov_xx"] > 0 and row["cov_yy"] > 0 and 0 < row["existence"] < 1 for row in table)
+
+
+def test_odometry_alphas_add_the_motion_models_noise() -> None:
+    """alpha1 (rotation noise from rotation) widens the heading after a turn, not after a straight step."""
+    from pipeline.geometry import planar_pose
+    from pipeline.sources.landmark_log import planar_control_covariance
+    from pipeline.types import OdometryStep
+
+    cov = planar_control_covariance(1e-4, 0, 0, 1e-4, 0, 1e-6)
+    turn, straight = (OdometryStep(1, 1, np.eye(4), planar_pose(*u), cov) for u in ((0.5, 0.0, 0.5), (0.5, 0.0, 0.0)))
+    for control, widened in ((turn, True), (straight, False)):
+        plain, noisy = EkfSlamBackend(BackendConfig(), True), EkfSlamBackend(BackendConfig(odometry_alphas=(0.01, 0, 0, 0)), True)
+        plain.process(1, 1, control, ())
+        noisy.process(1, 1, control, ())
+        ratio = noisy.filter.pose_covariance[2, 2] / plain.filter.pose_covariance[2, 2]
+        assert (ratio > 2) == widened
+
+
+def test_a_wrong_id_is_rejected_by_the_known_gate() -> None:
+    from pipeline.types import LandmarkObservation
+
+    frames, world = circle_world(60)
+    backend = run_backend(frames, BackendConfig(known_gate_probability=0.9999), known=True)
+    j = backend.by_log_id[frames[-1].observations[0].landmark_id]
+    z = point_landmark.predict(backend.filter.pose, backend.filter.landmarks()[j])[0] + np.array([2.0, 0.0])
+    wrong = LandmarkObservation(z, np.eye(2) * 0.1, landmark_id=frames[-1].observations[0].landmark_id)
+    pose = backend.filter.pose
+    backend.process(60, 0, frames[0].control, (wrong,))
+    assert backend.rejected == 1 and backend.metrics()["rejected_by_gate"] == 1
+    np.testing.assert_allclose(backend.filter.pose, pose, atol=1e-12)
