@@ -1,5 +1,6 @@
 """Pose-graph solving: slamkit's build + solve of intel.g2o against bare GTSAM LM on the same file
-(the ratio; target at most 1.2), and iSAM2's time per added pose.
+(the ratio; target at most 1.2), iSAM2's time per added pose, and iSAM2's time per frame of the
+graph backend on Victoria Park.
 
 Both sides read the file, add the same gauge prior and run Levenberg-Marquardt with the same
 parameters in this process, alternately, five times each; the medians are compared.
@@ -18,9 +19,13 @@ import gtsam
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from backends.config import BackendConfig  # noqa: E402
+from backends.graph_backend import GraphSlamBackend  # noqa: E402
 from backends.pose_graph import load_graph, optimize  # noqa: E402
+from pipeline.sources.landmark_log import LandmarkLogSource  # noqa: E402
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "posegraphs" / "intel.g2o"
+VICTORIA = Path(__file__).resolve().parents[2] / "shared" / "data" / "victoria-park" / "victoria_park.txt"
 
 
 def bare(path: Path) -> float:
@@ -58,6 +63,16 @@ def main() -> None:
     poses = graph.initial.size()
     print(f"iSAM2: {solution.seconds:.2f} s for {poses} poses, {solution.seconds / poses * 1e3:.2f} ms per pose "
           f"(final cost {solution.final_error:.4f})")
+    if VICTORIA.is_file():
+        backend = GraphSlamBackend(BackendConfig(), known_correspondence=True)
+        started = time.perf_counter()
+        for f in LandmarkLogSource(VICTORIA):
+            backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
+        incremental = time.perf_counter() - started
+        m = backend.metrics()
+        print(f"Victoria Park, graph backend: iSAM2 {m['isam2_ms_per_step_mean']:.2f} ms per frame (max "
+              f"{m['isam2_ms_per_step_max']:.0f} ms), {incremental:.1f} s for 6969 frames; batch polish "
+              f"{m['batch_seconds']:.2f} s; cost {m['incremental_cost']:.2f} -> {m['final_cost']:.2f}")
 
 
 if __name__ == "__main__":
