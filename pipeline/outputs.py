@@ -28,24 +28,19 @@ _FILE_MODE = 0o666 & ~_UMASK  # what open() would give; mkstemp's own files are 
 
 def atomic_write(path: Path, write: Callable[[IO[str]], None]) -> Path:
     """Write a text file through ``write`` into a temporary file beside it, then rename it."""
-    fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            write(f)
-        os.chmod(temporary, _FILE_MODE)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    return _atomic(path, "w", write)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     """Write a binary file to a temporary name beside it, then rename it."""
+    return _atomic(path, "wb", lambda f: f.write(data))
+
+
+def _atomic(path: Path, mode: str, write: Callable[[IO], object]) -> Path:
     fd, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with os.fdopen(fd, mode) as f:
+            write(f)
         os.chmod(temporary, _FILE_MODE)
         os.replace(temporary, path)
     except BaseException:
