@@ -119,9 +119,10 @@ class EkfSlamBackend:
         N = self.filter.n_landmarks
         d2 = np.empty((len(observations), N))
         log_det = np.empty((len(observations), N))
+        signatures = self._signatures()  # once per frame, for every observation's gate
         for i, obs in enumerate(observations):
             d2[i], log_det[i] = self.filter.gate_all(obs.z, obs.R)
-            self._add_signature_distance(obs, d2[i])
+            self._add_signature_distance(obs, d2[i], signatures)
         if self.config.joint_compatibility:
             def joint_d2(pairs: list[tuple[int, int]]) -> float:
                 nu, S = joint_innovation(self.filter, [(j, observations[i].z, observations[i].R) for i, j in pairs])
@@ -144,15 +145,19 @@ class EkfSlamBackend:
             return assoc.DISCARD
         return j
 
-    def _add_signature_distance(self, obs: LandmarkObservation, d2_row: np.ndarray) -> None:
+    def _add_signature_distance(self, obs: LandmarkObservation, d2_row: np.ndarray,
+                                mapped: tuple[np.ndarray, np.ndarray]) -> None:
         """Landmarks whose signature disagrees with the observation's leave the gate."""
         if not self.config.use_signature or obs.signature is None:
             return
-        for j, record in enumerate(self.records):
-            if record.signature is not None:
-                s2 = (obs.signature - record.signature) ** 2 / (obs.signature_variance + record.signature_variance + 1e-12)
-                if s2 > self._signature_gate:
-                    d2_row[j] = np.inf
+        signatures, variances = mapped
+        s2 = (obs.signature - signatures) ** 2 / (obs.signature_variance + variances + 1e-12)
+        d2_row[s2 > self._signature_gate] = np.inf  # NaN (no signature) compares False: kept
+
+    def _signatures(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each landmark's signature (NaN where it has none) and its variance, as arrays."""
+        signatures = np.array([np.nan if r.signature is None else r.signature for r in self.records])
+        return signatures, np.array([r.signature_variance for r in self.records])
 
     def _correct(self, index: int, observations: tuple[LandmarkObservation, ...], pairing: list[int]) -> set[int]:
         seen: set[int] = set()
@@ -200,7 +205,7 @@ class EkfSlamBackend:
             return False
         mean, _, _ = point_landmark.inverse(self.filter.pose, obs.z)
         distance = np.linalg.norm(self.filter.landmarks() - mean, axis=1)
-        radii = np.array([r.signature if r.signature is not None else 0.0 for r in self.records])
+        radii = np.nan_to_num(self._signatures()[0])
         return bool(np.any(distance < radii + obs.signature))
 
     def _offer_candidate(self, index: int, obs: LandmarkObservation) -> Candidate | None:
