@@ -43,6 +43,7 @@ def build_extractors(names: list[str], configs: BaseModel) -> list[Extractor]:
     """The named extractors, each with its section of ``configs``."""
     import features.poles  # noqa: F401  (registers itself)
     import features.scan2d  # noqa: F401
+    import features.visual  # noqa: F401
 
     unknown = [n for n in names if n not in REGISTRY]
     if unknown:

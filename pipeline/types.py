@@ -401,8 +401,9 @@ class LandmarkObservation:
     covariance.
 
     ``signature`` is an optional scalar that tells landmarks apart (a trunk's radius, ...) with its
-    variance; ``landmark_id`` is the log's id when it has one: the correspondence when it is known,
-    or the truth an unknown-correspondence run is scored against.
+    variance, ``descriptor`` an optional appearance vector (ORB, SIFT); ``landmark_id`` is the log's
+    id when it has one: the correspondence when it is known, or the truth an unknown-correspondence
+    run is scored against.
     """
 
     z: np.ndarray
@@ -410,6 +411,7 @@ class LandmarkObservation:
     signature: float | None = None
     signature_variance: float = 0.0
     landmark_id: int | None = None
+    descriptor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         z = _as_array("LandmarkObservation", "z", self.z, np.float64, (2,))
