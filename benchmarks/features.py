@@ -38,7 +38,7 @@ K_CH5 = np.array([[518.0, 0.0, 325.5], [0.0, 519.0, 253.5], [0.0, 0.0, 1.0]])
 
 def measure(log: Path, topic: str, frames: int) -> tuple[float, dict[str, float]]:
     """Mean seconds of the odometry step and of each extractor per frame."""
-    config = load_config(None, [f"source.primary_topic={topic}"])
+    config = load_config(None, [f"source.primary_topic={topic}", "features.extractors=[poles,planes,lines,corners,minima]"])
     source = open_source(log, config.source)
     stage = FeatureStage(config.features)
     odometry = KissOdometry(config.odometry) if topic.startswith("/lidar") else LaserOdometry(config.odometry.laser)

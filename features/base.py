@@ -41,7 +41,8 @@ def register(name: str) -> Callable[[type], type]:
 
 def build_extractors(names: list[str], configs: BaseModel) -> list[Extractor]:
     """The named extractors, each with its section of ``configs``."""
-    import features.poles  # noqa: F401  (registers itself)
+    import features.planes  # noqa: F401  (registers itself)
+    import features.poles  # noqa: F401
     import features.scan2d  # noqa: F401
     import features.visual  # noqa: F401
 

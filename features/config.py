@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from features.planes import PlaneConfig
 from features.poles import PoleConfig
 from features.scan2d import CornerConfig, LineConfig, MinimaConfig, SliceConfig
 from features.visual import VisualConfig
@@ -16,13 +17,15 @@ class FeaturesConfig(BaseModel):
 
     extractors: list[str] = Field(default_factory=lambda: ["poles", "lines", "corners", "minima", "orb"],
                                   description="Extractors to run, by name (each reads only the sensors it can); "
-                                  "'slice' (corners and minima of a horizontal slice of 3D clouds) and 'sift' "
-                                  "(SIFT keypoints of RGB-D images) are available too")
+                                  "'slice' (corners and minima of a horizontal slice of 3D clouds), 'planes' "
+                                  "(ground and walls of 3D clouds) and 'sift' (SIFT keypoints of RGB-D images) "
+                                  "are available too")
     poles: PoleConfig = Field(default_factory=PoleConfig, description="Poles and trunks in 3D clouds")
     lines: LineConfig = Field(default_factory=LineConfig, description="Line segments of 2D scans")
     corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of 2D scans")
     minima: MinimaConfig = Field(default_factory=MinimaConfig, description="Local minima of range (narrow objects) in 2D scans")
     slice: SliceConfig = Field(default_factory=SliceConfig, description="A horizontal slice of 3D clouds, as a 2D scan")
+    planes: PlaneConfig = Field(default_factory=PlaneConfig, description="Planes (ground, walls) of 3D clouds")
     orb: VisualConfig = Field(default_factory=VisualConfig, description="ORB keypoints of RGB-D images, with depth")
     sift: VisualConfig = Field(default_factory=lambda: VisualConfig(max_features=2000),
                                description="SIFT keypoints of RGB-D images, with depth (SURF is not in "
