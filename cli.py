@@ -205,6 +205,13 @@ def run_log(
 
 def _estimator_summary(e: dict) -> str:
     """One line on the estimator: map size, association quality, consistency."""
+    if e.get("mode") == "graph" and "loop_closures" in e:
+        text = (f"graph SLAM (iSAM2, loop closure): {e['poses']} poses, {e['loop_closures']} loop closures "
+                f"({e['loop_candidates_tested']} candidates verified by ICP), final cost {e['final_cost']:.2f}")
+        if "position_rmse_m" in e:
+            text += (f"; position RMSE {e['position_rmse_m']:.3f} m against {e['odometry_position_rmse_m']:.3f} m "
+                     "for odometry alone")
+        return text
     if e.get("mode") == "graph":
         return (f"graph SLAM (iSAM2, known correspondence): {e['landmarks']} landmarks, {e['factors']} factors, final cost "
                 f"{e['final_cost']:.2f}; {e['isam2_ms_per_step_mean']:.2f} ms per step (max {e['isam2_ms_per_step_max']:.1f})")

@@ -7,11 +7,40 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
+class LoopClosureConfig(BaseModel):
+    """Finding and verifying loop closures in LiDAR logs (``--backend graph``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="Search for loop closures")
+    keyframe_distance_m: float = Field(2.0, gt=0, description="Travel between keyframes (the places searched)")
+    min_separation_s: float = Field(30.0, gt=0, description="A loop closes only with a keyframe at least this much older")
+    rings: int = Field(20, ge=2, description="Scan Context rings")
+    sectors: int = Field(60, ge=4, description="Scan Context sectors (the heading resolution is 360 / sectors degrees)")
+    max_range_m: float = Field(60.0, gt=0, description="Scan Context radius")
+    descriptor_threshold: float = Field(0.35, gt=0, le=2, description="Largest Scan Context distance of a candidate")
+    ring_key_candidates: int = Field(10, ge=1, description="Old keyframes compared in full after the ring-key search")
+    max_verified: int = Field(3, ge=1, description="Most candidates verified by ICP per keyframe (the best descriptors first)")
+    search_radius_m: float = Field(8.0, ge=0, description="Old keyframes this near the current estimate are candidates too")
+    max_drift_fraction: float = Field(
+        0.05, ge=0, description="A verified closure may disagree with the estimate by at most the search radius plus this "
+        "fraction of the path travelled between the two keyframes (repetitive streets make matches elsewhere)")
+    voxel_m: float = Field(0.5, gt=0, description="Voxel size of the clouds ICP registers")
+    max_correspondence_m: float = Field(1.0, gt=0, description="ICP correspondence distance")
+    min_fitness: float = Field(0.6, gt=0, le=1, description="Fewest of the sweep's points with a match in the old one")
+    max_rmse_m: float = Field(0.45, gt=0, description="Largest RMS residual of the matched points")
+    point_sigma_m: float = Field(0.1, gt=0, description="Residual sigma that scales ICP's information matrix")
+    kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="Robust kernel on loop factors, so a false closure does not wreck the map")
+    kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
+
+
 class BackendConfig(BaseModel):
     """EKF-SLAM options (``--set backend.KEY=VALUE``)."""
 
     model_config = ConfigDict(extra="forbid")
 
+    loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig,
+                                    description="Loop closure of LiDAR logs (--backend graph)")
     map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping (EKF localization)")
     control_covariance_scale: float = Field(
         1.0, gt=0, description="Multiply every control covariance by this (logs that understate their odometry noise)")

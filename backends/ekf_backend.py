@@ -50,9 +50,13 @@ class LandmarkRecord:
 
 @dataclass
 class PoseRecord:
+    """One pose of an estimate: planar (x, y, yaw) with its 3x3 covariance, and the full pose ``T``
+    where the estimator has one (the 3D graph)."""
+
     stamp_ns: int
     pose: np.ndarray
     covariance: np.ndarray
+    T: np.ndarray | None = None
 
 
 class EkfSlamBackend:

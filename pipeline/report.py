@@ -18,6 +18,7 @@ _ROWS = [
     ("kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),
     ("estimator.landmarks", "map: landmarks", "{:d}"),
     ("estimator.confirmed_landmarks", "map: confirmed landmarks", "{:d}"),
+    ("estimator.loop_closures", "graph: loop closures", "{:d}"),
     ("estimator.association_precision", "association precision (against the log's ids)", "{:.3f}"),
     ("estimator.association_recall", "association recall (against the log's ids)", "{:.3f}"),
     ("estimator.position_rmse_m", "estimator: position RMSE against ground truth [m]", "{:.3f}"),

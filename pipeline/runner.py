@@ -21,6 +21,7 @@ from backends.config import BackendConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 from backends.graph_backend import GraphSlamBackend
+from backends.lidar_graph import LidarGraphBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import evaluate, kitti_drift, landmark_map_errors
@@ -50,7 +51,7 @@ class RunResult:
     truth: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict = field(default_factory=dict)
     interrupted: str | None = None
-    estimator: EkfSlamBackend | EkfLocalizationBackend | GraphSlamBackend | None = None
+    estimator: EkfSlamBackend | EkfLocalizationBackend | GraphSlamBackend | LidarGraphBackend | None = None
     scans: ScanStore | None = None
     planar: bool = False
 
@@ -92,9 +93,9 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     odometry: KissOdometry | LaserOdometry | ControlIntegrator
     if source.kind is SensorKind.LANDMARKS:
         odometry = ControlIntegrator()
-    elif backend == "graph":
-        raise BadConfigError(f"--backend graph runs landmark logs (victoria_park.txt) so far; {source.primary_topic} is a "
-                             f"{source.kind.value} topic and LiDAR graph SLAM (loop closure) is not built yet: use --backend ekf")
+    elif backend == "graph" and source.kind is not SensorKind.LIDAR:
+        raise BadConfigError(f"--backend graph runs landmark logs (victoria_park.txt) and LiDAR logs; {source.primary_topic} "
+                             f"is a {source.kind.value} topic: use --backend none")
     elif backend == "ekf" and source.kind is not SensorKind.LIDAR:
         raise BadConfigError(f"--backend ekf needs landmark observations; {source.primary_topic} is a "
                              f"{source.kind.value} topic and landmark extraction from it is not built yet "
@@ -113,7 +114,11 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     features = None
     true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend == "ekf" else None
     known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
-    if backend == "graph":
+    if backend == "graph" and source.kind is SensorKind.LIDAR:
+        scale = config.backend.control_covariance_scale if "control_covariance_scale" in config.backend.model_fields_set \
+            else _LIDAR_CONTROL_SCALE
+        result.estimator = LidarGraphBackend(config.backend.loop, scale)
+    elif backend == "graph":
         result.estimator = GraphSlamBackend(config.backend, known_correspondence=known)
     if backend == "ekf":
         backend_config = _backend_config(config, source.kind)
@@ -143,6 +148,8 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
             else:
                 if frame.ground_truth is not None and frame.T_base_sensor is not None:
                     result.truth.append((step.stamp_ns, frame.ground_truth.T))
+                if isinstance(result.estimator, LidarGraphBackend):
+                    result.estimator.process_sweep(step.stamp_ns, step, odometry.last_points_base)
                 if features is not None and result.estimator is not None:
                     observations = tuple(o for found in features.observe(frame, odometry, landmarks_only=True).values()
                                          for o in found)
@@ -262,7 +269,7 @@ def record_of(result: RunResult) -> RunRecord:
     record = RunRecord(result.steps, result.planar, truth=result.truth, scans=result.scans, metrics=result.metrics)
     estimator = result.estimator
     if estimator is not None and len(estimator.trajectory) == len(result.steps):
-        record.estimate_poses = np.stack([planar_pose(*r.pose) for r in estimator.trajectory])
+        record.estimate_poses = np.stack([r.T if r.T is not None else planar_pose(*r.pose) for r in estimator.trajectory])
         record.estimate_covariances = np.stack([r.covariance for r in estimator.trajectory])
         record.landmarks = estimator.landmark_table()
         record.observations = estimator.associations
