@@ -4,7 +4,6 @@ and without false closures injected."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
