@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.base import register
-from pipeline.types import LandmarkObservation, LaserScan, SensorFrame, SensorKind
+from pipeline.types import LandmarkObservation, LaserScan, PointCloud, SensorFrame, SensorKind
 
 
 _NO_RETURN_M = 1e6  # the range given to a beam without a return: far behind anything, and finite
@@ -51,7 +51,9 @@ class CornerConfig(BaseModel):
     lines: LineConfig = Field(default_factory=LineConfig, description="The lines the corners come from")
     corner_gap_m: float = Field(0.3, gt=0, description="The two segments' facing ends must be this close")
     min_corner_angle_deg: float = Field(45.0, gt=0, lt=90, description="Smallest change of direction that makes a corner")
-    position_floor_m: float = Field(0.02, ge=0, description="Standard deviation added per axis")
+    position_floor_m: float = Field(
+        0.0065, ge=0, description="Standard deviation added per axis (what the line fits do not see: the deskew, the beams "
+        "at the corner); calibrated on the simulated corridor")
 
 
 class MinimaConfig(BaseModel):
@@ -80,8 +82,15 @@ class LineSegment:
 
 
 def scan_points(frame: SensorFrame, max_range: float) -> tuple[np.ndarray, np.ndarray]:
-    """Valid beams in beam order: points (N, 2) in the base frame and their ranges."""
+    """Valid beams in beam order: points (N, 2) in the base frame and their ranges. A frame whose
+    scan the odometry deskewed carries those points as a cloud in the base frame already (their
+    distance from the base then stands in for the range, which only scales thresholds)."""
     scan = frame.data
+    if isinstance(scan, PointCloud):
+        points = scan.points_xyz[:, :2]
+        ranges = np.hypot(points[:, 0], points[:, 1])
+        keep = ranges <= max_range
+        return points[keep], ranges[keep]
     assert isinstance(scan, LaserScan)
     keep = scan.valid & (scan.ranges <= max_range)
     r, a = scan.ranges[keep].astype(np.float64), scan.angles[keep]
@@ -218,6 +227,61 @@ class CornerExtractor:
         points, ranges = scan_points(frame, self.config.lines.max_range_m)
         return self.corners(extract_lines(points, ranges, self.config.lines))
 
+    def visible(self, points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Which true corners (N, 2) the scan points (base frame) show well enough to be found."""
+        return corner_visible(points, corners, self.config)
+
+
+_LEG_WINDOW_M = 2.0  # how far along each leg the scan is looked at
+_LEG_MARGIN_M = 0.1  # a leg just a segment long may lose its end points to the neighbouring segment
+
+
+def corner_visible(points: np.ndarray, corners: np.ndarray, config: CornerConfig) -> np.ndarray:
+    """True corners the scan shows as the extractor needs them: a return at the corner (it is not
+    occluded) and two straight legs leaving it, each with enough points over at least a segment's
+    length, meeting at an angle the extractor accepts. What a scan cannot show is not held against
+    the extractor."""
+    lines = config.lines
+    visible = np.zeros(len(corners), dtype=bool)
+    if len(points) == 0:
+        return visible
+    for k, corner in enumerate(corners):
+        offset = points - corner
+        distance = np.hypot(offset[:, 0], offset[:, 1])
+        if distance.min() > config.corner_gap_m / 2 or np.hypot(*corner) > lines.max_range_m:
+            continue
+        near = (distance > 0.02) & (distance <= _LEG_WINDOW_M)
+        legs = _straight_legs(offset[near], distance[near], lines.split_distance_m + 0.01 * np.hypot(*corner))
+        if len(legs) < 2 or any(n < lines.min_points or length < lines.min_length_m + _LEG_MARGIN_M for _, n, length in legs):
+            continue
+        angle = np.degrees(np.arccos(np.clip(legs[0][0] @ legs[1][0], -1.0, 1.0)))
+        visible[k] = config.min_corner_angle_deg <= angle <= 180.0 - config.min_corner_angle_deg
+    return visible
+
+
+def _straight_legs(offset: np.ndarray, distance: np.ndarray, tolerance: float) -> list[tuple[np.ndarray, int, float]]:
+    """The two rays from the corner (direction, points, length) that the most points lie along
+    (within ``tolerance`` across), each tried along every point's direction; the length is how far
+    the points run without a gap longer than a segment's break."""
+    legs = []
+    remaining = np.ones(len(offset), dtype=bool)
+    directions = offset / distance[:, None]
+    for _ in range(2):
+        candidates = directions[remaining]
+        if len(candidates) == 0:
+            break
+        along = offset @ candidates.T  # (points, candidate rays)
+        across = np.abs(offset[:, 0, None] * candidates[None, :, 1] - offset[:, 1, None] * candidates[None, :, 0])
+        member = (along > 0) & (across <= tolerance) & remaining[:, None]
+        best = int(member.sum(axis=0).argmax())
+        on_leg = member[:, best]
+        reach = np.sort(along[on_leg, best])
+        gaps = np.flatnonzero(np.diff(np.concatenate(([0.0], reach))) > 0.3)
+        length = float(reach[gaps[0] - 1]) if len(gaps) and gaps[0] > 0 else (0.0 if len(gaps) else float(reach[-1]))
+        legs.append((candidates[best], int((reach <= length + 1e-9).sum()) if length > 0 else 0, length))
+        remaining &= ~on_leg
+    return legs
+
 
 @register("minima")
 class MinimaExtractor:
@@ -226,7 +290,7 @@ class MinimaExtractor:
     name = "minima"
     kinds = (SensorKind.SCAN,)
     point_landmarks = True
-
+    reads_deskewed = False  # it reads the beams' ranges, gaps and no-returns included
     def __init__(self, config: MinimaConfig) -> None:
         self.config = config
 

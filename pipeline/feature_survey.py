@@ -14,13 +14,15 @@ from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError, BadLogError
 from pipeline.feature_stage import FeatureStage
 from pipeline.odometry.kiss import KissOdometry
+from pipeline.odometry.laser import LaserOdometry
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
 from pipeline.types import SensorKind
 
 
-# Precision counts a detection right near any true landmark of the kinds the extractor finds.
-_UNSCORED = {"poles": ["pole", "trunk"]}
+# The kinds of true landmark each scored extractor finds: a detection is right near any of them
+# (seen well or not), recall counts those the frame shows well enough (the extractor's visible()).
+_FINDS = {"poles": ["pole", "trunk"], "corners": ["corner"]}
 
 
 def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
@@ -40,28 +42,31 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     truth = read_true_landmarks(log_path) if score else None
     if score and truth is None:
         raise BadLogError(f"{log_path}: --score needs the true landmarks of a simulated log (attachment landmarks.json)")
-    odometry = KissOdometry(config.odometry) if source.kind is SensorKind.LIDAR else None
+    odometry = (KissOdometry(config.odometry) if source.kind is SensorKind.LIDAR
+                else LaserOdometry(config.odometry.laser) if source.kind is SensorKind.SCAN else None)
     counts: dict[str, list[int]] = {name: [] for name in usable}
     scores = {name: Score() for name in usable}
     seconds = 0.0
     frames = iter(source) if progress is None else progress(iter(source), source.frame_count)
     for frame in frames:
-        if odometry is not None:
+        # A 2D scan without beam times (CARMEN logs) has nothing to deskew: no odometry needed.
+        skewed = odometry is not None and (source.kind is SensorKind.LIDAR or frame.data.time_increment > 0)
+        if skewed:
             odometry.step(frame)
         started = time.perf_counter()
-        found = stage.observe(frame, odometry)
+        found = stage.observe(frame, odometry if skewed else None)
         seconds += time.perf_counter() - started
         for name, observations in found.items():
             counts[name].append(len(observations))
         if plot is not None and frame.index == plot_frame and source.kind is SensorKind.SCAN:
-            _plot_scan(plot, frame, stage, found, log_path)
+            _plot_scan(plot, stage.deskewed(frame, odometry if skewed else None), stage, found, log_path)
         if truth is not None and frame.ground_truth is not None:
             in_base = truth.in_base(frame.ground_truth.T)
-            deskewed = stage.deskewed(frame, odometry)
+            deskewed = stage.deskewed(frame, odometry if skewed else None)
             for name, observations in found.items():
                 visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii, truth.kinds)
                 if visible is not None:
-                    wanted = visible | ~np.isin(truth.kinds, _UNSCORED.get(name, []))
+                    wanted = np.isin(truth.kinds, _FINDS[name])
                     scores[name].add(observations, in_base[wanted, :2], visible[wanted])
     frames_seen = max((len(c) for c in counts.values()), default=0)
     out: dict = {"log": str(log_path), "primary_topic": source.primary_topic, "frames": frames_seen,

@@ -1,6 +1,9 @@
-"""2D scan features on a synthetic room: lines with honest covariance, corners, a pole as a local minimum."""
+"""2D scan features on a synthetic room: lines with honest covariance, corners, a pole as a local
+minimum; the Intel lab log; corners of the simulated corridor scored against its truth."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
@@ -86,3 +89,20 @@ def test_a_slice_of_a_3d_room_reads_as_a_2d_scan() -> None:
     hits = {int(np.linalg.norm(corners - o.z, axis=1).argmin()) for o in found if np.linalg.norm(corners - o.z, axis=1).min() < 0.1}
     assert hits == {0, 1, 2, 3}
     assert any(np.linalg.norm(o.z - POLE) < 0.15 for o in found)  # the pole, as a local minimum
+
+
+def test_simulated_corridor_corners_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
+    """Through the laser odometry's deskew, as in a run; the corners the scan shows with two legs of
+    at least 0.6 m count for recall (``slamkit features corridor.mcap --score``)."""
+    from pipeline.config import load_config
+    from pipeline.feature_survey import survey
+    from pipeline.simulation.config import SimulationConfig
+    from pipeline.simulation.simulate import simulate
+
+    log = tmp_path / "corridor.mcap"
+    simulation = SimulationConfig(world="corridor", duration_s=60.0, seed=0)
+    simulation.lidar.enabled, simulation.laser.enabled, simulation.imu.enabled = False, True, False
+    simulate(simulation, log)
+    score = survey(log, load_config(None, ["features.extractors=[corners]"]), score=True)["extractors"]["corners"]["score"]
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.90 and score["visible_landmarks"] > 150, score
+    assert all(0.75 < v < 1.25 for v in score["normalized_error_variance"]), score
