@@ -241,7 +241,7 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, pixels: np.ndarray, di
 
 
 class ImageFeatureExtractor:
-    """ORB or SIFT keypoints of camera frames with depth; observations are the points on the ground
+    """ORB or SIFT keypoints of camera frames with depth (RGB-D or stereo); observations are the points on the ground
     plane of the base frame, each with its 2x2 covariance and its descriptor."""
 
     kinds = (SensorKind.CAMERA,)
@@ -252,14 +252,21 @@ class ImageFeatureExtractor:
         self.config = config
 
     def keypoints(self, frame: SensorFrame) -> Keypoints:
-        """The frame's keypoints lifted by its depth image (RGB-D)."""
+        """The frame's keypoints lifted by its depth image (RGB-D) or by its right image (stereo)."""
         image = frame.data
         if not isinstance(image, Image):
             raise BadDataError(f"{frame.topic} frame {frame.index}: {self.name} reads images")
-        if frame.depth is None or frame.camera_info is None:
-            raise BadDataError(f"{frame.topic} frame {frame.index}: {self.name} needs a depth image and camera "
-                               "info with each colour image (set source.depth_topic and source.camera_info_topic)")
-        return rgbd_keypoints(to_gray(image), frame.depth.depth_m(), frame.camera_info.K, self.name, self.config)
+        if frame.camera_info is None:
+            raise BadDataError(f"{frame.topic} frame {frame.index}: {self.name} needs the camera's intrinsics "
+                               "(set source.camera_info_topic)")
+        K = frame.camera_info.K
+        if frame.depth is not None:
+            return rgbd_keypoints(to_gray(image), frame.depth.depth_m(), K, self.name, self.config)
+        if frame.stereo_right is not None and frame.stereo_right_info is not None:
+            baseline = frame.stereo_right_info.stereo_baseline_m
+            return stereo_keypoints(to_gray(image), to_gray(frame.stereo_right), K, baseline, self.name, self.config)
+        raise BadDataError(f"{frame.topic} frame {frame.index}: {self.name} needs a depth image or the right image of "
+                           "a stereo pair with each image (set source.depth_topic or source.stereo_right_topic)")
 
     def extract(self, frame: SensorFrame) -> list[LandmarkObservation]:
         found = self.keypoints(frame)

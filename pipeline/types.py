@@ -385,6 +385,8 @@ class SensorFrame:
     camera_info: CameraInfo | None = None
     depth: Image | None = None
     T_base_imu: np.ndarray | None = None  # the IMU's extrinsics from TF, when the frame has IMU samples
+    stereo_right: Image | None = None  # the right image of a rectified pair whose left image is ``data``
+    stereo_right_info: CameraInfo | None = None  # its CameraInfo (P gives the baseline)
 
     def __post_init__(self) -> None:
         self.stamp_ns = _check_stamp("SensorFrame", self.stamp_ns)

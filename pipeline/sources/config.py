@@ -26,6 +26,9 @@ class SourceConfig(BaseModel):
     camera_info_topic: str | None = Field(
         None, description="CameraInfo topic of the primary camera; chosen automatically when the log has exactly one"
     )
+    stereo_right_topic: str | None = Field(
+        None, description="Right image of a rectified stereo pair whose left image is the primary; found beside it "
+        "(.../left/... -> .../right/...) when not given")
     base_frame: str = Field("base_link", description="Robot body frame the sensor extrinsics are given in")
     skip_corrupt: bool = Field(False, description="Skip corrupt chunks and undecodable messages (counted) instead of stopping")
     validate_crcs: bool = Field(True, description="Check each chunk's CRC while reading")

@@ -187,6 +187,8 @@ class _AssemblyState:
     truth: deque[PoseStamped] = field(default_factory=deque)
     depth: deque[Image] = field(default_factory=lambda: deque(maxlen=8))
     camera_info: CameraInfo | None = None
+    right: deque[Image] = field(default_factory=lambda: deque(maxlen=8))
+    right_info: CameraInfo | None = None
     pending: deque[tuple[int, PointCloud | LaserScan | Image]] = field(default_factory=deque)
     last_stamp: int = -1
 
@@ -210,8 +212,12 @@ class McapSource:
                 f"ground-truth topic '{c.ground_truth_topic}' is a {self.topics[c.ground_truth_topic].schema_name}; "
                 "it must be a PoseStamped, PoseWithCovarianceStamped or Odometry"
             )
-        self.depth_topic = self.camera_info_topic = None
+        self.depth_topic = self.camera_info_topic = self.right_topic = self.right_info_topic = None
         if self.primary_role is Role.CAMERA:
+            self.right_topic = self._stereo_right()
+            if self.right_topic is not None:
+                self.right_info_topic = _pick(self.topics, (Role.CAMERA_INFO,), None, "right camera info",
+                                              "source.stereo_right_topic", near=self.right_topic)
             self.depth_topic = _pick(self.topics, (Role.DEPTH,), c.depth_topic, "depth image", "source.depth_topic",
                                      near=self.primary_topic)
             self.camera_info_topic = _pick(
@@ -223,6 +229,17 @@ class McapSource:
         self.tf = TransformBuffer(cache_s=c.tf_cache_s, extrapolation_s=max(c.sync_window_s, 0.1))
         self._decoders: dict[int, Any] = {}
         self._decoder_factory = DecoderFactory()
+
+    def _stereo_right(self) -> str | None:
+        """The right image of a stereo pair whose left image is the primary: configured, or the
+        primary's topic with 'left' made 'right' when the log has it."""
+        chosen = self.config.stereo_right_topic
+        if chosen is not None:
+            return _pick(self.topics, (Role.CAMERA,), chosen, "image", "source.stereo_right_topic")
+        if "left" not in self.primary_topic:
+            return None
+        sibling = self.primary_topic.replace("left", "right")
+        return sibling if sibling in self.topics and self.topics[sibling].role is Role.CAMERA else None
 
     @property
     def kind(self) -> SensorKind:
@@ -269,7 +286,7 @@ class McapSource:
             log.warning("skipping topics of unsupported types: %s", ", ".join(self.stats.unsupported_topics))
         wanted = {
             t for t in (self.primary_topic, self.imu_topic, self.odometry_topic, self.ground_truth_topic,
-                        self.depth_topic, self.camera_info_topic) if t
+                        self.depth_topic, self.camera_info_topic, self.right_topic, self.right_info_topic) if t
         }
         wanted |= {t.topic for t in self.topics.values() if t.role is Role.TF}
         state = _AssemblyState()
@@ -316,6 +333,10 @@ class McapSource:
             state.depth.append(item)
         elif topic == self.camera_info_topic:
             state.camera_info = item
+        elif topic == self.right_topic:
+            state.right.append(item)
+        elif topic == self.right_info_topic:
+            state.right_info = item
 
     def _add_sample(self, samples: _TimedSamples, item: ImuSample | WheelOdometry) -> None:
         if not samples.add(item.stamp_ns, item):
@@ -361,8 +382,10 @@ class McapSource:
             T_base_sensor=T_base_sensor,
             ground_truth=self._truth_at(state.truth, stamp),
             camera_info=state.camera_info,
-            depth=self._nearest_depth(state.depth, stamp),
+            depth=self._nearest_image(state.depth, stamp),
             T_base_imu=T_base_imu,
+            stereo_right=self._nearest_image(state.right, stamp),
+            stereo_right_info=state.right_info,
         )
         self.stats.frames += 1
         return frame
@@ -384,8 +407,9 @@ class McapSource:
             return PoseStamped(stamp, nearest.frame_id, nearest.T, nearest.covariance)
         return None
 
-    def _nearest_depth(self, depth: deque[Image], stamp: int) -> Image | None:
-        if not depth:
+    def _nearest_image(self, images: deque[Image], stamp: int) -> Image | None:
+        """The image nearest ``stamp`` within the sync window (a depth image, a stereo right image)."""
+        if not images:
             return None
-        nearest = min(depth, key=lambda d: abs(d.stamp_ns - stamp))
+        nearest = min(images, key=lambda d: abs(d.stamp_ns - stamp))
         return nearest if abs(nearest.stamp_ns - stamp) <= int(self.config.sync_window_s * 1e9) else None

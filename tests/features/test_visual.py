@@ -185,7 +185,7 @@ def test_features_survey_of_an_rgbd_log(tmp_path: Path) -> None:
 def test_an_image_without_depth_is_refused_with_the_fix() -> None:
     image = Image(0, "camera", PixelFormat.MONO8, texture(120, 160))
     frame = SensorFrame(0, 0, "/camera/image", SensorKind.CAMERA, image)
-    with pytest.raises(BadDataError, match="source.depth_topic"):
+    with pytest.raises(BadDataError, match="camera_info_topic"):
         ImageFeatureExtractor("orb", VisualConfig()).extract(frame)
 
 
@@ -199,3 +199,31 @@ def test_observations_are_in_the_base_frame() -> None:
     z = np.array([o.z for o in observations])
     assert len(z) > 100 and np.allclose(z[:, 0], 2.0)  # the optical axis is the base's x (forward)
     assert all(o.descriptor is not None and o.descriptor.shape == (32,) for o in observations)
+
+
+def test_stereo_frames_of_a_simulated_log_give_the_camera_motion(tmp_path: Path) -> None:
+    """The source pairs .../left/image with .../right/image (and its CameraInfo, for the baseline);
+    ORB with stereo depth then gives each 0.6 m step of the camera within 5 cm and 0.5 degrees."""
+    from pipeline.config import load_config
+    from pipeline.simulation.config import SimulationConfig
+    from pipeline.simulation.simulate import simulate
+    from pipeline.sources import open_source
+
+    log = tmp_path / "stereo.mcap"
+    simulation = SimulationConfig(world="park", duration_s=2.0, seed=0)
+    simulation.lidar.enabled, simulation.imu.enabled, simulation.stereo.enabled = False, False, True
+    simulate(simulation, log)
+    config = load_config(None, ["source.primary_topic=/stereo/left/image"])
+    extractor = ImageFeatureExtractor("orb", VisualConfig())
+    previous = None
+    steps = 0
+    for frame in open_source(log, config.source):
+        assert frame.stereo_right is not None and frame.stereo_right_info.stereo_baseline_m > 0
+        keypoints, T_world_camera = extractor.keypoints(frame), frame.ground_truth.T @ frame.T_base_sensor
+        if previous is not None:
+            found = relative_motion(previous[0], keypoints, frame.camera_info.K)
+            metres, degrees = motion_error(found.T_a_b, np.linalg.inv(previous[1]) @ T_world_camera)
+            assert metres < 0.05 and degrees < 0.5, (frame.index, metres, degrees)
+            steps += 1
+        previous = keypoints, T_world_camera
+    assert steps >= 8
