@@ -53,19 +53,21 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
     return atomic_write(path, write)
 
 
-def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep]) -> Path:
-    """Poses (F, 4, 4) as VERTEX_SE3:QUAT and consecutive steps as EDGE_SE3:QUAT."""
+def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
+                    loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = ()) -> Path:
+    """Poses (F, 4, 4) as VERTEX_SE3:QUAT, consecutive steps and loop closures (old, new, T_old_new,
+    6x6 covariance) as EDGE_SE3:QUAT."""
     quats = quat_wxyz_from_matrix(poses[:, :3, :3])
     to_quaternion = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
 
     def write(f: IO[str]) -> None:
         for i, (T, (w, x, y, z)) in enumerate(zip(poses, quats)):
             f.write(f"VERTEX_SE3:QUAT {i} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
-        for k, step in enumerate(steps[1:len(poses)], start=1):
-            D = step.T_delta
+        edges = [(k - 1, k, step.T_delta, step.covariance) for k, step in enumerate(steps[1:len(poses)], start=1)]
+        for a, b, D, covariance in edges + list(loop_closures):
             w, x, y, z = quat_wxyz_from_matrix(D[:3, :3])
-            info = _information(to_quaternion @ step.covariance @ to_quaternion.T)
-            f.write(f"EDGE_SE3:QUAT {k - 1} {k} {D[0, 3]:.9f} {D[1, 3]:.9f} {D[2, 3]:.9f} "
+            info = _information(to_quaternion @ covariance @ to_quaternion.T)
+            f.write(f"EDGE_SE3:QUAT {a} {b} {D[0, 3]:.9f} {D[1, 3]:.9f} {D[2, 3]:.9f} "
                     f"{x:.12f} {y:.12f} {z:.12f} {w:.12f} {_upper(info)}\n")
 
     return atomic_write(path, write)

@@ -50,6 +50,7 @@ class RunRecord:
     nis: list[float] = field(default_factory=list)
     scans: ScanStore | None = None
     metrics: dict = field(default_factory=dict)
+    loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (old, new, T, 6x6 cov)
 
     @property
     def stamps(self) -> np.ndarray:
@@ -108,7 +109,7 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
 
 def _write_graph(path: Path, record: RunRecord, estimate: Trajectory) -> Path:
     if not record.planar:
-        return write_se3_graph(path, estimate.poses, record.steps)
+        return write_se3_graph(path, estimate.poses, record.steps, record.loop_closures)
     planar = np.array([planar_from_pose(T) for T in estimate.poses])
     landmarks = {lm["id"]: np.array([lm["x"], lm["y"]]) for lm in record.landmarks}
     observations = [o for o in record.observations if o[1] in landmarks]
@@ -163,6 +164,9 @@ def save_record(folder: Path, record: RunRecord) -> list[Path]:
         "obs_landmark": np.array([o[1] for o in record.observations], dtype=np.int64),
         "obs_z": np.array([o[2].z for o in record.observations]).reshape(-1, 2),
         "obs_R": np.array([o[2].R for o in record.observations]).reshape(-1, 2, 2),
+        "loop_frames": np.array([(a, b) for a, b, _, _ in record.loop_closures], dtype=np.int64).reshape(-1, 2),
+        "loop_T": np.array([T for _, _, T, _ in record.loop_closures]).reshape(-1, 4, 4),
+        "loop_covariance": np.array([C for _, _, _, C in record.loop_closures]).reshape(-1, 6, 6),
     }
     if record.estimate_poses is not None:
         arrays["estimate_poses"] = record.estimate_poses
@@ -194,6 +198,9 @@ def load_record(folder: Path) -> RunRecord:
                            nis=data["nis"].tolist())
         record.observations = [(int(f), int(j), LandmarkObservation(z, R)) for f, j, z, R in
                                zip(data["obs_frame"], data["obs_landmark"], data["obs_z"], data["obs_R"])]
+        if "loop_frames" in data:
+            record.loop_closures = [(int(a), int(b), T, C) for (a, b), T, C in
+                                    zip(data["loop_frames"], data["loop_T"], data["loop_covariance"])]
     if (folder / "landmarks.json").is_file():
         record.landmarks = json.loads((folder / "landmarks.json").read_text())["landmarks"]
     if (folder / "metrics.json").is_file():

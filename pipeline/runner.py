@@ -274,6 +274,8 @@ def record_of(result: RunResult) -> RunRecord:
         record.landmarks = estimator.landmark_table()
         record.observations = estimator.associations
         record.nees, record.nis = estimator.nees, estimator.nis
+        if isinstance(estimator, LidarGraphBackend):
+            record.loop_closures = [(c.old, c.new, c.T_old_new, c.covariance) for c in estimator.closures]
     return record
 
 

@@ -4,6 +4,7 @@ and without false closures injected."""
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -102,6 +103,8 @@ def test_loop_closure_halves_the_odometry_error(city_run) -> None:
     stamps = [step.stamp_ns for step in city_run.steps]
     for old, new in metrics["loop_closure_frames"]:  # every closure joins places within a few metres
         assert np.linalg.norm(truth[stamps[old]][:2, 3] - truth[stamps[new]][:2, 3]) < 8.0
+    graph, _ = gtsam.readG2o(str(city_run.folder / "pose_graph.g2o"), True)  # the closures are in the exported graph
+    assert graph.size() == len(stamps) - 1 + metrics["loop_closures"]
 
 
 def test_ten_percent_false_closures_do_not_wreck_the_map(city_run) -> None:
