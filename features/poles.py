@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from features.base import register
 from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
@@ -38,13 +39,17 @@ class PoleConfig(BaseModel):
     point_sigma_m: float = Field(0.03, gt=0, description="Standard deviation of a point's distance to its trunk's circle")
     radius_prior_m: tuple[float, float] = Field((0.25, 0.15), description="Mean and standard deviation of trunk radii")
     position_floor_m: float = Field(
-        0.035, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
+        0.03, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
     radius_floor_m: float = Field(0.02, ge=0, description="Standard deviation added to the fitted radius's")
+    isolation_m: float = Field(
+        0.5, ge=0, description="A trunk stands free: no other band points within this of its surface (beyond ~16 m a "
+        "facade's columns fall into separate cells and would pass for a row of poles)")
     far_start_m: float = Field(17.5, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
     far_radial_sigma_per_m: float = Field(
         0.0125, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
 
 
+_SURFACE_MARGIN_M = 0.1  # points this far beyond the fitted surface are not the trunk's own
 _GROUND_CELL_M = 2.0
 _GROUND_MAX_Z_M = 1.0  # only points lower than this (base frame) can be ground
 
@@ -156,13 +161,21 @@ class PoleExtractor:
         np.maximum.at(z_max, point_label, band[:, 2])
         slices = ndimage.find_objects(labels)
         observations = []
+        tree = None
         for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)):
             rows, cols = slices[k]
             if max(rows.stop - rows.start, cols.stop - cols.start) * cfg.cell_m > cfg.max_width_m:
                 continue
             observation = self._fit(band[point_label == k, :2])
-            if observation is not None:
-                observations.append(observation)
+            if observation is None:
+                continue
+            if cfg.isolation_m > 0:
+                tree = tree if tree is not None else cKDTree(band[:, :2])
+                around = band[tree.query_ball_point(observation.z, observation.signature + cfg.isolation_m), :2]
+                beyond = np.hypot(*(around - observation.z).T) > observation.signature + _SURFACE_MARGIN_M
+                if np.count_nonzero(beyond) > max(3, 3 * sizes[k] // 4):
+                    continue  # part of something larger: a wall, a car, a hedge
+            observations.append(observation)
         return observations
 
     def visible(self, points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:

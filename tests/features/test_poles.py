@@ -48,12 +48,23 @@ def test_trunk_of_points_is_found_with_its_radius() -> None:
 
 @pytest.mark.timeout(300)
 def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
-    """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m; the full 20 s
-    figures are in the issue's note (``slamkit features park.mcap --score``)."""
+    """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m, and R honest to
+    20% (``slamkit features park.mcap --score``)."""
     log = tmp_path / "park.mcap"
-    simulate(SimulationConfig(world="park", duration_s=6.0, seed=0), log)
+    simulate(SimulationConfig(world="park", duration_s=20.0, seed=0), log)
     config = SlamkitConfig()
     config.source.primary_topic = "/lidar/points"
     score = survey(log, config, score=True)["extractors"]["poles"]["score"]
     assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
-    assert all(0.7 < v < 1.3 for v in score["normalized_error_variance"]), score
+    assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score
+
+
+def test_facades_of_a_simulated_city_are_not_poles(tmp_path: Path) -> None:
+    """Beyond ~16 m a facade's columns fall into separate grid cells; the isolation test keeps them
+    from passing for rows of poles (precision was 0.23 without it)."""
+    log = tmp_path / "city.mcap"
+    simulate(SimulationConfig(world="city", duration_s=3.0, seed=0), log)
+    config = SlamkitConfig()
+    config.source.primary_topic = "/lidar/points"
+    score = survey(log, config, score=True)["extractors"]["poles"]["score"]
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
