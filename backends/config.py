@@ -20,6 +20,11 @@ class LoopClosureConfig(BaseModel):
     max_range_m: float = Field(60.0, gt=0, description="Scan Context radius")
     descriptor_threshold: float = Field(0.35, gt=0, le=2, description="Largest Scan Context distance of a candidate")
     ring_key_candidates: int = Field(10, ge=1, description="Old keyframes compared in full after the ring-key search")
+    landmarks: bool = Field(False, description="Map poles and trunks as landmarks in the graph (bearing-range factors); "
+                            "seeing one again after min_separation_s makes a loop candidate")
+    landmark_gate_m: float = Field(1.0, gt=0, description="An observation joins the nearest mapped pole within this")
+    landmark_min_sightings: int = Field(3, ge=1, description="Sightings before a pole joins the graph (probation)")
+    landmark_height_sigma_m: float = Field(0.5, gt=0, description="Standard deviation of a pole foot's height")
     max_verified: int = Field(3, ge=1, description="Most candidates verified by ICP per keyframe (the best descriptors first)")
     search_radius_m: float = Field(8.0, ge=0, description="Old keyframes this near the current estimate are candidates too")
     max_drift_fraction: float = Field(

@@ -5,8 +5,8 @@ Scan Context (Kim and Kim, IROS 2018) bins a sweep around the sensor into rings 
 keeps the highest point per bin; its ring means do not change with heading (a fast first search),
 and the best column shift between two descriptors gives the heading between the places. Neither
 Open3D nor KISS-ICP has a place descriptor, so it is written here (vectorized: every shift at once).
-Candidates also come from the current estimate (an old keyframe near where the robot now thinks it
-is). Each candidate is verified by Open3D's point-to-plane ICP from the candidate's guess and kept
+Candidates also come from landmarks seen again (the keyframe that first saw them) and from the
+current estimate (an old keyframe near where the robot now thinks it is). Each candidate is verified by Open3D's point-to-plane ICP from the candidate's guess and kept
 only when enough of the sweep overlaps the old one and the residual is small.
 """
 
@@ -61,7 +61,7 @@ class LoopClosure:
     new: int
     T_old_new: np.ndarray
     covariance: np.ndarray
-    source: str  # "descriptor" or "proximity"
+    source: str  # "descriptor", "landmark" or "proximity"
     fitness: float
     rmse_m: float
 
@@ -105,9 +105,10 @@ class LoopDetector:
         self.ring_keys.append(descriptor.mean(axis=1))
         self.clouds.append(_cloud(points_base, self.config.voxel_m))
 
-    def detect(self, positions: np.ndarray, T_world: list[np.ndarray]) -> list[LoopClosure]:
+    def detect(self, positions: np.ndarray, T_world: list[np.ndarray], hints: set[int] = frozenset()) -> list[LoopClosure]:
         """Closures between the newest keyframe and old ones; ``positions`` (K, 2) and ``T_world``
-        are the keyframes' current estimates."""
+        are the keyframes' current estimates, ``hints`` old keyframes that saw a landmark the newest
+        sees again."""
         cfg = self.config
         new = len(self.frames) - 1
         old = np.flatnonzero(np.array(self.stamps[:new]) <= self.stamps[new] - cfg.min_separation_s * 1e9)
@@ -130,6 +131,9 @@ class LoopDetector:
             # the old sweep turned by `shift` sectors matches the new one: the new base is turned
             # by -shift sectors in the old base's frame
             guesses[i] = (_yaw(-2 * np.pi * shift / cfg.sectors), "descriptor")
+        for i in sorted(hints):
+            if len(guesses) < cfg.max_verified and i in set(old.tolist()):
+                guesses.setdefault(i, (np.linalg.inv(T_world[i]) @ T_world[new], "landmark"))
         if cfg.search_radius_m > 0 and len(guesses) < cfg.max_verified:
             near = old[apart <= cfg.search_radius_m]
             for i in near[np.argsort(np.linalg.norm(positions[near] - positions[new], axis=1))]:

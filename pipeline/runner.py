@@ -112,12 +112,14 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         result.scans = ScanStore(config.mapping.frame_voxel_m)
     features = None
-    true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend == "ekf" else None
+    true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend != "none" else None
     known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
     if backend == "graph" and source.kind is SensorKind.LIDAR:
         scale = config.backend.control_covariance_scale if "control_covariance_scale" in config.backend.model_fields_set \
             else _LIDAR_CONTROL_SCALE
-        result.estimator = LidarGraphBackend(config.backend.loop, scale)
+        result.estimator = LidarGraphBackend(config.backend.loop, scale, config.backend.observation_covariance_scale)
+        if config.backend.loop.landmarks:
+            features = FeatureStage(config.features)
     elif backend == "graph":
         result.estimator = GraphSlamBackend(config.backend, known_correspondence=known)
     if backend == "ekf":
@@ -149,8 +151,10 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
                 if frame.ground_truth is not None and frame.T_base_sensor is not None:
                     result.truth.append((step.stamp_ns, frame.ground_truth.T))
                 if isinstance(result.estimator, LidarGraphBackend):
-                    result.estimator.process_sweep(step.stamp_ns, step, odometry.last_points_base)
-                if features is not None and result.estimator is not None:
+                    poles = () if features is None else tuple(
+                        o for found in features.observe(frame, odometry, landmarks_only=True).values() for o in found)
+                    result.estimator.process_sweep(step.stamp_ns, step, odometry.last_points_base, poles)
+                elif features is not None and result.estimator is not None:
                     observations = tuple(o for found in features.observe(frame, odometry, landmarks_only=True).values()
                                          for o in found)
                     if true_landmarks is not None and frame.ground_truth is not None:

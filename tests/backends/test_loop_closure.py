@@ -4,12 +4,14 @@ and without false closures injected."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
 
 from backends.config import LoopClosureConfig
-from backends.lidar_graph import LidarGraphBackend
+from backends.lidar_graph import LidarGraphBackend, bearing_range_3d
 from backends.loop_closure import LoopClosure, LoopDetector, descriptor_distance, scan_context
 from pipeline.config import load_config
 from pipeline.runner import run
@@ -122,3 +124,27 @@ def test_ten_percent_false_closures_do_not_wreck_the_map(city_run) -> None:
         backend.add_closure(LoopClosure(int(old), int(new), wrong, true_closures[0].covariance, "injected", 0.9, 0.3))
     corrupted = _position_rmse(backend, city_run.truth)
     assert corrupted <= 1.2 * clean, (clean, corrupted)
+
+
+def test_bearing_range_covariance_is_the_spread_of_sampled_points() -> None:
+    rng = np.random.default_rng(2)
+    point, covariance = np.array([12.0, -5.0, 0.3]), np.diag([0.04, 0.09, 0.25])
+    bearing, distance, noise = bearing_range_3d(point, covariance)
+    assert abs(distance - np.linalg.norm(point)) < 1e-12
+    samples = rng.multivariate_normal(point, covariance, 100_000)
+    tangent = np.array([bearing.localCoordinates(gtsam.Unit3(p)) for p in samples[:20_000]])
+    spread = np.cov(np.column_stack((tangent, np.linalg.norm(samples[:20_000], axis=1))).T)
+    np.testing.assert_allclose(np.diag(spread), np.diag(noise), rtol=0.05)
+    scale = np.sqrt(np.outer(np.diag(noise), np.diag(noise)))
+    np.testing.assert_allclose(spread / scale, noise / scale, atol=0.03)  # correlations, to sampling noise
+
+
+def test_poles_as_graph_landmarks_on_a_simulated_park(tmp_path: Path) -> None:
+    """Every trunk mapped once (probation, the radius signature, no second pole inside one), and the
+    path held to the trunks as the EKF holds it."""
+    log = tmp_path / "park.mcap"
+    simulate(SimulationConfig(world="park", duration_s=10.0, seed=0), log)
+    config = load_config(None, ["mapping.enabled=false", "backend.loop.landmarks=true"])
+    metrics = run(log, config, backend="graph", out_root=tmp_path / "runs").metrics["estimator"]
+    assert metrics["landmarks"] >= 30 and metrics["duplicates"] == 0 and metrics["spurious"] == 0, metrics
+    assert metrics["landmark_rms_m"] < 0.3 and metrics["error_ratio_to_odometry"] < 0.3, metrics
