@@ -79,7 +79,6 @@ class LidarGraphBackend:
         self.observation_scale = observation_covariance_scale
         self.landmarks: list[_Landmark] = []  # confirmed ones and candidates on probation
         self._confirmed = 0
-        self._seen_now: list[int] = []
         self.associations: list[tuple[int, int, LandmarkObservation]] = []  # (frame, landmark, observation)
         self.nees: list[float] = []
         self.nis: list[float] = []
@@ -103,11 +102,11 @@ class LidarGraphBackend:
             pose = self._last.compose(delta)
             self._travelled += float(np.linalg.norm(step.T_delta[:3, 3]))
         values.insert(X(k), pose)
-        revisited = self._add_observations(k, stamp_ns, pose.matrix(), observations, factors, values)
+        revisited, seen = self._add_observations(k, stamp_ns, pose.matrix(), observations, factors, values)
         self._odometry = step.T_odom_base
         self.stamps.append(stamp_ns)
         self._update(factors, values, k)
-        self._refresh_landmarks([j for j, _ in revisited] + self._seen_now)
+        self._refresh_landmarks(seen)
         if not self.loop_config.enabled or points_base is None or len(points_base) < 100:
             return
         moved = (self._keyframe_odometry is None or np.linalg.norm(self._odometry[:3, 3] - self._keyframe_odometry[:3, 3])
@@ -130,13 +129,12 @@ class LidarGraphBackend:
 
     def _add_observations(self, k: int, stamp_ns: int, T_world_base: np.ndarray,
                           observations: tuple[LandmarkObservation, ...], factors: gtsam.NonlinearFactorGraph,
-                          values: gtsam.Values) -> list[tuple[int, int]]:
+                          values: gtsam.Values) -> tuple[list[tuple[int, int]], list[int]]:
         """Bearing-range factors for the frame's pole observations, each associated with the nearest
         mapped pole of a like radius within the gate or made a new one; returns the (landmark,
-        frame) pairs of landmarks seen again after ``min_separation_s``."""
+        frame) pairs of landmarks seen again after ``min_separation_s``, and every landmark seen."""
         cfg = self.loop_config
         revisited = []
-        self._seen_now = []
         mapped = np.array([lm.position[:2] for lm in self.landmarks]).reshape(-1, 2)
         taken: set[int] = set()
         for obs in observations:
@@ -166,7 +164,6 @@ class LidarGraphBackend:
                 if obs.signature is not None and lm.radius is not None:
                     lm.radius += (obs.signature - lm.radius) / lm.sightings  # the mean of its sightings
             taken.add(j)
-            self._seen_now.append(j)
             lm = self.landmarks[j]
             covariance = np.zeros((3, 3))
             covariance[:2, :2] = obs.R * self.observation_scale
@@ -185,7 +182,7 @@ class LidarGraphBackend:
                     factors.add(gtsam.BearingRangeFactor3D(X(frame), L(lm.key), b, d, m))
                     self.associations.append((frame, lm.key, o))
                 lm.waiting.clear()
-        return revisited
+        return revisited, sorted(taken)
 
     def _refresh_landmarks(self, indices) -> None:
         """The estimate's positions of these landmarks, for the next association."""
@@ -219,7 +216,7 @@ class LidarGraphBackend:
         self.__dict__.pop("_final", None)
 
     @cached_property
-    def _final(self) -> tuple[gtsam.Values, gtsam.Marginals | None, float]:
+    def _final(self) -> tuple[gtsam.Values, gtsam.Marginals, float]:
         """iSAM2's estimate polished by batch Levenberg-Marquardt, with the marginals at it."""
         estimate = self.isam.calculateEstimate()
         self.incremental_cost = float(self.graph.error(estimate))
