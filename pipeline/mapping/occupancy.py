@@ -80,12 +80,19 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
     while np.prod(np.ceil((high - low) / resolution)) > config.grid_max_cells:
         resolution *= 2
     shape = tuple(int(v) for v in np.ceil((high - low) / resolution)[::-1])  # rows (y), columns (x)
-    hits_count = np.zeros(shape[0] * shape[1], dtype=np.int64)
+    hits_count = np.zeros(shape[0] * shape[1], dtype=np.int32)
     free_count = np.zeros_like(hits_count)
+    crossed = np.zeros(hits_count.size, dtype=bool)  # kept across scans: a mask per scan, no sorting
+    ended = np.zeros_like(crossed)
     for start, ends in rays:
         free, hit = _cells_of(start, ends, low, resolution, shape)
-        free_count += np.bincount(free, minlength=free_count.size)
-        hits_count += np.bincount(hit, minlength=hits_count.size)
+        crossed[free] = True
+        ended[hit] = True
+        crossed &= ~ended  # a cell with an obstacle is not also seen free by its own scan
+        hits_count += ended  # each cell counts once per scan
+        free_count += crossed
+        crossed[free] = False
+        ended[hit] = False
     log_odds = (_L_OCCUPIED * hits_count + _L_FREE * free_count).reshape(shape)
     observed = ((hits_count + free_count) > 0).reshape(shape)
     return OccupancyGrid(log_odds, observed, resolution, low)
@@ -93,7 +100,7 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
 
 def _cells_of(start: np.ndarray, ends: np.ndarray, low: np.ndarray, resolution: float,
               shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices of the cells the rays pass through (free) and end in (hit)."""
+    """Flat indices of the cells the rays pass through (free) and end in (hit), repeats included."""
     step = resolution / 2
     lengths = np.linalg.norm(ends - start, axis=1)
     samples = np.maximum(np.floor(lengths / step).astype(np.int64), 0)
@@ -106,9 +113,7 @@ def _cells_of(start: np.ndarray, ends: np.ndarray, low: np.ndarray, resolution: 
         cell = np.floor((p - low) / resolution).astype(np.int64)
         return np.clip(cell[:, 1], 0, shape[0] - 1) * shape[1] + np.clip(cell[:, 0], 0, shape[1] - 1)
 
-    hit = np.unique(flat(ends))  # each cell counts once per scan
-    free = np.setdiff1d(flat(points), hit)  # a cell with an obstacle is not also seen free by its own scan
-    return free, hit
+    return flat(points), flat(ends)
 
 
 def write_map_server(folder: Path, grid: OccupancyGrid, stem: str = "occupancy") -> list[Path]:
