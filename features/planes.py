@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.base import register
@@ -70,6 +69,7 @@ def fit_plane(points: np.ndarray, point_sigma: float) -> Plane:
 
 def segment_planes(points: np.ndarray, config: PlaneConfig) -> list[Plane]:
     """Planes of a cloud (base frame), largest first."""
+    import open3d as o3d  # here, not at the top: every command reads this module's config, open3d takes 0.6 s to load
     near = points[np.hypot(points[:, 0], points[:, 1]) <= config.max_range_m]
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(near.astype(np.float64)))
     cloud = cloud.voxel_down_sample(config.voxel_m)
