@@ -5,7 +5,8 @@ same sweeps as KITTI ``.bin`` files (the form kiss_icp_pipeline's generic loader
 loader fails on mcap-ros2-support's messages, see the README). Both commands run whole, as a user
 runs them, with the same range limits and voxel size; each is timed from start to exit, so
 reading, deskewing and writing results all count. kiss_icp_pipeline reads no per-point time from
-.bin files, so it does not deskew: slamkit runs both without deskew (like for like) and with it.
+.bin files, so it does not deskew: slamkit runs without deskew writing poses only (like for like:
+``mapping.enabled=false``), then with its maps, grid, results MCAP and plots, then with deskew too.
 Target: ratio of at least 1.0.
 Run: ``.venv/bin/python benchmarks/odometry.py [--duration 10]``.
 """
@@ -61,15 +62,15 @@ def main() -> None:
         peer = timed([str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)],
                      tmp_path)
         ours = {}
-        for deskew in ("false", "true"):
-            ours[deskew] = timed([str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
-                                  "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
-                                  "--set", f"odometry.deskew={deskew}"], tmp_path)
+        for label, deskew, mapping in (("no deskew, poses only", "false", "false"), ("no deskew, all outputs", "false", "true"),
+                                       ("deskew, all outputs", "true", "true")):
+            ours[label] = timed([str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
+                                 "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
+                                 "--set", f"odometry.deskew={deskew}", "--set", f"mapping.enabled={mapping}"], tmp_path)
     print(f"{frames} sweeps of 64 x 1024 points (city, {args.duration:.0f} s)")
     print(f"kiss_icp_pipeline (.bin, no deskew):        {frames / peer:6.2f} frames/s ({peer:.1f} s)")
-    for deskew, elapsed in ours.items():
-        label = "deskew" if deskew == "true" else "no deskew"
-        print(f"slamkit run --backend none (MCAP, {label + '):':12s} {frames / elapsed:6.2f} frames/s ({elapsed:.1f} s)"
+    for label, elapsed in ours.items():
+        print(f"slamkit run --backend none (MCAP, {label + '):':24s} {frames / elapsed:6.2f} frames/s ({elapsed:.1f} s)"
               f"  ratio to kiss_icp_pipeline {peer / elapsed:.2f}")
 
 
