@@ -19,6 +19,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from backends.config import LoopClosureConfig
+from pipeline.geometry import invert_pose, planar_pose
 
 
 def scan_context(points: np.ndarray, config: LoopClosureConfig) -> np.ndarray:
@@ -73,13 +74,6 @@ def _cloud(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
     return cloud
 
 
-def _yaw(angle: float) -> np.ndarray:
-    T = np.eye(4)
-    c, s = np.cos(angle), np.sin(angle)
-    T[:2, :2] = [[c, -s], [s, c]]
-    return T
-
-
 class LoopDetector:
     """Keeps the keyframes' descriptors and clouds; ``detect`` finds and verifies closures for a new one."""
 
@@ -130,22 +124,23 @@ class LoopDetector:
         for _, i, shift in sorted(scored)[:cfg.max_verified]:
             # the old sweep turned by `shift` sectors matches the new one: the new base is turned
             # by -shift sectors in the old base's frame
-            guesses[i] = (_yaw(-2 * np.pi * shift / cfg.sectors), "descriptor")
+            guesses[i] = (planar_pose(0.0, 0.0, -2 * np.pi * shift / cfg.sectors), "descriptor")
+        old_set = set(old.tolist())
         for i in sorted(hints):
-            if len(guesses) < cfg.max_verified and i in set(old.tolist()):
-                guesses.setdefault(i, (np.linalg.inv(T_world[i]) @ T_world[new], "landmark"))
+            if len(guesses) < cfg.max_verified and i in old_set:
+                guesses.setdefault(i, (invert_pose(T_world[i]) @ T_world[new], "landmark"))
         if cfg.search_radius_m > 0 and len(guesses) < cfg.max_verified:
             near = old[apart <= cfg.search_radius_m]
             for i in near[np.argsort(np.linalg.norm(positions[near] - positions[new], axis=1))]:
                 if len(guesses) >= cfg.max_verified:
                     break
-                guesses.setdefault(int(i), (np.linalg.inv(T_world[i]) @ T_world[new], "proximity"))
+                guesses.setdefault(int(i), (invert_pose(T_world[i]) @ T_world[new], "proximity"))
         closures = [self._verify(i, new, guess, source) for i, (guess, source) in guesses.items()]
         return [c for c, i in zip(closures, guesses) if c is not None and self._consistent(c, i, new, T_world)]
 
     def _consistent(self, closure: LoopClosure, old: int, new: int, T_world: list[np.ndarray]) -> bool:
         """Whether the closure agrees with the estimate within what drift can explain."""
-        estimated = np.linalg.inv(T_world[old]) @ T_world[new]
+        estimated = invert_pose(T_world[old]) @ T_world[new]
         gap = np.linalg.norm(estimated[:3, 3] - closure.T_old_new[:3, 3])
         bound = self.config.search_radius_m + self.config.max_drift_fraction * (self.travelled[new] - self.travelled[old])
         if gap > bound:
@@ -180,7 +175,7 @@ class LoopDetector:
         covariance_left = np.linalg.inv(np.asarray(information) + np.eye(6) * 1e-6) * cfg.point_sigma_m ** 2
         order = np.array([3, 4, 5, 0, 1, 2])
         covariance_left = covariance_left[np.ix_(order, order)]
-        adjoint_inverse = _adjoint(np.linalg.inv(T))
+        adjoint_inverse = _adjoint(invert_pose(T))
         covariance = adjoint_inverse @ covariance_left @ adjoint_inverse.T
         return LoopClosure(self.frames[old], self.frames[new], T, covariance, source, float(result.fitness),
                            float(result.inlier_rmse))

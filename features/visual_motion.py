@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from features.visual import Keypoints, best_matches, descriptor_distances
 from pipeline.errors import EstimationError
+from pipeline.geometry import invert_pose
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ def _refine(T_b_a: np.ndarray, a: Keypoints, b: Keypoints, ia: np.ndarray, ib: n
 
     def residuals(params: np.ndarray) -> np.ndarray:
         T = _pose(params)
-        back = np.linalg.inv(T)
+        back = invert_pose(T)
         return np.concatenate((((project(T, pa, K) - ub) / sb).ravel(), ((project(back, pb, K) - ua) / sa).ravel()))
 
     solution = least_squares(residuals, _params(T_b_a), loss="huber", f_scale=huber_px)
@@ -121,4 +122,4 @@ def relative_motion(a: Keypoints, b: Keypoints, K: np.ndarray, ratio: float = 0.
             raise EstimationError(f"relative motion: guided matching found {len(ja)} pairs, fewer than {min_inliers}")
         T_b_a = _refine(T_b_a, a, b, ja, jb, K, huber_px=1.5)
     error = np.linalg.norm(project(T_b_a, a.points[ja], K) - b.pixels[jb], axis=1)
-    return RelativeMotion(np.linalg.inv(T_b_a), int(len(ja)), int(len(inliers)), float(np.nanmedian(error)))
+    return RelativeMotion(invert_pose(T_b_a), int(len(ja)), int(len(inliers)), float(np.nanmedian(error)))

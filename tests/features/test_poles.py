@@ -46,15 +46,20 @@ def test_trunk_of_points_is_found_with_its_radius() -> None:
     assert abs(obs.signature - 0.25) < 0.03 and obs.R[0, 0] < 0.01
 
 
+def pole_score(tmp_path: Path, world: str, duration_s: float) -> dict:
+    """The pole extractor's score over a simulated log (seed 0), deskewed as in a run."""
+    log = tmp_path / f"{world}.mcap"
+    simulate(SimulationConfig(world=world, duration_s=duration_s, seed=0), log)
+    config = SlamkitConfig()
+    config.source.primary_topic = "/lidar/points"
+    return survey(log, config, score=True)["extractors"]["poles"]["score"]
+
+
 @pytest.mark.timeout(300)
 def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
     """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m, and R honest to
     20% (``slamkit features park.mcap --score``)."""
-    log = tmp_path / "park.mcap"
-    simulate(SimulationConfig(world="park", duration_s=20.0, seed=0), log)
-    config = SlamkitConfig()
-    config.source.primary_topic = "/lidar/points"
-    score = survey(log, config, score=True)["extractors"]["poles"]["score"]
+    score = pole_score(tmp_path, "park", 20.0)
     assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
     assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score
 
@@ -62,9 +67,5 @@ def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -
 def test_facades_of_a_simulated_city_are_not_poles(tmp_path: Path) -> None:
     """Beyond ~16 m a facade's columns fall into separate grid cells; the isolation test keeps them
     from passing for rows of poles (precision was 0.23 without it)."""
-    log = tmp_path / "city.mcap"
-    simulate(SimulationConfig(world="city", duration_s=3.0, seed=0), log)
-    config = SlamkitConfig()
-    config.source.primary_topic = "/lidar/points"
-    score = survey(log, config, score=True)["extractors"]["poles"]["score"]
+    score = pole_score(tmp_path, "city", 3.0)
     assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
