@@ -384,13 +384,14 @@ _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 @app.command()
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write")],
-    world: Annotated[str | None, typer.Option("--world", help="city, campus, park or corridor")] = None,
+    world: Annotated[str | None, typer.Option("--world", help="city, campus, park, corridor or hallway")] = None,
     duration: Annotated[float | None, typer.Option("--duration", help="Seconds to simulate")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the world and every noise")] = None,
     sensors: Annotated[str | None, typer.Option("--sensors", help=f"Comma-separated subset of {','.join(_SENSORS)}")] = None,
     trajectory: Annotated[Path | None, typer.Option("--trajectory", help="TUM or KITTI poses to follow")] = None,
     lidar_beams: Annotated[int | None, typer.Option("--lidar-beams", help="16, 32, 64 or 128")] = None,
-    lidar_rate: Annotated[float | None, typer.Option("--lidar-rate", help="LiDAR revolutions per second")] = None,
+    lidar_rate: Annotated[float | None, typer.Option(
+        "--lidar-rate", help="LiDAR sweeps published per second (keyframe thinning; it still turns at lidar.rate_hz)")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="Also save a top-down PNG of the world and path")] = None,
     config: ConfigOption = None,
     overrides: SetOption = None,
@@ -400,7 +401,7 @@ def simulate(
     from pipeline.simulation.simulate import simulate as run_simulation
 
     flags = {"world": world, "duration_s": duration, "seed": seed, "motion.trajectory_file": trajectory,
-             "lidar.beams": lidar_beams, "lidar.rate_hz": lidar_rate}
+             "lidar.beams": lidar_beams, "lidar.frame_rate_hz": lidar_rate}
     sets = [f"{key}={value}" for key, value in flags.items() if value is not None]
     if sensors is not None:
         chosen = {s.strip() for s in sensors.split(",") if s.strip()}

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Xyz = tuple[float, float, float]
 
@@ -17,7 +17,12 @@ class _Section(BaseModel):
 class MotionConfig(_Section):
     """How the robot moves: the velocity motion model along the world's route, or a trajectory file."""
 
-    speed_mps: float | None = Field(None, gt=0, description="Cruise speed; None takes the world's (city 6, campus 3, park 3, corridor 1.2)")
+    profile: Literal["vehicle", "handheld"] = Field(
+        "vehicle", description="A wheeled robot, or a sensor carried by hand: walking pace, yaw swings of up to +/-60 "
+        "degrees within a second, pitch, roll and step bob (no wheel odometry)")
+    speed_mps: float | None = Field(
+        None, gt=0, description="Cruise speed; None takes the world's (city 6, campus 3, park 3, corridor and hallway 1.2), "
+        "1.4 when handheld")
     control_rate_hz: float = Field(10.0, gt=0, description="Rate at which (v, omega) controls are commanded")
     lookahead_m: float | None = Field(
         None, gt=0, description="Pure-pursuit lookahead along the route; None takes the world's (corridor 1.5, else 6)"
@@ -39,7 +44,10 @@ class LidarConfig(_Section):
     frame: str = Field("lidar", description="Sensor frame")
     beams: Literal[16, 32, 64, 128] = Field(64, description="Vertical beams")
     columns: int = Field(1024, ge=16, description="Azimuth samples per revolution")
-    rate_hz: float = Field(10.0, gt=0, description="Revolutions per second (one PointCloud2 each)")
+    rate_hz: float = Field(10.0, gt=0, description="Revolutions per second (each sweep lasts one revolution)")
+    frame_rate_hz: float | None = Field(
+        None, gt=0, description="Sweeps published per second; None publishes every revolution, fewer thins the log to "
+        "keyframes as recorded logs often are")
     vertical_fov_deg: tuple[float, float] = Field((-22.5, 22.5), description="Lowest and highest beam elevation")
     min_range_m: float = Field(0.5, ge=0, description="Returns closer than this are dropped")
     max_range_m: float = Field(120.0, gt=0, description="Returns farther than this are dropped")
@@ -91,7 +99,9 @@ class ImuConfig(_Section):
 
 
 class OdometryConfig(_Section):
-    enabled: bool = Field(True, description="Publish wheel odometry (integrated commanded controls) and odom->base_link TF")
+    enabled: bool | None = Field(
+        None, description="Publish wheel odometry (integrated commanded controls) and odom->base_link TF; None: a vehicle "
+        "has it, a handheld sensor does not")
     topic: str = Field("/odom", description="Odometry topic")
     rate_hz: float = Field(20.0, gt=0, description="Messages per second")
 
@@ -104,7 +114,7 @@ class GroundTruthConfig(_Section):
 class SimulationConfig(_Section):
     """Everything ``slamkit simulate`` can be told."""
 
-    world: Literal["city", "campus", "park", "corridor"] = Field("city", description="World to build")
+    world: Literal["city", "campus", "park", "corridor", "hallway"] = Field("city", description="World to build")
     duration_s: float = Field(60.0, gt=0, description="Seconds to simulate (at most the trajectory file's length)")
     seed: int = Field(0, description="Seed of the world and of every noise; the same seed gives the same bytes")
     start_time_ns: int = Field(1_700_000_000_000_000_000, ge=0, description="Stamp of the first message")
@@ -119,3 +129,17 @@ class SimulationConfig(_Section):
     imu: ImuConfig = Field(default_factory=ImuConfig, description="IMU")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Wheel odometry")
     ground_truth: GroundTruthConfig = Field(default_factory=GroundTruthConfig, description="Ground truth")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SimulationConfig:
+        lidar = self.lidar
+        if lidar.frame_rate_hz is not None and lidar.frame_rate_hz > lidar.rate_hz:
+            raise ValueError(f"lidar.frame_rate_hz {lidar.frame_rate_hz} exceeds lidar.rate_hz {lidar.rate_hz}: a sweep "
+                             "cannot be published more often than the sensor turns")
+        return self
+
+    @property
+    def wheel_odometry(self) -> bool:
+        """Whether wheel odometry is written: as configured, else only for a vehicle."""
+        enabled = self.odometry.enabled
+        return self.motion.profile == "vehicle" if enabled is None else enabled

@@ -39,7 +39,14 @@ from pipeline.simulation.sensors import (
     pixel_rays,
     render,
 )
-from pipeline.simulation.trajectory import TRACK_RATE_HZ, PoseTrack, follow_route, track_from_file
+from pipeline.simulation.trajectory import (
+    HANDHELD_SPEED_MPS,
+    TRACK_RATE_HZ,
+    PoseTrack,
+    carried_by_hand,
+    follow_route,
+    track_from_file,
+)
 from pipeline.simulation.world import BUILDERS, DEFAULT_LOOKAHEAD_M, DEFAULT_SPEED_MPS, World, ground_following
 from pipeline.types import CameraInfo, Image, ImuSample, LaserScan, PixelFormat, PoseStamped, TransformStamped, WheelOdometry
 
@@ -70,11 +77,14 @@ def build_world_and_track(config: SimulationConfig) -> tuple[World, PoseTrack]:
                         ground=ground_following(track.positions))
         return world, track
     world = builder(config.seed)
-    speed = motion.speed_mps or DEFAULT_SPEED_MPS[config.world]
+    handheld = motion.profile == "handheld"
+    speed = motion.speed_mps or (HANDHELD_SPEED_MPS if handheld else DEFAULT_SPEED_MPS[config.world])
     noise = VelocityNoise(*motion.alphas)
     lookahead = motion.lookahead_m or DEFAULT_LOOKAHEAD_M[config.world]
     track = follow_route(world.route_xy, config.duration_s, speed, motion.control_rate_hz, lookahead, noise,
                          world.ground_height, np.random.default_rng([config.seed, 10]))
+    if handheld:
+        track = carried_by_hand(track, world.ground_height, np.random.default_rng([config.seed, 11]))
     return world, track
 
 
@@ -140,7 +150,7 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
             pattern, lidar_rng = LidarPattern.of(lidar), rng(1)
 
             def lidar_events() -> Events:
-                for t in _times(lidar.rate_hz, duration, 1.0 / lidar.rate_hz):
+                for t in _times(lidar.frame_rate_hz or lidar.rate_hz, duration, 1.0 / lidar.rate_hz):
                     def emit(t: float = t) -> None:
                         points = lidar_sweep(scene, track, t, lidar, pattern, T_base[lidar.frame], lidar_rng)
                         w.write_pointcloud(lidar.topic, points, ns(t), lidar.frame, log_time_ns=ns(t + 1.0 / lidar.rate_hz),
@@ -184,7 +194,7 @@ def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[floa
             emitters.append(imu_events())
 
         odometry = config.odometry
-        if odometry.enabled:
+        if config.wheel_odometry:
             planar = wheel_odometry(track, config, rng(6))
             commanded = track.commanded
 

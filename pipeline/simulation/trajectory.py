@@ -19,6 +19,7 @@ from pipeline.errors import BadConfigError
 from pipeline.simulation.world import GroundHeight
 
 TRACK_RATE_HZ = 200.0  # samples of the true trajectory per second
+HANDHELD_SPEED_MPS = 1.4  # walking pace
 _KITTI_CAMERA_TO_BASE = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # base axes in camera axes
 
 
@@ -106,6 +107,36 @@ def follow_route(route: np.ndarray, duration_s: float, speed: float, control_rat
     z = ground(planar[:, 0], planar[:, 1])
     rotations = _terrain_attitude(planar[:, 0], planar[:, 1], planar[:, 2], ground)
     return PoseTrack(times, np.column_stack((planar[:, :2], z)), rotations, np.array(commanded))
+
+
+def _yaw_swings(times: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Look-around yaw (rad): swings to alternating sides, 40-60 degrees each, each reached within
+    0.8-1.2 s on a minimum-jerk profile (peak rates of about 200 degrees per second)."""
+    knots_t, knots_yaw, side = [0.0], [0.0], 1.0
+    while knots_t[-1] < times[-1]:
+        knots_t.append(knots_t[-1] + rng.uniform(0.8, 1.2))
+        knots_yaw.append(side * np.radians(rng.uniform(40.0, 60.0)))
+        side = -side
+    segment = np.clip(np.searchsorted(knots_t, times, side="right") - 1, 0, len(knots_t) - 2)
+    t0, t1 = np.take(knots_t, segment), np.take(knots_t, segment + 1)
+    tau = np.clip((times - t0) / (t1 - t0), 0.0, 1.0)
+    blend = tau**3 * (10 - 15 * tau + 6 * tau**2)
+    return np.take(knots_yaw, segment) + blend * (np.take(knots_yaw, segment + 1) - np.take(knots_yaw, segment))
+
+
+def carried_by_hand(track: PoseTrack, ground: GroundHeight, rng: np.random.Generator) -> PoseTrack:
+    """The route walked with a carried sensor (a handheld or backpack rig, base_link at the carrier's
+    feet): the walking direction's yaw plus look-around swings, pitch and roll of up to about 10
+    degrees (two incommensurate sways each), and a 3 cm step bob at 1.8 Hz."""
+    t = track.times_s
+    heading = track.rotations.as_euler("ZYX")[:, 0]
+    phases = rng.uniform(0, 2 * np.pi, 5)
+    pitch = np.radians(7.0 * np.sin(2 * np.pi * 0.45 * t + phases[0]) + 3.0 * np.sin(2 * np.pi * 1.1 * t + phases[1]))
+    roll = np.radians(5.0 * np.sin(2 * np.pi * 0.6 * t + phases[2]) + 2.0 * np.sin(2 * np.pi * 1.7 * t + phases[3]))
+    yaw = np.unwrap(heading) + _yaw_swings(t, rng)
+    positions = track.positions.copy()
+    positions[:, 2] = ground(positions[:, 0], positions[:, 1]) + 0.03 * np.sin(2 * np.pi * 1.8 * t + phases[4])
+    return PoseTrack(t, positions, Rotation.from_euler("ZYX", np.column_stack((yaw, pitch, roll))))
 
 
 def read_trajectory_file(path: Path, fmt: str = "auto") -> tuple[np.ndarray, np.ndarray]:

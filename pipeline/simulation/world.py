@@ -403,8 +403,27 @@ def build_corridor(seed: int, route: np.ndarray | None = None, ground: GroundHei
     return _finish("corridor", mesh, landmarks, route, ground, indoor=True)
 
 
+def build_hallway(seed: int, route: np.ndarray | None = None, ground: GroundHeight | None = None) -> World:
+    """A straight 400 m hallway (2.4 m wide, 3 m high) with bare walls: nothing fixes the position along
+    it, the degenerate case of scan matching. The route starts 150 m in, so neither end is within range."""
+    length, corridor, height = 400.0, 2.4, 3.0
+    if route is None:
+        along = np.arange(150.0, length - 10.0, 0.25)
+        route = np.column_stack((along, np.zeros_like(along)))
+    ground = ground or flat_ground
+    mesh, landmarks = _MeshBuilder(), _Landmarks()
+    lo, hi = np.array([0.0, -corridor]), np.array([length, corridor])
+    mesh.ground(lo, hi, ground, 2.0, Material.GROUND)
+    mesh.ground(lo, hi, ground, 2.0, Material.CEILING, z_offset=height)
+    for y in (-corridor / 2 - 0.1, corridor / 2 + 0.1):
+        mesh.box(np.array([length / 2, y]), 0.0, (length + 0.4, 0.2, height + 0.2), -0.1, Material.WALL)
+    for x in (-0.1, length + 0.1):
+        mesh.box(np.array([x, 0.0]), 0.0, (0.2, corridor + 0.4, height + 0.2), -0.1, Material.WALL)
+    return _finish("hallway", mesh, landmarks, route, ground, indoor=True)
+
+
 BUILDERS: dict[str, Callable[..., World]] = {
-    "city": build_city, "campus": build_campus, "park": build_park, "corridor": build_corridor,
+    "city": build_city, "campus": build_campus, "park": build_park, "corridor": build_corridor, "hallway": build_hallway,
 }
-DEFAULT_SPEED_MPS = {"city": 6.0, "campus": 3.0, "park": 3.0, "corridor": 1.2}
-DEFAULT_LOOKAHEAD_M = {"city": 6.0, "campus": 6.0, "park": 6.0, "corridor": 1.5}
+DEFAULT_SPEED_MPS = {"city": 6.0, "campus": 3.0, "park": 3.0, "corridor": 1.2, "hallway": 1.2}
+DEFAULT_LOOKAHEAD_M = {"city": 6.0, "campus": 6.0, "park": 6.0, "corridor": 1.5, "hallway": 1.5}

@@ -175,13 +175,38 @@ def test_stereo_pair_is_rectified_with_its_baseline(tmp_path: Path) -> None:
 def test_worlds_have_structure_landmarks_and_a_clear_route(name: str) -> None:
     world = BUILDERS[name](0)
     kinds = {l.kind for l in world.landmarks}
-    assert len(world.triangles) > 1000 and len(world.landmarks) > 50
-    assert kinds >= ({"corner"} if name == "corridor" else {"trunk"})
+    if name == "hallway":  # bare by design: nothing along it fixes the position
+        assert not world.landmarks and len(world.triangles) > 500
+    else:
+        assert len(world.triangles) > 1000 and len(world.landmarks) > 50
+        assert kinds >= ({"corner"} if name == "corridor" else {"trunk"})
     route = np.column_stack((world.route_xy, world.ground_height(world.route_xy[:, 0], world.route_xy[:, 1]) + 1.0))
     assert Scene(world).distance(route).min() > 0.5  # nothing stands on the road
     z = world.ground_height(world.route_xy[:, 0], world.route_xy[:, 1])
-    if name != "corridor":
+    if not world.indoor:
         assert 0.05 < np.ptp(z) < 3.0  # gently uneven ground
+
+
+def test_a_handheld_sensor_swings_and_a_thinned_log_keeps_one_sweep_in_five(tmp_path: Path) -> None:
+    cfg = small_config(duration_s=6.0, laser__enabled=False, rgbd__enabled=False, stereo__enabled=False)
+    cfg.motion.profile, cfg.lidar.frame_rate_hz = "handheld", 2.0
+    world, track = build_world_and_track(cfg)
+    yaw, pitch, roll = np.degrees(track.rotations.as_euler("ZYX")).T
+    heading = np.degrees(np.unwrap(np.arctan2(*np.diff(track.positions[:, :2], axis=0).T[::-1])))
+    look = (yaw[1:] - heading + 180) % 360 - 180
+    rate = np.abs(np.diff(np.unwrap(np.radians(yaw)))) * 200.0
+    assert 40 < np.abs(look).max() < 62 and np.degrees(rate.max()) > 150  # swings of up to 60 degrees within a second
+    assert 3 < np.abs(pitch).max() < 12 and 2 < np.abs(roll).max() < 9
+    speed = np.linalg.norm(np.diff(track.positions[:, :2], axis=0), axis=1).sum() / track.duration_s
+    assert 1.2 < speed < 1.6  # walking pace
+    path = tmp_path / "handheld.mcap"
+    result = simulate(cfg, path)
+    assert result.messages["/lidar/points"] == 12 and "/odom" not in result.messages  # no wheels
+    frames = list(McapSource(path, SourceConfig()))
+    assert np.allclose(np.diff([f.stamp_ns for f in frames]), 0.5e9)
+    assert np.all([f.data.times.max() < 0.1 for f in frames])  # each sweep still lasts one revolution
+    with pytest.raises(ValueError, match="cannot be published more often"):
+        SimulationConfig(lidar={"rate_hz": 10.0, "frame_rate_hz": 20.0})
 
 
 @pytest.mark.realdata
