@@ -191,6 +191,14 @@ def run_log(
     if "kitti_drift_percent" in m:
         summary += f", KITTI drift {m['kitti_drift_percent']:.2f}% over {m['kitti_segments']} segments"
     console.print(summary, highlight=False)
+    robust = m.get("robustness", {})
+    if robust.get("lost_frames") or robust.get("recovered_frames"):
+        lost = robust["lost_frame_indices"]
+        reasons = ", ".join(f"{reason} {count}" for reason, count in robust["lost_reasons"].items())
+        console.print(f"[yellow]odometry judged {len(lost) + robust['recovered_frames']} frames lost[/] ({reasons}): "
+                      f"{robust['recovered_frames']} recovered by global registration, {len(lost)} not"
+                      + (f" (frames {', '.join(map(str, lost[:20]))}{', ...' if len(lost) > 20 else ''})" if lost else ""),
+                      highlight=False)
     if "estimator" in m:
         console.print(_estimator_summary(m["estimator"]), highlight=False)
     table = Table("figure", "value", title="run figures (report.md)", title_justify="left")

@@ -171,7 +171,7 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
         "log": str(log_path), "primary_topic": source.primary_topic, "backend": backend,
         "frames": len(result.steps), "runtime_s": elapsed, "frames_per_second": len(result.steps) / max(elapsed, 1e-9),
         "initial_guess": dict(Counter(step.guess for step in result.steps)),
-        **_deskew_metrics(odometry),
+        **_odometry_metrics(odometry),
         "interrupted": result.interrupted, **drift_metrics(result.steps, result.truth),
     }
     if result.estimator is not None:
@@ -262,9 +262,11 @@ def _estimate_errors(estimate: list[tuple[int, np.ndarray]], truth: list[tuple[i
     return {"position_rmse_m": float(np.sqrt(np.mean(errors ** 2))), "final_error_m": float(errors[-1])}
 
 
-def _deskew_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
+def _odometry_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
+    """How the LiDAR odometry deskewed, and which frames it judged lost, recovered or degenerate."""
     if isinstance(odometry, KissOdometry):
-        return {"deskewed_frames": odometry.times.deskewed, "deskew_skipped": odometry.times.skipped}
+        return {"deskewed_frames": odometry.times.deskewed, "imu_deskewed_frames": odometry.times.imu_deskewed,
+                "deskew_skipped": odometry.times.skipped, "robustness": odometry.robustness.metrics()}
     return {}
 
 

@@ -22,6 +22,29 @@ class LaserMatcherConfig(BaseModel):
     max_range_m: float = Field(40.0, gt=0, description="Returns farther than this are not matched")
 
 
+class RobustnessConfig(BaseModel):
+    """Failure detection, recovery and degeneracy handling around each 3D registration."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    detect_failures: bool = Field(True, description="Check every frame and report the ones judged lost")
+    overlap_voxels: float = Field(1.0, gt=0, description="A registered point overlaps the previous sweep within this many voxels")
+    min_fitness: float = Field(0.5, ge=0, le=1, description="A frame whose share of overlapping points is lower is lost")
+    min_inliers: int = Field(100, ge=0, description="A frame with fewer overlapping points is lost")
+    max_threshold_jump: float = Field(
+        10.0, gt=0, description="A frame whose registration moved the prediction more than this many adaptive thresholds is lost")
+    max_disagreement_deg: float = Field(
+        5.0, gt=0, description="A frame whose rotation differs more from an IMU or wheel prediction is lost")
+    recover: bool = Field(True, description="Re-register a lost frame globally (FPFH + RANSAC) against the previous sweep")
+    recovery_voxel_m: float | None = Field(None, gt=0, description="Voxel of the global registration; None takes the map voxel")
+    degeneracy_threshold: float = Field(
+        0.01, gt=0, lt=1, description="A motion whose displacement of the points the surfaces observe less than this "
+        "share of is unconstrained (sliding along a bare hallway: 0.0003, at most 0.009; the least observed motion on a "
+        "city street 0.03, in a park of trunks 0.07)")
+    degenerate_sigma_m: float = Field(
+        0.5, gt=0, description="Standard deviation (RMS displacement of the points) given to a step along an unconstrained "
+        "motion; a lost frame's step gets it in translation and a tenth of it in radians")
+
 class OdometryConfig(BaseModel):
     """KISS-ICP's knobs for 3D clouds (per-point time, initial guess), and the 2D scan matcher's."""
 
@@ -43,4 +66,5 @@ class OdometryConfig(BaseModel):
     )
     max_iterations: int = Field(500, ge=1, description="ICP iterations at most")
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")
+    robustness: RobustnessConfig = Field(default_factory=RobustnessConfig, description="Lost frames, recovery, degeneracy")
     laser: LaserMatcherConfig = Field(default_factory=LaserMatcherConfig, description="2D laser scan matching")

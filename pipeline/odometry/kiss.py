@@ -27,6 +27,8 @@ from kiss_icp.voxelization import voxel_down_sample
 from pipeline.errors import BadDataError
 from pipeline.geometry import interpolate_pose, invert_pose, scale_motion
 from pipeline.odometry.config import OdometryConfig
+from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
+from pipeline.odometry.recovery import global_registration
 from pipeline.types import ImuSample, OdometryStep, PointCloud, SensorFrame, WheelOdometry
 
 log = logging.getLogger(__name__)
@@ -39,6 +41,7 @@ class TimeReport:
     """How each frame's per-point time was used (counts of frames)."""
 
     deskewed: int = 0
+    imu_deskewed: int = 0  # of those, rotated point by point by the integrated gyroscope
     skipped: dict[str, int] = field(default_factory=dict)
 
     def skip(self, reason: str) -> None:
@@ -96,17 +99,42 @@ class _GyroHistory:
     def rotation(self, start_ns: int, end_ns: int, stale_ns: int = 250_000_000) -> np.ndarray | None:
         """The base's rotation from ``start_ns`` to ``end_ns`` (rates held between samples and
         after the last one), or None without samples near the interval."""
+        rotations = self.rotations(start_ns, np.array([end_ns]), stale_ns)
+        return None if rotations is None else rotations[0]
+
+    def rotations(self, start_ns: int, times_ns: np.ndarray, stale_ns: int = 250_000_000) -> np.ndarray | None:
+        """The base's rotations (N, 3, 3) from ``start_ns`` to each of the sorted ``times_ns``, or None
+        without samples near the interval: each rate is held until the next sample."""
+        end_ns = int(times_ns[-1])
         if not self.stamps or self.stamps[-1] < start_ns - stale_ns or end_ns <= start_ns:
             return None
         stamps = np.array(self.stamps)
         inside = stamps[(stamps > start_ns) & (stamps < end_ns)]
-        edges = np.concatenate(([start_ns], inside, [end_ns]))
-        rotation = Rotation.identity()
-        for a, b in zip(edges[:-1], edges[1:]):
-            held = max(int(np.searchsorted(stamps, a, side="right")) - 1, 0)  # the rate in force at a
-            rotation = rotation * Rotation.from_rotvec(self.rates[held] * (b - a) / 1e9)
+        edges = np.concatenate(([start_ns], inside))
+        held = np.maximum(np.searchsorted(stamps, edges, side="right") - 1, 0)  # the rate in force from each edge
+        rates = np.array(self.rates)[held]
+        at_edges = [Rotation.identity()]
+        for rate, a, b in zip(rates[:-1], edges[:-1], edges[1:]):
+            at_edges.append(at_edges[-1] * Rotation.from_rotvec(rate * (b - a) / 1e9))
+        segment = np.clip(np.searchsorted(edges, times_ns, side="right") - 1, 0, len(edges) - 1)
+        since_edge = (np.asarray(times_ns) - edges[segment]) / 1e9
+        cumulative = Rotation.concatenate(at_edges)[segment] * Rotation.from_rotvec(rates[segment] * since_edge[:, None])
         R_bi = self.T_base_imu[:3, :3]
-        return R_bi @ rotation.as_matrix() @ R_bi.T
+        return R_bi @ cumulative.as_matrix() @ R_bi.T
+
+
+def _deskew_by_rotations(points: np.ndarray, times: np.ndarray, rotations_base: np.ndarray, translation: np.ndarray,
+                         R_base_sensor: np.ndarray) -> np.ndarray:
+    """Points moved to the sweep's last instant, as KISS-ICP deskews, but with the rotation measured
+    by the gyroscope at each point's time (``rotations_base``: the base's rotation from the sweep's
+    start to each of evenly spaced bin edges, the last at the end) instead of a constant rate; the
+    translation over the sweep is spread evenly."""
+    R_sensor = R_base_sensor.T @ rotations_base @ R_base_sensor
+    relative = np.einsum("ji,njk->nik", R_sensor[-1], R_sensor)  # pose at each bin within the end pose
+    span = max(float(times.max()), 1e-9)
+    fraction = np.clip(times / span, 0.0, 1.0)
+    bins = np.rint(fraction * (len(rotations_base) - 1)).astype(np.int64)
+    return np.einsum("nij,nj->ni", relative[bins], points) + (fraction - 1.0)[:, None] * translation
 
 
 def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarray:
@@ -117,7 +145,10 @@ def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarr
     return T
 
 
+_DEGENERATE_ITERATIONS = 20
+_DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
 _INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
+_DEGENERACY_SAMPLE = 500  # points the degeneracy check looks at (the share it measures needs no more)
 
 
 def point_to_plane_information(points: np.ndarray) -> np.ndarray:
@@ -149,6 +180,10 @@ class KissOdometry:
         kiss.data.deskew = False  # KISS-ICP divides by the time span: constant times need the plain one
         self._range_filter = get_preprocessor(kiss)
         self._registration = get_registration(kiss)
+        # Along an unconstrained direction ICP slides slowly to wherever the sampling pulls it, using all
+        # its iterations (six times KISS-ICP's time in a bare hallway); the slide is discarded anyway.
+        kiss.registration.max_num_iterations = min(config.max_iterations, _DEGENERATE_ITERATIONS)
+        self._degenerate_registration = get_registration(kiss)
         self._threshold = get_threshold_estimator(kiss)
         self._map = get_voxel_hash_map(kiss)
         # 1.2 voxel sizes: the information counts every point as independent, which they are not;
@@ -168,6 +203,9 @@ class KissOdometry:
         self.last_points_base: np.ndarray | None = None  # the last frame, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
+        self.robustness = RobustnessReport()
+        robust = config.robustness
+        self._detector = FailureDetector(robust, self.voxel_size, config.max_range_m) if robust.detect_failures else None
 
     def deskewed_points_base(self) -> np.ndarray:
         """The last frame's points at full resolution, deskewed and range-limited, in its reported base frame."""
@@ -214,6 +252,23 @@ class KissOdometry:
             return np.eye(4), "none"
         return scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns), "constant_velocity"
 
+    def _undistort(self, cloud: PointCloud, times: np.ndarray, start_ns: int, end_ns: int, predicted: np.ndarray,
+                   guess: str, T_bs: np.ndarray) -> np.ndarray:
+        """The sweep deskewed to its last point and range-limited: rotated point by point by the
+        gyroscope when it predicted the motion, else by KISS-ICP at the predicted constant velocity."""
+        since = self._last_end_ns if self._last_end_ns is not None else start_ns
+        interval = max(end_ns - since, 1)
+        # The motion over the sweep itself, for KISS-ICP's deskew over normalized time [0, 1].
+        sweep_motion = scale_motion(predicted, (end_ns - start_ns) / interval) if self._index else predicted
+        self.times.deskewed += 1
+        if guess == "imu":
+            rotations = self._gyro.rotations(start_ns, np.linspace(start_ns, end_ns, _DESKEW_BINS).astype(np.int64))
+            if rotations is not None:
+                self.times.imu_deskewed += 1
+                deskewed = _deskew_by_rotations(cloud.points_xyz, times, rotations, sweep_motion[:3, 3], T_bs[:3, :3])
+                return self._range_filter.preprocess(deskewed, np.zeros(len(cloud)), np.eye(4))
+        return self._preprocessor.preprocess(cloud.points_xyz, times, sweep_motion)
+
     def step(self, frame: SensorFrame) -> OdometryStep:
         cloud = frame.data
         if not isinstance(cloud, PointCloud):
@@ -228,39 +283,84 @@ class KissOdometry:
         if self._index == 0 and guess not in ("wheel_odometry", "imu"):
             predicted = np.eye(4)
         deskew = self.config.deskew and times is not None and (guess != "none")
-        if deskew:
-            # The motion over the sweep itself, for KISS-ICP's deskew over normalized time [0, 1].
-            since = self._last_end_ns if self._last_end_ns is not None else start_ns
-            interval = max(end_ns - since, 1)
-            sweep_motion = scale_motion(predicted, (end_ns - start_ns) / interval) if self._index else predicted
-            points = self._preprocessor.preprocess(cloud.points_xyz, times, sweep_motion)
-            self.times.deskewed += 1
-        else:
-            points = self._range_filter.preprocess(cloud.points_xyz, np.zeros(len(cloud)), np.eye(4))
+        points = self._undistort(cloud, times, start_ns, end_ns, predicted, guess, T_bs) if deskew else \
+            self._range_filter.preprocess(cloud.points_xyz, np.zeros(len(cloud)), np.eye(4))
         frame_points = voxel_down_sample(points, self.voxel_size * 0.5)
         source = voxel_down_sample(frame_points, self.voxel_size * 1.5)
         if len(source) < 10:
             raise BadDataError(f"frame {frame.index}: only {len(source)} points left after range limits and voxelizing")
-        sigma = self._threshold.get_threshold()
         initial = self._last_pose @ predicted
-        if self._index == 0:
-            pose = initial
-        else:
-            pose = self._registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
-            self._threshold.update_model_deviation(invert_pose(initial) @ pose)
-        self._map.update(frame_points, pose)
+        information = point_to_plane_information(source) / self._sigma**2
+        dense = cKDTree(frame_points)  # for the degeneracy check, then as the next frame's overlap reference
+        degeneracy = Degeneracy.of(source[:: max(1, len(source) // _DEGENERACY_SAMPLE)], dense,
+                                   2 * self.voxel_size, self.config.robustness.degeneracy_threshold)
+        pose, state = initial, "first"
+        if self._index > 0:
+            pose, state = self._register(source, frame_points, initial, degeneracy, guess in ("wheel_odometry", "imu"))
+        if state != "lost":  # a lost frame's points would corrupt the map and the next overlap check
+            self._map.update(frame_points, pose)
+            if self._detector is not None:
+                self._detector.remember(dense, pose)
         self._frame_points, self._deskewed, self._pose_end = frame_points, points, pose
         if self._last_end_ns is not None:
             self._last_period_ns = end_ns - self._last_end_ns
             self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
         elif guess in ("wheel_odometry", "imu") and end_ns > start_ns:
             self._velocity = (predicted, end_ns - start_ns)  # the first sweep's own motion
-        self._last_delta = invert_pose(self._last_pose) @ pose
+        # After a lost or recovered frame the motion model restarts from rest: its last motion was unpredictable.
+        self._last_delta = invert_pose(self._last_pose) @ pose if state in ("tracked", "first") else np.eye(4)
         self._last_pose, self._last_end_ns = pose, end_ns
-        return self._report(frame, pose, source, start_ns, end_ns, deskew, guess)
+        return self._report(frame, pose, information, degeneracy, state == "lost", start_ns, end_ns, deskew, guess)
 
-    def _report(self, frame: SensorFrame, pose_end: np.ndarray, source: np.ndarray, start_ns: int, end_ns: int,
-                deskew: bool, guess: str) -> OdometryStep:
+    def _register(self, source: np.ndarray, frame_points: np.ndarray, initial: np.ndarray, degeneracy: Degeneracy,
+                  predicted_by_sensor: bool) -> tuple[np.ndarray, str]:
+        """The registered pose and the frame's state: tracked, recovered (lost, then registered
+        globally) or lost; the checks and the recovery are recorded in ``self.robustness``."""
+        sigma = self._threshold.get_threshold()
+        registration = self._degenerate_registration if degeneracy.any else self._registration
+        pose = registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
+        if degeneracy.any:
+            pose = degeneracy.keep_prediction(initial, pose)
+            self.robustness.degenerate.append(self._index)
+            self.robustness.degenerate_axes.update(degeneracy.axes())
+        check = None if self._detector is None else self._detector.check(source, pose, initial, sigma, predicted_by_sensor)
+        if check is not None:
+            log.debug("frame %d: overlap %.3f (%d points), correction %.3f m at threshold %.3f m, disagreement %s deg, "
+                      "weakest direction %.4f (%s)", self._index, check.fitness, check.inliers, check.correction_m, sigma,
+                      check.disagreement_deg, degeneracy.weakest, AXES[int(np.argmax(np.abs(degeneracy.eigenvectors[:, 0])))])
+        if check is None or not check.lost:
+            self.robustness.fitness.append(1.0 if check is None else check.fitness)
+            self._threshold.update_model_deviation(invert_pose(initial) @ pose)
+            return pose, "tracked"
+        self.robustness.reasons.update(check.reasons)
+        candidates = [(check.fitness, pose), (self._detector.fitness(_transform(initial, source))[0], initial)]
+        if self.config.robustness.recover:
+            recovered = self._recover(source, frame_points, sigma)
+            fitness = self._detector.fitness(_transform(recovered, source))[0]
+            if fitness >= self.config.robustness.min_fitness and fitness > check.fitness:
+                self.robustness.recovered.append(self._index)
+                self.robustness.fitness.append(fitness)
+                return recovered, "recovered"
+            candidates.append((fitness, recovered))
+        fitness, pose = max(candidates, key=lambda c: c[0])
+        (log.warning if not self.robustness.lost else log.debug)(
+            "frame %d: lost (%s; overlap %.2f); kept the best of registration, prediction and recovery (overlap %.2f)%s",
+            self._index, ", ".join(check.reasons), check.fitness, fitness,
+            "" if self.robustness.lost else "; further lost frames are counted in the run's metrics")
+        self.robustness.lost.append(self._index)
+        self.robustness.fitness.append(fitness)
+        return pose, "lost"
+
+    def _recover(self, source: np.ndarray, frame_points: np.ndarray, sigma: float) -> np.ndarray:
+        """A new pose for a lost frame: FPFH + RANSAC against the previous sweep, refined by ICP on the map."""
+        voxel = self.config.robustness.recovery_voxel_m or self.voxel_size
+        match = global_registration(frame_points, self._detector.previous_points_map(), voxel)
+        coarse = max(3 * sigma, 2 * self.voxel_size)
+        pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
+        return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
+
+    def _report(self, frame: SensorFrame, pose_end: np.ndarray, information: np.ndarray, degeneracy: Degeneracy,
+                lost: bool, start_ns: int, end_ns: int, deskew: bool, guess: str) -> OdometryStep:
         """The step in the base frame at the configured reference time, with its covariance."""
         reference = {"stamp": frame.stamp_ns, "start": start_ns, "end": end_ns}[self.config.reference_time]
         if reference != end_ns and self._velocity is not None:
@@ -269,9 +369,14 @@ class KissOdometry:
         T_bs = self._T_base_sensor
         T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
         T_delta = invert_pose(self._last_reported) @ T_odom_base
-        information = point_to_plane_information(source) / self._sigma**2
         # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.
-        covariance = _base_covariance(np.linalg.pinv(information + 1e-9 * np.eye(6)), T_bs)
+        covariance_sensor = np.linalg.pinv(information + 1e-9 * np.eye(6))
+        spread = self.config.robustness.degenerate_sigma_m
+        if degeneracy.any:
+            covariance_sensor = degeneracy.inflate(covariance_sensor, spread)
+        if lost:  # a lost frame's step is a guess: the backends should lean on anything else
+            covariance_sensor = covariance_sensor + np.diag([spread**2] * 3 + [(spread / 10.0) ** 2] * 3)
+        covariance = _base_covariance(covariance_sensor, T_bs)
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, deskew, guess)
         self._T_base_scan = invert_pose(T_odom_base) @ T_bs @ self._pose_end  # the deskewed scan in the reported base
         self.last_points_base = _transform(self._T_base_scan, self._frame_points)

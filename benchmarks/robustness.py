@@ -1,0 +1,138 @@
+"""What holding track costs, and what it buys: failure detection and degeneracy checks per frame, one
+recovery, and (``--accuracy``) slamkit next to plain KISS-ICP where KISS-ICP loses track.
+
+Cost: slamkit's odometry over a simulated city drive (64 x 1024 sweeps, ``--duration`` s), each part
+timed in the same run and printed as a ratio to KISS-ICP's registration on the same frame; one
+recovery (FPFH + RANSAC and ICP refinement) on the real scan pair turned by 45 degrees.
+Accuracy: ATE (SE(3)-aligned, % of the path) of the library's KissICP with its defaults and of
+slamkit on a handheld walk at 2 Hz keyframes with and without IMU, and on a bare hallway.
+Run: ``.venv/bin/python benchmarks/robustness.py [--duration 10] [--accuracy]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.evaluation import aligned_ate_rmse  # noqa: E402
+from pipeline.odometry import health, kiss  # noqa: E402
+from pipeline.odometry.config import OdometryConfig  # noqa: E402
+from pipeline.odometry.kiss import KissOdometry  # noqa: E402
+from pipeline.odometry.peer import plain_kiss_icp  # noqa: E402
+from pipeline.simulation.config import SimulationConfig  # noqa: E402
+from pipeline.simulation.simulate import simulate  # noqa: E402
+from pipeline.sources.config import SourceConfig  # noqa: E402
+from pipeline.sources.mcap_source import McapSource  # noqa: E402
+from pipeline.types import PointCloud, SensorFrame, SensorKind  # noqa: E402
+
+SCAN_PAIR = ROOT.parent / "shared" / "data" / "scan-pair-3d"
+
+
+def _timed(totals: dict[str, float], name: str, function):  # noqa: ANN001, ANN202
+    def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        start = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            totals[name] += time.perf_counter() - start
+    return wrapper
+
+
+def detection_cost(duration: float) -> float:
+    totals: dict[str, float] = defaultdict(float)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "city.mcap"
+        simulate(SimulationConfig(world="city", duration_s=duration), log)
+        frames = list(McapSource(log, SourceConfig()))
+    odometry = KissOdometry(OdometryConfig())
+    odometry._registration.align_points_to_map = _timed(totals, "registration", odometry._registration.align_points_to_map)
+    detector = odometry._detector
+    detector.check = _timed(totals, "failure checks", detector.check)
+    detector.remember = _timed(totals, "failure checks", detector.remember)
+    health.Degeneracy.of = _timed(totals, "degeneracy", health.Degeneracy.of)
+    kiss.cKDTree = _timed(totals, "k-d trees", kiss.cKDTree)  # the sweep's, shared by both checks (and the covariance's)
+    start = time.perf_counter()
+    for frame in frames:
+        odometry.step(frame)
+    total = time.perf_counter() - start
+    n = len(frames)
+    print(f"{n} sweeps of 64 x 1024 (city, {duration:.0f} s): {1000 * total / n:.1f} ms per frame in all")
+    base = totals["registration"]
+    for name in ("registration", "failure checks", "degeneracy", "k-d trees"):
+        print(f"  {name:15s} {1000 * totals[name] / n:6.1f} ms per frame   ratio to KISS-ICP's registration "
+              f"{totals[name] / base:.2f}")
+    print(f"  lost frames {len(odometry.robustness.lost)}, recovered {len(odometry.robustness.recovered)}, "
+          f"degenerate {len(odometry.robustness.degenerate)}")
+    return base / n
+
+
+def recovery_cost(step_s: float) -> None:
+    if not SCAN_PAIR.exists():
+        print(f"one recovery: skipped ({SCAN_PAIR} is absent)")
+        return
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    clouds = [np.asarray(o3d.io.read_point_cloud(str(SCAN_PAIR / f"{name}.ply")).points) for name in ("target", "source")]
+    turn = Rotation.from_euler("z", 45, degrees=True).as_matrix()
+    odometry = KissOdometry(OdometryConfig())
+    totals: dict[str, float] = defaultdict(float)
+    odometry._recover = _timed(totals, "recovery", odometry._recover)
+    for index, points in enumerate((clouds[0], clouds[1] @ turn.T)):
+        cloud = PointCloud(index * 100_000_000 + 1, "lidar", points)
+        odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
+    print(f"one recovery (scan pair turned 45 degrees, {len(clouds[1])} points): {totals['recovery']:.2f} s, "
+          f"ratio to the city's KISS-ICP registration {totals['recovery'] / step_s:.1f}; recovered {odometry.robustness.recovered}")
+
+
+def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:
+    truth = np.stack([f.ground_truth.T[:3, 3] for f in frames])
+    return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
+
+
+def accuracy() -> None:
+    cases = [("handheld, 2 Hz keyframes, IMU", "campus", {"motion.profile": "handheld", "frame_rate": 2.0}, {}),
+             ("handheld, 2 Hz keyframes, no IMU", "campus", {"motion.profile": "handheld", "frame_rate": 2.0},
+              {"initial_guess": "constant_velocity"}),
+             ("handheld, 2 Hz keyframes, no IMU, no deskew", "campus", {"motion.profile": "handheld", "frame_rate": 2.0},
+              {"initial_guess": "constant_velocity", "deskew": False}),
+             ("bare hallway, wheels, voxel 0.3 m", "hallway", {}, {"voxel_size_m": 0.3})]
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, world, sim, odo in cases:
+            cfg = SimulationConfig(world=world, duration_s=60.0, seed=0)
+            cfg.motion.profile = sim.get("motion.profile", "vehicle")
+            cfg.lidar.frame_rate_hz = sim.get("frame_rate")
+            log = Path(tmp) / f"{world}-{cfg.motion.profile}.mcap"
+            if not log.exists():
+                simulate(cfg, log)
+            frames = list(McapSource(log, SourceConfig()))
+            peer = _ate_percent(plain_kiss_icp(frames, voxel_size_m=odo.get("voxel_size_m")), frames)
+            odometry = KissOdometry(OdometryConfig(**odo))
+            ours = _ate_percent(np.stack([odometry.step(f).T_odom_base for f in frames]), frames)
+            r = odometry.robustness
+            print(f"{label:45s} KISS-ICP {peer:6.2f}%   slamkit {ours:5.2f}%   (lost {len(r.lost)}, recovered "
+                  f"{len(r.recovered)}, degenerate {len(r.degenerate)} of {len(frames)} frames)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--accuracy", action="store_true", help="also the side-by-side accuracy (about 10 minutes)")
+    args = parser.parse_args()
+    step_s = detection_cost(args.duration)
+    recovery_cost(step_s)
+    if args.accuracy:
+        accuracy()
+
+
+if __name__ == "__main__":
+    main()

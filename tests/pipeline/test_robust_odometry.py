@@ -1,0 +1,199 @@
+"""Odometry where plain KISS-ICP loses track: a handheld sensor at 2 Hz keyframes, a bare hallway, a
+45-degree unpredicted rotation between two real scans; and the pieces (degeneracy, gyroscope deskew,
+failure detection) on synthetic data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pipeline.config import load_config
+from pipeline.evaluation import aligned_ate_rmse
+from pipeline.odometry.config import OdometryConfig, RobustnessConfig
+from pipeline.odometry.health import Degeneracy, FailureDetector
+from pipeline.odometry.kiss import KissOdometry, _deskew_by_rotations, _GyroHistory
+from pipeline.odometry.peer import plain_kiss_icp
+from pipeline.runner import run
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+from pipeline.sources.config import SourceConfig
+from pipeline.sources.mcap_source import McapSource
+from pipeline.types import ImuSample, PointCloud, SensorFrame, SensorKind
+from tests.conftest import T0, shared_file
+
+
+def _tube(length: float, ends: bool, n: int = 40_000, seed: int = 0) -> np.ndarray:
+    """Points on a 2.4 m x 3 m tube along x (walls, floor, ceiling), optionally closed by end walls."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-length / 2, length / 2, n)
+    side = rng.integers(0, 4, n)
+    u = rng.uniform(-1, 1, n)
+    y = np.where(side == 0, -1.2, np.where(side == 1, 1.2, 1.2 * u))
+    z = np.where(side == 2, -1.5, np.where(side == 3, 1.5, 1.5 * u))
+    points = np.column_stack((x, y, z))
+    if ends:
+        caps = np.column_stack((rng.choice([-length / 2, length / 2], n // 4), rng.uniform(-1.2, 1.2, n // 4),
+                                rng.uniform(-1.5, 1.5, n // 4)))
+        points = np.vstack((points, caps))
+    return points + 0.005 * rng.standard_normal(points.shape)
+
+
+def test_a_bare_hallway_leaves_only_sliding_along_it_unconstrained() -> None:
+    hallway = _tube(60.0, ends=False)
+    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.01)
+    assert degeneracy.axes() == ["x"] and degeneracy.weakest < 0.001
+    room = _tube(12.0, ends=True)
+    assert not Degeneracy.of(room[::40], cKDTree(room), radius=1.0, threshold=0.01).any
+
+
+def test_the_prediction_stands_along_the_unconstrained_direction_and_its_covariance_grows() -> None:
+    hallway = _tube(60.0, ends=False)
+    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.01)
+    initial = np.eye(4)
+    initial[0, 3] = 0.5  # the wheels say half a metre forward
+    registered = initial.copy()
+    registered[:3, 3] = (0.1, 0.03, -0.02)  # ICP slid back along the hallway, and corrected y and z
+    registered[:3, :3] = Rotation.from_euler("z", 0.5, degrees=True).as_matrix()
+    kept = degeneracy.keep_prediction(initial, registered)
+    np.testing.assert_allclose(kept[:3, 3], (0.5, 0.03, -0.02), atol=0.01)
+    assert np.isclose(Rotation.from_matrix(kept[:3, :3]).as_euler("xyz", degrees=True)[2], 0.5, atol=0.05)
+    covariance = np.diag([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6])
+    inflated = degeneracy.inflate(covariance, 0.5)
+    assert np.sqrt(inflated[0, 0]) > 0.45 and np.allclose(np.diag(inflated)[1:], np.diag(covariance)[1:], atol=1e-6)
+
+
+def _gyro(rates: np.ndarray, stamps: np.ndarray) -> _GyroHistory:
+    gyro = _GyroHistory()
+    gyro.add([ImuSample(int(t), "imu", w, np.zeros(3)) for t, w in zip(stamps, rates)], None)
+    return gyro
+
+
+def test_gyro_rotations_at_many_times_agree_with_each_interval() -> None:
+    stamps = T0 + np.arange(0, 200) * 5_000_000  # 200 Hz
+    rates = np.column_stack((0.3 * np.sin(np.arange(200) / 9), 0.1 * np.ones(200), 2.0 + np.cos(np.arange(200) / 7)))
+    gyro = _gyro(rates, stamps)
+    start = T0 + 12_345_678
+    times = start + np.linspace(0, 600_000_000, 17).astype(np.int64)
+    many = gyro.rotations(start, times)
+    for t, R in zip(times[1:], many[1:]):
+        np.testing.assert_allclose(R, gyro.rotation(start, int(t)), atol=1e-12)
+    np.testing.assert_allclose(many[0], np.eye(3), atol=1e-12)
+
+
+def test_the_gyroscope_deskews_a_sweep_whose_rate_changes_within_it() -> None:
+    # A static scene seen during a 0.1 s sweep while the sensor turns at 1 to 4 rad/s (a handheld swing).
+    rng = np.random.default_rng(3)
+    scene = rng.uniform(-20, 20, (5000, 3))
+    times = np.sort(rng.uniform(0, 0.1, len(scene)))
+    yaw = lambda t: 1.0 * t + 15.0 * t**2  # noqa: E731  rate 1 rad/s rising to 4 rad/s
+    turn = lambda angles: Rotation.from_euler("z", angles[:, None]).as_matrix()  # noqa: E731
+    seen = np.einsum("nji,nj->ni", turn(yaw(times)), scene)  # R(t)^T q
+    stamps = T0 + np.arange(0, 30) * 5_000_000
+    gyro = _gyro(np.column_stack((np.zeros(30), np.zeros(30), 1.0 + 30.0 * (np.arange(30) * 0.005 + 0.0025))), stamps)
+    rotations = gyro.rotations(T0, T0 + np.linspace(0, 100_000_000, 256).astype(np.int64))
+    deskewed = _deskew_by_rotations(seen, times, rotations, np.zeros(3), np.eye(3))
+    truth = scene @ Rotation.from_euler("z", yaw(0.1)).as_matrix()  # R(end)^T q, row-wise
+    constant_rate = np.einsum("nij,nj->ni", turn(yaw(0.1) * (times / 0.1 - 1)), seen)  # KISS-ICP's constant rate
+    assert np.sqrt(np.mean(np.sum((deskewed - truth) ** 2, axis=1))) < 0.01
+    assert np.sqrt(np.mean(np.sum((constant_rate - truth) ** 2, axis=1))) > 0.1
+
+
+def test_a_wrong_registration_is_judged_lost() -> None:
+    room = _tube(12.0, ends=True)
+    detector = FailureDetector(RobustnessConfig(), voxel_size=0.3, max_range=100.0)
+    detector.remember(cKDTree(room), np.eye(4))
+    good = detector.check(room[::10], np.eye(4), np.eye(4), threshold=0.3, predicted_by_sensor=True)
+    assert not good.lost and good.fitness > 0.99
+    turned = np.eye(4)
+    turned[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    bad = detector.check(room[::10], turned, np.eye(4), threshold=0.3, predicted_by_sensor=True)
+    assert bad.lost and "low overlap" in bad.reasons and "disagrees with the prediction" in bad.reasons
+
+
+def _frames(log: Path) -> list[SensorFrame]:
+    return list(McapSource(log, SourceConfig()))
+
+
+def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:
+    truth = np.stack([f.ground_truth.T[:3, 3] for f in frames])
+    path = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
+    return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / path
+
+
+@pytest.fixture(scope="module")
+def handheld_minute(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("handheld") / "handheld.mcap"
+    cfg = SimulationConfig(world="campus", duration_s=60.0, seed=0)
+    cfg.motion.profile, cfg.lidar.frame_rate_hz = "handheld", 2.0
+    simulate(cfg, path)
+    return path
+
+
+def test_handheld_at_2_hz_with_an_imu(handheld_minute: Path, tmp_path: Path) -> None:
+    result = run(handheld_minute, load_config(None, []), "none", tmp_path / "runs")
+    m = result.metrics
+    assert m["frames"] == 120 and m["initial_guess"] == {"imu": 120} and m["imu_deskewed_frames"] == 120
+    # Measured: ATE 0.21 m over 83 m (0.25%); KISS-ICP alone 24% after ten frames (28.6% over the minute).
+    assert m["evaluation"]["ape_rmse_m"] < 0.005 * m["truth_distance_m"]
+    assert m["robustness"]["lost_frames"] == 0
+    frames = _frames(handheld_minute)[:20]
+    assert _ate_percent(plain_kiss_icp(frames), frames) > 10.0
+
+
+def test_handheld_at_2_hz_without_an_imu_reports_its_lost_frames(tmp_path: Path) -> None:
+    path = tmp_path / "handheld-blind.mcap"
+    cfg = SimulationConfig(world="campus", duration_s=15.0, seed=2)
+    cfg.motion.profile, cfg.lidar.frame_rate_hz, cfg.imu.enabled = "handheld", 2.0, False
+    cfg.lidar.beams, cfg.lidar.columns = 32, 1024
+    simulate(cfg, path)
+    frames = _frames(path)
+    odometry = KissOdometry(OdometryConfig())
+    poses = np.stack([odometry.step(frame).T_odom_base for frame in frames])
+    report = odometry.robustness
+    # Every swing outruns the constant-velocity prediction: frames are judged lost, most recovered.
+    assert len(report.recovered) > 5 and report.reasons["low overlap"] > 5
+    assert set(report.lost).isdisjoint(report.recovered)
+    ours, kiss = _ate_percent(poses, frames), _ate_percent(plain_kiss_icp(frames), frames)
+    assert ours < 0.25 * kiss
+
+
+def test_a_bare_hallway_keeps_the_wheels_along_it(tmp_path: Path) -> None:
+    path = tmp_path / "hallway.mcap"
+    cfg = SimulationConfig(world="hallway", duration_s=30.0, seed=0)
+    cfg.lidar.beams, cfg.lidar.columns = 32, 512
+    simulate(cfg, path)
+    result = run(path, load_config(None, ["odometry.voxel_size_m=0.3"]), "none", tmp_path / "runs")
+    m = result.metrics
+    # Measured: ATE 0.018 m over 36 m (0.05%); KISS-ICP alone stands still (final error 99.99% of the path).
+    assert m["evaluation"]["ape_rmse_m"] < 0.005 * m["truth_distance_m"]
+    assert m["robustness"]["degenerate_frames"] >= 0.9 * m["frames"]
+    assert max(m["robustness"]["degenerate_axes"], key=m["robustness"]["degenerate_axes"].get) == "x"
+    along = np.array([step.covariance[0, 0] for step in result.steps[1:]])
+    assert np.median(np.sqrt(along)) > 0.3  # the step's x is the wheels', and says so
+    frames = _frames(path)
+    kiss = plain_kiss_icp(frames, voxel_size_m=0.3)
+    assert np.linalg.norm(kiss[-1, :3, 3]) < 0.2 * m["truth_distance_m"]
+
+
+@pytest.mark.realdata
+def test_a_45_degree_unpredicted_turn_between_two_real_scans_is_recovered() -> None:
+    folder = shared_file("scan-pair-3d")
+    source = np.asarray(o3d.io.read_point_cloud(str(folder / "source.ply")).points)
+    target = np.asarray(o3d.io.read_point_cloud(str(folder / "target.ply")).points)
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 45, degrees=True).as_matrix()
+    truth = np.loadtxt(folder / "T_target_source.txt") @ np.linalg.inv(turn)  # the turned source in the target
+    odometry = KissOdometry(OdometryConfig(voxel_size_m=0.5))
+    for index, points in enumerate((target, source @ turn[:3, :3].T)):
+        cloud = PointCloud(T0 + index * 100_000_000, "lidar", points)
+        step = odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
+    assert odometry.robustness.recovered == [1]
+    error = np.linalg.inv(truth) @ step.T_odom_base
+    # Measured: 0.8 cm and 0.15 degrees, as registering the unturned pair.
+    assert np.linalg.norm(error[:3, 3]) < 0.05
+    assert np.degrees(Rotation.from_matrix(error[:3, :3]).magnitude()) < 1.0
