@@ -153,11 +153,14 @@ def test_handheld_at_2_hz_without_an_imu_reports_its_lost_frames(tmp_path: Path)
     simulate(cfg, path)
     frames = _frames(path)
     odometry = KissOdometry(OdometryConfig())
-    poses = np.stack([odometry.step(frame).T_odom_base for frame in frames])
+    steps = [odometry.step(frame) for frame in frames]
+    poses = np.stack([step.T_odom_base for step in steps])
     report = odometry.robustness
     # Every swing outruns the constant-velocity prediction: frames are judged lost, most recovered.
     assert len(report.recovered) > 5 and report.reasons["low overlap"] > 5
     assert set(report.lost).isdisjoint(report.recovered)
+    for index in report.lost:  # a lost frame's step tells the backends it is a guess
+        assert np.all(np.sqrt(np.diag(steps[index].covariance)[:3]) >= 0.5)
     ours, kiss = _ate_percent(poses, frames), _ate_percent(plain_kiss_icp(frames), frames)
     assert ours < 0.25 * kiss
 
