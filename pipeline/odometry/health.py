@@ -24,6 +24,8 @@ from scipy.spatial.transform import Rotation
 from pipeline.odometry.config import RobustnessConfig
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+_ONE_RING_RAD = np.radians(0.1)  # neighbours whose elevations from the sensor span less come from one ring
+_NORMALS_AGREE = np.cos(np.radians(5.0))  # a surface's normal from 6 and from 12 neighbours agree this well
 
 
 @dataclass
@@ -119,16 +121,23 @@ def surface_observability(points: np.ndarray, dense: cKDTree, radius: float,
                           planarity: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """The mean point-to-plane information per point H and the mean squared displacement metric M
     (d = t + w x p, so v^T M v is the mean squared distance a motion v moves the points) of those
-    ``points`` whose 12 nearest neighbours in the ``dense`` cloud's tree lie within ``radius`` and on
-    a surface: smallest spread below ``planarity`` of the middle one (a trunk's curve passes, a
-    corner does not), the middle at least a tenth of the largest (not a scan ring). Sparse far
-    neighbourhoods and edges give normals that see motions no surface constrains: in a bare
+    ``points`` (in the sensor frame) whose 12 nearest neighbours in the ``dense`` cloud's tree lie
+    within ``radius`` and on a surface: smallest spread below ``planarity`` of the middle one, the
+    middle at least a tenth of the largest (not a line), the normals of the 6 and of the 12 nearest
+    within 5 degrees (a trunk's curve passes, a corner does not), and from more than one scan ring (their elevations differ: one ring bending from a floor
+    up a wall is flat across the ring and its "normal" points along the hallway). Sparse far
+    neighbourhoods and such arcs give normals that see motions no surface constrains: in a bare
     hallway 1% of such points make sliding along it look observed."""
     distances, neighbours = dense.query(points, k=min(12, dense.n))
-    local = dense.data[neighbours] - dense.data[neighbours].mean(axis=1, keepdims=True)
+    near = dense.data[neighbours]
+    local = near - near.mean(axis=1, keepdims=True)
     spreads, axes = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    elevation = np.arctan2(near[..., 2], np.hypot(near[..., 0], near[..., 1]))
+    closest = near[:, :6] - near[:, :6].mean(axis=1, keepdims=True)
+    close_normals = np.linalg.eigh(np.einsum("nki,nkj->nij", closest, closest))[1][:, :, 0]
+    agree = np.abs(np.einsum("ni,ni->n", close_normals, axes[:, :, 0])) > _NORMALS_AGREE
     planar = (spreads[:, 0] < planarity * spreads[:, 1]) & (spreads[:, 1] > 0.1 * spreads[:, 2]) & (
-        distances[:, -1] < radius)
+        distances[:, -1] < radius) & (np.ptp(elevation, axis=1) > _ONE_RING_RAD) & agree
     if planar.sum() < 6:
         planar[:] = True
     flat, normals = points[planar], axes[planar, :, 0]

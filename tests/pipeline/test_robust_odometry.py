@@ -45,15 +45,15 @@ def _tube(length: float, ends: bool, n: int = 40_000, seed: int = 0) -> np.ndarr
 
 def test_a_bare_hallway_leaves_only_sliding_along_it_unconstrained() -> None:
     hallway = _tube(60.0, ends=False)
-    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.01)
+    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.012)
     assert degeneracy.axes() == ["x"] and degeneracy.weakest < 0.001
     room = _tube(12.0, ends=True)
-    assert not Degeneracy.of(room[::40], cKDTree(room), radius=1.0, threshold=0.01).any
+    assert not Degeneracy.of(room[::40], cKDTree(room), radius=1.0, threshold=0.012).any
 
 
 def test_the_prediction_stands_along_the_unconstrained_direction_and_its_covariance_grows() -> None:
     hallway = _tube(60.0, ends=False)
-    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.01)
+    degeneracy = Degeneracy.of(hallway[::40], cKDTree(hallway), radius=1.0, threshold=0.012)
     initial = np.eye(4)
     initial[0, 3] = 0.5  # the wheels say half a metre forward
     registered = initial.copy()
