@@ -38,9 +38,10 @@ class RobustnessConfig(BaseModel):
     recover: bool = Field(True, description="Re-register a lost frame globally (FPFH + RANSAC) against the previous sweep")
     recovery_voxel_m: float | None = Field(None, gt=0, description="Voxel of the global registration; None takes the map voxel")
     degeneracy_threshold: float = Field(
-        0.012, gt=0, lt=1, description="A motion whose displacement of the points the surfaces observe less than this "
-        "share of is unconstrained (sliding along a bare hallway: 0.0001 to 0.008; the least observed motion on a city "
-        "street 0.018, on a walk across the campus 0.022, in a park of trunks 0.03)")
+        0.006, gt=0, lt=1, description="A motion whose displacement of the points the surfaces observe less than this "
+        "share of (in the frame, or in the median of the last five) is unconstrained (sliding along a bare hallway: "
+        "median 0.002, at most 0.008; the least observed motion on a city street 0.008, on a walk across the campus "
+        "0.022, in a park of trunks 0.03)")
     degenerate_sigma_m: float = Field(
         0.5, gt=0, description="Standard deviation (RMS displacement of the points) given to a step along an unconstrained "
         "motion; a lost frame's step gets it in translation and a tenth of it in radians")

@@ -149,6 +149,7 @@ _DEGENERATE_ITERATIONS = 20
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
 _INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
 _DEGENERACY_SAMPLE = 500  # points the degeneracy check looks at (the share it measures needs no more)
+_DEGENERACY_MEMORY = 5  # frames whose median least observed share also decides
 
 
 def point_to_plane_information(points: np.ndarray) -> np.ndarray:
@@ -204,6 +205,7 @@ class KissOdometry:
         self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
         self.robustness = RobustnessReport()
+        self._weakest: deque[float] = deque(maxlen=_DEGENERACY_MEMORY)  # the least observed share of recent frames
         robust = config.robustness
         self._detector = FailureDetector(robust, self.voxel_size, config.max_range_m) if robust.detect_failures else None
 
@@ -292,8 +294,13 @@ class KissOdometry:
         initial = self._last_pose @ predicted
         information = point_to_plane_information(source) / self._sigma**2
         dense = cKDTree(frame_points)  # for the degeneracy check, then as the next frame's overlap reference
-        degeneracy = Degeneracy.of(source[:: max(1, len(source) // _DEGENERACY_SAMPLE)], dense,
-                                   2 * self.voxel_size, self.config.robustness.degeneracy_threshold)
+        threshold = self.config.robustness.degeneracy_threshold
+        degeneracy = Degeneracy.of(source[:: max(1, len(source) // _DEGENERACY_SAMPLE)], dense, 2 * self.voxel_size,
+                                   threshold)
+        # A hallway stays degenerate: a few stray normals lift single frames over the threshold, not the median.
+        self._weakest.append(degeneracy.weakest)
+        if np.median(self._weakest) < threshold:
+            degeneracy.unconstrained[0] = True
         pose, state = initial, "first"
         if self._index > 0:
             pose, state = self._register(source, frame_points, initial, degeneracy, guess in ("wheel_odometry", "imu"))
