@@ -19,7 +19,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from backends.config import LoopClosureConfig
-from pipeline.geometry import invert_pose, planar_pose
+from pipeline.geometry import adjoint, invert_pose, planar_pose
 
 
 def scan_context(points: np.ndarray, config: LoopClosureConfig) -> np.ndarray:
@@ -175,18 +175,9 @@ class LoopDetector:
         covariance_left = np.linalg.inv(np.asarray(information) + np.eye(6) * 1e-6) * cfg.point_sigma_m ** 2
         order = np.array([3, 4, 5, 0, 1, 2])
         covariance_left = covariance_left[np.ix_(order, order)]
-        adjoint_inverse = _adjoint(invert_pose(T))
+        adjoint_inverse = adjoint(invert_pose(T))
         covariance = adjoint_inverse @ covariance_left @ adjoint_inverse.T
         return LoopClosure(self.frames[old], self.frames[new], T, covariance, source, float(result.fitness),
                            float(result.inlier_rmse))
 
 
-def _adjoint(T: np.ndarray) -> np.ndarray:
-    """The adjoint of T in (translation, rotation) order: Ad_T ξ = (T exp(ξ) T⁻¹)'s twist."""
-    R, p = T[:3, :3], T[:3, 3]
-    skew = np.array([[0, -p[2], p[1]], [p[2], 0, -p[0]], [-p[1], p[0], 0]])
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[:3, 3:] = skew @ R
-    A[3:, 3:] = R
-    return A

@@ -36,6 +36,17 @@ def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
     return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix [v]x: skew(v) @ w == np.cross(v, w)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The adjoint of T in (translation, rotation) order: Ad_T xi is the twist of T exp(xi) T^-1."""
+    R = T[:3, :3]
+    return np.block([[R, skew(T[:3, 3]) @ R], [np.zeros((3, 3)), R]])
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """The inverse of a rigid transform, without a general matrix inverse."""
     out = np.eye(4)

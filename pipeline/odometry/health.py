@@ -21,6 +21,7 @@ import scipy.linalg
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from pipeline.geometry import invert_pose, skew
 from pipeline.odometry.config import RobustnessConfig
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -82,7 +83,7 @@ class FailureDetector:
         """The checks on ``source`` (sensor frame) registered at ``pose`` from the prediction ``initial``."""
         c = self.config
         fitness, inliers = self.fitness(source @ pose[:3, :3].T + pose[:3, 3])
-        correction = np.linalg.inv(initial) @ pose
+        correction = invert_pose(initial) @ pose
         deviation = model_deviation(correction, self.max_range)
         disagreement = float(np.degrees(Rotation.from_matrix(correction[:3, :3]).magnitude())) if predicted_by_sensor else None
         check = FrameCheck(fitness, inliers, deviation, disagreement)
@@ -143,9 +144,8 @@ def surface_observability(points: np.ndarray, dense: cKDTree, radius: float,
     flat, normals = points[planar], axes[planar, :, 0]
     J = np.hstack((normals, np.cross(flat, normals)))
     mean = flat.mean(axis=0)
-    skew = np.array([[0, -mean[2], mean[1]], [mean[2], 0, -mean[0]], [-mean[1], mean[0], 0]])
     second = (flat**2).sum() / len(flat) * np.eye(3) - flat.T @ flat / len(flat)
-    return J.T @ J / len(flat), np.block([[np.eye(3), -skew], [skew, second]])
+    return J.T @ J / len(flat), np.block([[np.eye(3), -skew(mean)], [skew(mean), second]])
 
 
 @dataclass
@@ -185,7 +185,7 @@ class Degeneracy:
     def keep_prediction(self, initial: np.ndarray, pose: np.ndarray) -> np.ndarray:
         """``pose`` with the correction from ``initial`` removed along the unconstrained directions
         (solution remapping): there the data say nothing, so the prediction stands."""
-        correction = np.linalg.inv(initial) @ pose
+        correction = invert_pose(initial) @ pose
         delta = np.concatenate((correction[:3, 3], Rotation.from_matrix(correction[:3, :3]).as_rotvec()))
         free = self.eigenvectors[:, self.unconstrained]
         delta = delta - free @ (free.T @ (self.metric @ delta))

@@ -25,7 +25,7 @@ from kiss_icp.threshold import get_threshold_estimator
 from kiss_icp.voxelization import voxel_down_sample
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import interpolate_pose, invert_pose, scale_motion
+from pipeline.geometry import adjoint, interpolate_pose, invert_pose, scale_motion
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
 from pipeline.odometry.recovery import global_registration
@@ -399,10 +399,8 @@ def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def _base_covariance(cov_sensor: np.ndarray, T_base_sensor: np.ndarray) -> np.ndarray:
     """A right-perturbation covariance of the sensor pose expressed for the base pose (adjoint)."""
-    R, t = T_base_sensor[:3, :3], T_base_sensor[:3, 3]
-    skew = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    adjoint = np.block([[R, skew @ R], [np.zeros((3, 3)), R]])
-    cov = adjoint @ cov_sensor @ adjoint.T
+    A = adjoint(T_base_sensor)
+    cov = A @ cov_sensor @ A.T
     return 0.5 * (cov + cov.T)
 
 
