@@ -22,14 +22,12 @@ import numpy as np
 from pipeline.errors import BadConfigError
 from pipeline.g2o import write_planar_graph, write_se3_graph
 from pipeline.geometry import invert_pose, planar_from_pose
-from pipeline.mapping.cloud_map import assemble, write_point_cloud
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.occupancy import build_grid, write_map_server
 from pipeline.mapping.results_mcap import write_results_mcap
 from pipeline.mapping.scan_store import KeptScan, ScanStore
 from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_text,
                               write_trajectory_csv, write_tum)
-from pipeline.plots import plot_errors, plot_map
 from pipeline.types import LandmarkObservation, OdometryStep, Trajectory
 
 FORMATS = ("tum", "kitti", "csv", "ply", "pcd", "occupancy", "g2o", "mcap", "landmarks", "plots")
@@ -92,6 +90,8 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
     poses = {i: T for i, T in enumerate(estimate.poses)}
     cloud = grid = None
     if record.scans is not None and record.scans.scans and formats & {"ply", "pcd", "mcap"}:
+        from pipeline.mapping.cloud_map import assemble, write_point_cloud  # open3d: only a run with a map pays for it
+
         cloud = assemble(record.scans, poses, mapping.map_voxel_m)
         written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
     if record.scans is not None and record.scans.scans and formats & {"occupancy", "mcap"}:
@@ -126,6 +126,8 @@ def _write_consistency(path: Path, nees: list[float], nis: list[float]) -> Path:
 
 def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
            truth: Trajectory | None) -> list[Path]:
+    from pipeline.plots import plot_errors, plot_map  # matplotlib: imported when a run is written, not at start-up
+
     xy = lambda t: None if t is None else t.poses[:, :2, 3]  # noqa: E731
     # The estimate starts at the origin of the first frame; the truth is drawn from there too.
     origin = invert_pose(record.truth[0][1]) if record.truth else np.eye(4)

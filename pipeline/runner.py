@@ -14,14 +14,11 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from backends.config import BackendConfig
-from backends.ekf_backend import EkfSlamBackend
-from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
-from backends.graph_backend import GraphSlamBackend
-from backends.lidar_graph import LidarGraphBackend
 from pipeline.config import SlamkitConfig, config_as_yaml
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import evaluate, kitti_drift, landmark_map_errors
@@ -36,6 +33,12 @@ from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import TrueLandmarks, read_true_landmarks
 from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame, SensorKind
+
+if TYPE_CHECKING:  # the backends are imported when chosen: gtsam, open3d and scipy.stats cost seconds of start-up
+    from backends.ekf_backend import EkfSlamBackend
+    from backends.ekf_localization import EkfLocalizationBackend
+    from backends.graph_backend import GraphSlamBackend
+    from backends.lidar_graph import LidarGraphBackend
 
 log = logging.getLogger(__name__)
 BACKENDS = ("none", "ekf", "graph")
@@ -54,6 +57,7 @@ class RunResult:
     estimator: EkfSlamBackend | EkfLocalizationBackend | GraphSlamBackend | LidarGraphBackend | None = None
     scans: ScanStore | None = None
     planar: bool = False
+    sweep_graph: bool = False  # the estimator is the LiDAR pose graph: it takes whole sweeps, and has loop closures
 
 
 def drift_metrics(steps: list[OdometryStep], truth: list[tuple[int, np.ndarray]]) -> dict:
@@ -111,25 +115,11 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
     result = RunResult(folder, planar=source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         result.scans = ScanStore(config.mapping.frame_voxel_m)
-    features = None
     true_landmarks = read_true_landmarks(log_path) if source.kind is SensorKind.LIDAR and backend != "none" else None
-    known = {"known": True, "unknown": False}.get(config.backend.association, source.kind is SensorKind.LANDMARKS)
-    if backend == "graph" and source.kind is SensorKind.LIDAR:
-        scale = config.backend.control_covariance_scale if "control_covariance_scale" in config.backend.model_fields_set \
-            else _LIDAR_CONTROL_SCALE
-        result.estimator = LidarGraphBackend(config.backend.loop, scale, config.backend.observation_covariance_scale)
-        if config.backend.loop.landmarks:
-            features = FeatureStage(config.features)
-    elif backend == "graph":
-        result.estimator = GraphSlamBackend(config.backend, known_correspondence=known)
-    if backend == "ekf":
-        backend_config = _backend_config(config, source.kind)
-        if backend_config.map is not None:
-            result.estimator = EkfLocalizationBackend(backend_config, read_landmark_map(Path(backend_config.map)), known)
-        else:
-            result.estimator = EkfSlamBackend(backend_config, known_correspondence=known)
-        if source.kind is SensorKind.LIDAR:
-            features = FeatureStage(config.features)
+    result.estimator, result.sweep_graph = _estimator(config, backend, source.kind)
+    observes = result.estimator is not None and source.kind is SensorKind.LIDAR and (
+        backend == "ekf" or config.backend.loop.landmarks)
+    features = FeatureStage(config.features) if observes else None
     write_text(folder / "config.yaml", config_as_yaml(config))
     frames: Iterator = iter(source)
     if progress is not None:
@@ -150,7 +140,7 @@ def run(log_path: str | Path, config: SlamkitConfig, backend: str = "none", out_
             else:
                 if frame.ground_truth is not None and frame.T_base_sensor is not None:
                     result.truth.append((step.stamp_ns, frame.ground_truth.T))
-                if isinstance(result.estimator, LidarGraphBackend):
+                if result.sweep_graph:
                     poles = () if features is None else tuple(
                         o for found in features.observe(frame, odometry, landmarks_only=True).values() for o in found)
                     result.estimator.process_sweep(step.stamp_ns, step, odometry.last_points_base, poles)
@@ -202,6 +192,32 @@ def _estimator_metrics(result: RunResult, true_landmarks: TrueLandmarks | None) 
         true_xy = (true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
         metrics.update(landmark_map_errors(mapped, true_xy))
     return metrics
+
+
+def _estimator(config: SlamkitConfig, backend: str, kind: SensorKind
+               ) -> tuple[EkfSlamBackend | EkfLocalizationBackend | GraphSlamBackend | LidarGraphBackend | None, bool]:
+    """The chosen backend (imported only now), and whether it is the LiDAR pose graph fed whole sweeps."""
+    known = {"known": True, "unknown": False}.get(config.backend.association, kind is SensorKind.LANDMARKS)
+    if backend == "graph" and kind is SensorKind.LIDAR:
+        from backends.lidar_graph import LidarGraphBackend
+
+        scale = config.backend.control_covariance_scale if "control_covariance_scale" in config.backend.model_fields_set \
+            else _LIDAR_CONTROL_SCALE
+        return LidarGraphBackend(config.backend.loop, scale, config.backend.observation_covariance_scale), True
+    if backend == "graph":
+        from backends.graph_backend import GraphSlamBackend
+
+        return GraphSlamBackend(config.backend, known_correspondence=known), False
+    if backend == "ekf":
+        backend_config = _backend_config(config, kind)
+        if backend_config.map is not None:
+            from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
+
+            return EkfLocalizationBackend(backend_config, read_landmark_map(Path(backend_config.map)), known), False
+        from backends.ekf_backend import EkfSlamBackend
+
+        return EkfSlamBackend(backend_config, known_correspondence=known), False
+    return None, False
 
 
 def _backend_config(config: SlamkitConfig, kind: SensorKind) -> BackendConfig:
@@ -280,7 +296,7 @@ def record_of(result: RunResult) -> RunRecord:
         record.landmarks = estimator.landmark_table()
         record.observations = estimator.associations
         record.nees, record.nis = estimator.nees, estimator.nis
-        if isinstance(estimator, LidarGraphBackend):
+        if result.sweep_graph:
             record.loop_closures = [(c.old, c.new, c.T_old_new, c.covariance) for c in estimator.closures]
     return record
 
