@@ -21,7 +21,7 @@ import scipy.linalg
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import invert_pose, skew
+from pipeline.geometry import invert_pose, local_surfaces, skew
 from pipeline.odometry.config import RobustnessConfig
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -131,17 +131,14 @@ def surface_observability(points: np.ndarray, dense: cKDTree, radius: float,
     hallway 1% of such points make sliding along it look observed."""
     distances, neighbours = dense.query(points, k=min(12, dense.n))
     near = dense.data[neighbours]
-    local = near - near.mean(axis=1, keepdims=True)
-    spreads, axes = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    spreads, surface_normals = local_surfaces(near)
     elevation = np.arctan2(near[..., 2], np.hypot(near[..., 0], near[..., 1]))
-    closest = near[:, :6] - near[:, :6].mean(axis=1, keepdims=True)
-    close_normals = np.linalg.eigh(np.einsum("nki,nkj->nij", closest, closest))[1][:, :, 0]
-    agree = np.abs(np.einsum("ni,ni->n", close_normals, axes[:, :, 0])) > _NORMALS_AGREE
+    agree = np.abs(np.einsum("ni,ni->n", local_surfaces(near[:, :6])[1], surface_normals)) > _NORMALS_AGREE
     planar = (spreads[:, 0] < planarity * spreads[:, 1]) & (spreads[:, 1] > 0.1 * spreads[:, 2]) & (
         distances[:, -1] < radius) & (np.ptp(elevation, axis=1) > _ONE_RING_RAD) & agree
     if planar.sum() < 6:
         planar[:] = True
-    flat, normals = points[planar], axes[planar, :, 0]
+    flat, normals = points[planar], surface_normals[planar]
     J = np.hstack((normals, np.cross(flat, normals)))
     mean = flat.mean(axis=0)
     second = (flat**2).sum() / len(flat) * np.eye(3) - flat.T @ flat / len(flat)

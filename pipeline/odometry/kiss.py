@@ -25,7 +25,7 @@ from kiss_icp.threshold import get_threshold_estimator
 from kiss_icp.voxelization import voxel_down_sample
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import adjoint, interpolate_pose, invert_pose, scale_motion
+from pipeline.geometry import adjoint, interpolate_pose, invert_pose, local_surfaces, scale_motion
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
 from pipeline.odometry.recovery import global_registration
@@ -159,8 +159,7 @@ def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     stride = max(1, len(points) // _INFORMATION_SAMPLE)
     sample = points[::stride]
     _, neighbours = cKDTree(sample).query(sample, k=min(8, len(sample)))
-    local = sample[neighbours] - sample[neighbours].mean(axis=1, keepdims=True)
-    normals = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))[1][:, :, 0]
+    normals = local_surfaces(sample[neighbours])[1]
     J = np.hstack((normals, np.cross(sample, normals)))  # d(n . (R p + t)) / d(t, rotation)
     return len(points) / len(sample) * (J.T @ J)
 

@@ -1,0 +1,33 @@
+"""The closed-form local surfaces against LAPACK's eigendecomposition."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.geometry import local_surfaces
+
+
+def _patches(rng: np.random.Generator, count: int, spread: tuple[float, float, float]) -> np.ndarray:
+    """``count`` neighbourhoods of 12 points with the given spreads, turned and moved at random."""
+    points = rng.normal(size=(count, 12, 3)) * spread
+    turns = np.linalg.qr(rng.normal(size=(count, 3, 3)))[0]
+    return np.einsum("nij,nkj->nki", turns, points) + rng.uniform(-50, 50, size=(count, 1, 3))
+
+
+def test_local_surfaces_equal_eigh_on_planes_and_blobs() -> None:
+    rng = np.random.default_rng(3)
+    for spread in ((1.0, 0.5, 0.01), (1.0, 1.0, 1.0), (2.0, 0.3, 0.0)):
+        neighbourhoods = _patches(rng, 2000, spread)
+        spreads, normals = local_surfaces(neighbourhoods)
+        local = neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True)
+        values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+        np.testing.assert_allclose(spreads, values, atol=1e-9 * values.max())
+        separated = values[:, 1] - values[:, 0] > 1e-3 * values[:, 2]  # else the normal is not defined
+        alignment = np.abs(np.einsum("ni,ni->n", normals[separated], vectors[separated, :, 0]))
+        assert alignment.min() > 1 - 1e-9
+        np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-12)
+
+
+def test_local_surfaces_of_identical_points_are_finite() -> None:
+    spreads, normals = local_surfaces(np.ones((4, 6, 3)))
+    assert np.all(spreads == 0) and np.all(np.isfinite(normals))
