@@ -63,7 +63,7 @@ class OdometryConfig(BaseModel):
         "auto", description="Prediction of each motion: wheel odometry, else the gyroscope's rotation (auto), or constant velocity"
     )
     residual_sigma_m: float | None = Field(
-        None, gt=0, description="Point residual standard deviation for the covariance; None takes 1.2 voxel sizes"
+        None, gt=0, description="Point residual standard deviation for the covariance; None takes 1.2 voxel sizes (0.36 for a sweep the gyroscope deskewed)"
     )
     max_iterations: int = Field(500, ge=1, description="ICP iterations at most")
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")

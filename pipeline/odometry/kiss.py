@@ -145,6 +145,8 @@ def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarr
     return T
 
 
+_SENSOR_GUESSES = ("wheel_odometry", "imu", "wheel_odometry+imu")  # predictions measured by a sensor
+_GYRO_GUESSES = ("imu", "wheel_odometry+imu")  # predictions whose rotation the gyroscope measured
 _DEGENERATE_ITERATIONS = 20
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
 _INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
@@ -190,6 +192,9 @@ class KissOdometry:
         # on the simulated park (64 x 1024, 20 s) this makes the yaw standard deviation match the
         # steps' real errors (0.3 voxel sizes understated them 4.5 times).
         self._sigma = config.residual_sigma_m or 1.2 * self.voxel_size
+        # A sweep the gyroscope deskewed and predicted registers far better (the park: yaw error per step
+        # 0.6 against 2.3 mrad): 0.36 voxel sizes puts the EKF's NEES in its 95% band for 94% of frames.
+        self._gyro_sigma = config.residual_sigma_m or 0.36 * self.voxel_size
         self._odometry = _OdometryHistory()
         self._gyro = _GyroHistory()
         self._last_pose = np.eye(4)  # of the sensor at its last sweep end, in the first sweep's frame
@@ -230,28 +235,34 @@ class KissOdometry:
         return cloud.times, start, start + int(round(span_s * 1e9))
 
     def _predict(self, start_ns: int, end_ns: int, T_base_sensor: np.ndarray) -> tuple[np.ndarray, str]:
-        """Predicted sensor motion from the last sweep end to this one, and where it came from."""
+        """Predicted sensor motion from the last sweep end to this one, and where it came from: the
+        translation from wheel odometry (else constant velocity), the rotation from the gyroscope
+        (else wheel odometry, else constant velocity). A gyroscope's rotation over 0.1 s errs by a
+        fraction of a milliradian, wheel odometry's by several (the city log: 0.4 against 3.3 mrad
+        per registered step)."""
         since = self._last_end_ns if self._last_end_ns is not None else start_ns
-        use_odometry = self.config.initial_guess in ("auto", "wheel_odometry")
-        if use_odometry and self._odometry.stamps:
-            delta_base = self._odometry.delta(since, end_ns)
-            if delta_base is not None:
-                return invert_pose(T_base_sensor) @ delta_base @ T_base_sensor, "wheel_odometry"
-        if self.config.initial_guess in ("auto", "imu"):
-            R_base = self._gyro.rotation(since, end_ns)
-            if R_base is not None:
-                # The gyroscope's rotation, with constant velocity's translation (none at the start).
-                guess = np.eye(4)
-                if self._last_end_ns is not None and self._last_period_ns:
-                    guess = scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns)
-                R_bs = T_base_sensor[:3, :3]
-                guess[:3, :3] = R_bs.T @ R_base @ R_bs
-                return guess, "imu"
-        if self.config.initial_guess == "wheel_odometry" and self._index > 0:
-            log.debug("frame %d: no wheel odometry around the sweep; predicting with constant velocity", self._index)
-        if self._last_end_ns is None or self._last_period_ns is None:
-            return np.eye(4), "none"
-        return scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns), "constant_velocity"
+        choice = self.config.initial_guess
+        delta_base = self._odometry.delta(since, end_ns) if choice in ("auto", "wheel_odometry") and self._odometry.stamps \
+            else None
+        R_base = self._gyro.rotation(since, end_ns) if choice in ("auto", "imu") else None
+        if delta_base is None and R_base is None:
+            if choice == "wheel_odometry" and self._index > 0:
+                log.debug("frame %d: no wheel odometry around the sweep; predicting with constant velocity", self._index)
+            if self._last_end_ns is None or self._last_period_ns is None:
+                return np.eye(4), "none"
+            return scale_motion(self._last_delta, (end_ns - self._last_end_ns) / self._last_period_ns), "constant_velocity"
+        if delta_base is not None:
+            guess = delta_base.copy()
+        else:  # the gyroscope's rotation with constant velocity's translation (none at the start)
+            guess = np.eye(4)
+            if self._last_end_ns is not None and self._last_period_ns:
+                guess = T_base_sensor @ scale_motion(self._last_delta, (end_ns - self._last_end_ns) /
+                                                     self._last_period_ns) @ invert_pose(T_base_sensor)
+        if R_base is not None:
+            guess[:3, :3] = R_base
+        source = "wheel_odometry+imu" if delta_base is not None and R_base is not None else \
+            "wheel_odometry" if delta_base is not None else "imu"
+        return invert_pose(T_base_sensor) @ guess @ T_base_sensor, source
 
     def _undistort(self, cloud: PointCloud, times: np.ndarray, start_ns: int, end_ns: int, predicted: np.ndarray,
                    guess: str, T_bs: np.ndarray) -> np.ndarray:
@@ -262,7 +273,7 @@ class KissOdometry:
         # The motion over the sweep itself, for KISS-ICP's deskew over normalized time [0, 1].
         sweep_motion = scale_motion(predicted, (end_ns - start_ns) / interval) if self._index else predicted
         self.times.deskewed += 1
-        if guess == "imu":
+        if guess in _GYRO_GUESSES:
             rotations = self._gyro.rotations(start_ns, np.linspace(start_ns, end_ns, _DESKEW_BINS).astype(np.int64))
             if rotations is not None:
                 self.times.imu_deskewed += 1
@@ -281,7 +292,7 @@ class KissOdometry:
         self._gyro.add(frame.imu, frame.T_base_imu)
         times, start_ns, end_ns = self._sweep_times(cloud)
         predicted, guess = self._predict(start_ns, end_ns, T_bs)
-        if self._index == 0 and guess not in ("wheel_odometry", "imu"):
+        if self._index == 0 and guess not in _SENSOR_GUESSES:
             predicted = np.eye(4)
         deskew = self.config.deskew and times is not None and (guess != "none")
         points = self._undistort(cloud, times, start_ns, end_ns, predicted, guess, T_bs) if deskew else \
@@ -291,7 +302,8 @@ class KissOdometry:
         if len(source) < 10:
             raise BadDataError(f"frame {frame.index}: only {len(source)} points left after range limits and voxelizing")
         initial = self._last_pose @ predicted
-        information = point_to_plane_information(source) / self._sigma**2
+        sigma = self._gyro_sigma if deskew and guess in _GYRO_GUESSES else self._sigma
+        information = point_to_plane_information(source) / sigma**2
         dense = cKDTree(frame_points)  # for the degeneracy check, then as the next frame's overlap reference
         threshold = self.config.robustness.degeneracy_threshold
         degeneracy = Degeneracy.of(source[:: max(1, len(source) // _DEGENERACY_SAMPLE)], dense, 2 * self.voxel_size,
@@ -302,7 +314,7 @@ class KissOdometry:
             degeneracy.unconstrained[0] = True
         pose, state = initial, "first"
         if self._index > 0:
-            pose, state = self._register(source, frame_points, initial, degeneracy, guess in ("wheel_odometry", "imu"))
+            pose, state = self._register(source, frame_points, initial, degeneracy, guess in _SENSOR_GUESSES)
         if state != "lost":  # a lost frame's points would corrupt the map and the next overlap check
             self._map.update(frame_points, pose)
             if self._detector is not None:
@@ -311,7 +323,7 @@ class KissOdometry:
         if self._last_end_ns is not None:
             self._last_period_ns = end_ns - self._last_end_ns
             self._velocity = (invert_pose(self._last_pose) @ pose, self._last_period_ns)
-        elif guess in ("wheel_odometry", "imu") and end_ns > start_ns:
+        elif guess in _SENSOR_GUESSES and end_ns > start_ns:
             self._velocity = (predicted, end_ns - start_ns)  # the first sweep's own motion
         # After a lost or recovered frame the motion model restarts from rest: its last motion was unpredictable.
         self._last_delta = invert_pose(self._last_pose) @ pose if state in ("tracked", "first") else np.eye(4)
@@ -365,14 +377,31 @@ class KissOdometry:
         pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
         return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
+    def _motion_to(self, reference_ns: int, end_ns: int, guess: str, T_bs: np.ndarray) -> np.ndarray:
+        """The sensor's motion from the sweep's end back to ``reference_ns``: the last registered motion
+        at constant velocity, with the gyroscope's rotation and the wheel odometry's translation where
+        they measured this sweep. A registered step's rotation errs by milliradians (3.3 mrad on the
+        city), which moves every landmark at 20 m by centimetres; the gyroscope's by a tenth of that;
+        wheel odometry's rotation errs more than a registration's (5.7 mrad), so it is not used."""
+        motion = np.eye(4) if self._velocity is None else \
+            T_bs @ scale_motion(self._velocity[0], (reference_ns - end_ns) / self._velocity[1]) @ invert_pose(T_bs)
+        if guess in ("wheel_odometry", "wheel_odometry+imu"):
+            delta_base = self._odometry.delta(end_ns, reference_ns)
+            if delta_base is not None:
+                motion[:3, 3] = delta_base[:3, 3]
+        if guess in _GYRO_GUESSES:
+            R_base = self._gyro.rotation(min(reference_ns, end_ns), max(reference_ns, end_ns))
+            if R_base is not None:
+                motion[:3, :3] = R_base.T if reference_ns < end_ns else R_base
+        return invert_pose(T_bs) @ motion @ T_bs
+
     def _report(self, frame: SensorFrame, pose_end: np.ndarray, information: np.ndarray, degeneracy: Degeneracy,
                 lost: bool, start_ns: int, end_ns: int, deskew: bool, guess: str) -> OdometryStep:
         """The step in the base frame at the configured reference time, with its covariance."""
         reference = {"stamp": frame.stamp_ns, "start": start_ns, "end": end_ns}[self.config.reference_time]
-        if reference != end_ns and self._velocity is not None:
-            motion, duration_ns = self._velocity
-            pose_end = pose_end @ scale_motion(motion, (reference - end_ns) / duration_ns)
         T_bs = self._T_base_sensor
+        if reference != end_ns:
+            pose_end = pose_end @ self._motion_to(reference, end_ns, guess, T_bs)
         T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
         T_delta = invert_pose(self._last_reported) @ T_odom_base
         # Sensor-frame (translation, rotation) covariance, reordered to x y z roll pitch yaw of the base.

@@ -178,6 +178,15 @@ class _TimedSamples:
         return taken
 
 
+def _last_instant(stamp: int, data: PointCloud | LaserScan | Image) -> int:
+    """When the frame's last point was measured: a sweep's stamp is often its first point's."""
+    if isinstance(data, PointCloud) and data.times is not None and len(data.times):
+        return max(stamp, (data.start_ns if data.start_ns is not None else stamp) + int(float(data.times.max()) * 1e9))
+    if isinstance(data, LaserScan) and data.time_increment > 0:
+        return stamp + int(data.time_increment * (len(data.ranges) - 1) * 1e9)
+    return stamp
+
+
 @dataclass
 class _AssemblyState:
     """What the source holds while streaming: frames waiting for their samples, and the samples."""
@@ -189,7 +198,7 @@ class _AssemblyState:
     camera_info: CameraInfo | None = None
     right: deque[Image] = field(default_factory=lambda: deque(maxlen=8))
     right_info: CameraInfo | None = None
-    pending: deque[tuple[int, PointCloud | LaserScan | Image]] = field(default_factory=deque)
+    pending: deque[tuple[int, int, PointCloud | LaserScan | Image]] = field(default_factory=deque)  # stamp, end, data
     last_stamp: int = -1
 
 
@@ -297,8 +306,8 @@ class McapSource:
                 item = self._decode(message, index)
                 if item is not None:
                     self._ingest(message, item, state)
-            # A frame is complete once the log has moved past its stamp by the sync window.
-            while state.pending and message.log_time > state.pending[0][0] + window_ns:
+            # A frame is complete once the log has moved past its last instant by the sync window.
+            while state.pending and message.log_time > state.pending[0][1] + window_ns:
                 yield self._complete(*state.pending.popleft(), state)
         while state.pending:
             yield self._complete(*state.pending.popleft(), state)
@@ -319,7 +328,7 @@ class McapSource:
                 log.warning("%s: empty frame at %d ns (no valid points); skipped", topic, stamp)
             else:
                 state.last_stamp = stamp
-                state.pending.append((stamp, item))
+                state.pending.append((stamp, _last_instant(stamp, item), item))
         elif isinstance(item, list):
             for transform in item:
                 self.tf.add(transform)
@@ -350,7 +359,7 @@ class McapSource:
             return not bool(np.any(item.valid))
         return item.pixels.size == 0
 
-    def _complete(self, stamp: int, data: PointCloud | LaserScan | Image, state: _AssemblyState) -> SensorFrame:
+    def _complete(self, stamp: int, end: int, data: PointCloud | LaserScan | Image, state: _AssemblyState) -> SensorFrame:
         if isinstance(data, PointCloud):
             self.stats.dropped_invalid_points += data.dropped_invalid
         T_base_sensor = None
@@ -365,7 +374,8 @@ class McapSource:
                         self.config.base_frame, data.frame_id, stamp, ", ".join(self.tf.frames) or "none",
                     )
                 self.stats.frames_without_extrinsics += 1
-        imu = state.imu.take_until(stamp)
+        # The samples up to the sweep's last point: the odometry integrates the gyroscope over the sweep itself.
+        imu = state.imu.take_until(end)
         T_base_imu = None
         if imu:
             imu_frame = imu[-1].frame_id.lstrip("/")
@@ -378,7 +388,7 @@ class McapSource:
             kind=_KIND_OF_ROLE[self.primary_role],
             data=data,
             imu=imu,
-            wheel_odometry=state.odom.take_until(stamp),
+            wheel_odometry=state.odom.take_until(end),
             T_base_sensor=T_base_sensor,
             ground_truth=self._truth_at(state.truth, stamp),
             camera_info=state.camera_info,

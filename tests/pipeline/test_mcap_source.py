@@ -23,12 +23,13 @@ def test_lidar_frames_carry_samples_extrinsics_and_truth(make_log: Callable[...,
     assert [f.index for f in frames] == [0, 1, 2, 3, 4]
     assert [f.stamp_ns for f in frames] == [T0 + k * 100_000_000 for k in range(5)]
     assert all(f.kind is SensorKind.LIDAR for f in frames)
-    # IMU at 100 Hz: the first frame gets the sample at its stamp, every later one the 10 since the previous.
-    assert [len(f.imu) for f in frames] == [1, 10, 10, 10, 10]
+    # IMU at 100 Hz, each sweep 0.1 s long: the first frame gets the samples from its stamp to its last
+    # point, every later one the 10 since the previous sweep's last point.
+    assert [len(f.imu) for f in frames] == [11, 10, 10, 10, 10]
     for previous, frame in zip(frames, frames[1:]):
         stamps = [s.stamp_ns for s in frame.imu]
-        assert min(stamps) > previous.stamp_ns and max(stamps) == frame.stamp_ns
-    assert [len(f.wheel_odometry) for f in frames] == [1, 2, 2, 2, 2]
+        assert min(stamps) > previous.stamp_ns + 100_000_000 and max(stamps) == frame.stamp_ns + 100_000_000
+    assert [len(f.wheel_odometry) for f in frames] == [3, 2, 2, 2, 2]
     expected_extrinsics = planar_pose(0.5, 0.0, 0.0, 1.5)
     for frame in frames:
         np.testing.assert_allclose(frame.T_base_sensor, expected_extrinsics, atol=1e-12)

@@ -48,8 +48,8 @@ def test_run_writes_trajectories_config_and_metrics(tmp_path: Path) -> None:
     metrics = yaml.safe_load((folder / "metrics.json").read_text())
     assert metrics["frames"] == 30 and metrics["deskewed_frames"] >= 29 and metrics["distance_m"] > 10
     assert metrics["drift_percent"] < 5.0
-    for step in result.steps[1:]:
-        assert step.guess == "wheel_odometry"
+    for step in result.steps[1:]:  # the log has both: wheel odometry's translation, the gyroscope's rotation
+        assert step.guess == "wheel_odometry+imu"
         assert np.all(np.linalg.eigvalsh(step.covariance) > 0)
 
 
