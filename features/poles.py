@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from features.base import register
@@ -31,22 +30,23 @@ class PoleConfig(BaseModel):
     cell_m: float = Field(0.1, gt=0, description="Cell size of the clustering grid")
     min_points: int = Field(8, ge=3, description="Fewest points of a cluster")
     min_vertical_extent_m: float = Field(1.0, gt=0, description="A cluster must span at least this height")
+    column_top_m: float = Field(5.0, gt=0, description="Points up to this height above a cluster's cells count to its height")
     max_width_m: float = Field(1.2, gt=0, description="A cluster wider than this is not a trunk (a wall, a car)")
     min_radius_m: float = Field(0.04, gt=0, description="Smallest fitted radius accepted")
     max_radius_m: float = Field(0.6, gt=0, description="Largest fitted radius accepted")
     min_arc_width_m: float = Field(0.1, gt=0, description="The visible arc must be at least this wide across the line of sight")
     max_fit_rms_m: float = Field(0.06, gt=0, description="Largest RMS distance of the points to the fitted circle")
-    point_sigma_m: float = Field(0.03, gt=0, description="Standard deviation of a point's distance to its trunk's circle")
+    point_sigma_m: float = Field(0.02, gt=0, description="Standard deviation of a point's distance to its trunk's circle")
     radius_prior_m: tuple[float, float] = Field((0.25, 0.15), description="Mean and standard deviation of trunk radii")
     position_floor_m: float = Field(
-        0.03, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
+        0.02, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
     radius_floor_m: float = Field(0.02, ge=0, description="Standard deviation added to the fitted radius's")
     isolation_m: float = Field(
         0.5, ge=0, description="A trunk stands free: no other band points within this of its surface (beyond ~16 m a "
         "facade's columns fall into separate cells and would pass for a row of poles)")
-    far_start_m: float = Field(17.5, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
+    far_start_m: float = Field(10.0, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
     far_radial_sigma_per_m: float = Field(
-        0.0125, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
+        0.005, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
 
 
 _SURFACE_MARGIN_M = 0.1  # points this far beyond the fitted surface are not the trunk's own
@@ -143,7 +143,8 @@ class PoleExtractor:
         if len(points) == 0:
             return []
         height = points[:, 2] - ground_height(points)
-        band = points[(height > cfg.band_low_m) & (height < cfg.band_high_m)]
+        in_band = (height > cfg.band_low_m) & (height < cfg.band_high_m)
+        band = points[in_band]
         if len(band) < cfg.min_points:
             return []
         cell = np.floor(band[:, :2] / cfg.cell_m).astype(np.int64)
@@ -152,13 +153,22 @@ class PoleExtractor:
         shape = cell.max(axis=0) + 1
         image = np.zeros(shape, dtype=bool)
         image[cell[:, 0], cell[:, 1]] = True
+        from scipy import ndimage  # here: importing it costs start-up for runs that extract no poles
+
         labels, count = ndimage.label(image, structure=np.ones((3, 3)))
         point_label = labels[cell[:, 0], cell[:, 1]] - 1
         sizes = np.bincount(point_label, minlength=count)
+        # The vertical extent counts the cluster's column above the band too: a pole whose foot is hidden
+        # behind a parked car shows only its top half metre in the band, and the rest above it.
+        column = points[~in_band & (height > cfg.band_low_m) & (height < cfg.column_top_m)]
+        column_cell = np.floor(column[:, :2] / cfg.cell_m).astype(np.int64) - lo
+        inside = np.all((column_cell >= 0) & (column_cell < shape), axis=1)
+        column_label = labels[column_cell[inside, 0], column_cell[inside, 1]] - 1
         z_min = np.full(count, np.inf)
         z_max = np.full(count, -np.inf)
         np.minimum.at(z_min, point_label, band[:, 2])
         np.maximum.at(z_max, point_label, band[:, 2])
+        np.maximum.at(z_max, column_label[column_label >= 0], column[inside][column_label >= 0, 2])
         slices = ndimage.find_objects(labels)
         observations = []
         tree = None
@@ -214,7 +224,7 @@ class PoleExtractor:
             return None
         if np.linalg.norm(centre) < np.linalg.norm(centroid):  # the centre of a seen surface lies behind it
             return None
-        # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): beyond ~17 m the visible arc
+        # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): farther out the visible arc
         # spans two or three columns, the fitted radius comes out short and the centre near; the
         # fit's own covariance does not see that bias, so it is added as variance along the ray.
         ray = centre / max(float(np.linalg.norm(centre)), 1e-9)

@@ -52,7 +52,7 @@ class CornerConfig(BaseModel):
     corner_gap_m: float = Field(0.3, gt=0, description="The two segments' facing ends must be this close")
     min_corner_angle_deg: float = Field(45.0, gt=0, lt=90, description="Smallest change of direction that makes a corner")
     position_floor_m: float = Field(
-        0.0065, ge=0, description="Standard deviation added per axis (what the line fits do not see: the deskew, the beams "
+        0.0045, ge=0, description="Standard deviation added per axis (what the line fits do not see: the deskew, the beams "
         "at the corner); calibrated on the simulated corridor")
 
 
