@@ -156,6 +156,7 @@ class LidarGraphBackend:
             if j < 0:
                 j = len(self.landmarks)
                 self.landmarks.append(_Landmark(world, obs.signature, k, stamp_ns))
+                mapped = np.vstack((mapped, world[:2]))  # a second detection of it in this frame must find it
             else:
                 lm = self.landmarks[j]
                 if lm.key is not None and stamp_ns - lm.last_stamp_ns >= cfg.min_separation_s * 1e9:
