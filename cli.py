@@ -234,7 +234,7 @@ def _estimator_summary(e: dict) -> str:
     if "nees_mean" in e:
         text += f"; NEES mean {e['nees_mean']:.2f} (dof 3), {100 * e['nees_in_95_band']:.0f}% of frames in the 95% band"
     if "nis_mean" in e:
-        text += f"; NIS mean {e['nis_mean']:.2f} (dof 2)"
+        text += f"; NIS mean {e['nis_mean']:.2f} (dof {e.get('nis_dof', 2)})"
     if "position_rmse_m" in e:
         text += f"; position RMSE {e['position_rmse_m']:.3f} m"
     return text

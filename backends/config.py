@@ -76,3 +76,10 @@ class BackendConfig(BaseModel):
     view_range_m: float = Field(15.0, gt=0, description="Landmarks nearer than this (and inside the field of view) are expected to be seen")
     view_fov_deg: float = Field(160.0, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected to be seen")
     use_signature: bool = Field(True, description="Use observation signatures (e.g. trunk radius) in association when they are given")
+    bearing_only: bool = Field(
+        False, description="EKF: use only each observation's bearing (its range dropped, as a camera or a direction finder "
+        "sees); landmarks get delayed initialization; needs known correspondence")
+    bearing_min_parallax_deg: float = Field(
+        30.0, gt=0, lt=90, description="Bearing-only: the angle between a landmark's first ray and a later one that initializes it")
+    bearing_anchor_max_frames: int = Field(
+        300, ge=1, description="Bearing-only: frames a first sighting waits for enough parallax before it is taken again from the pose then")

@@ -11,6 +11,8 @@ detector's misses), and removing a real landmark throws away the loop closures i
 With known correspondence no landmark is removed; an optional wide gate rejects observations whose
 id looks wrong (Victoria Park has a few, with innovations of 5-10 m). NEES (against truth, when
 given) and NIS (per correction) are kept so a run can tell whether its filter is consistent.
+With ``bearing_only`` each observation keeps only its bearing (variance propagated from its R) and
+a landmark is initialized with delay from two rays (``backends.bearing``); that needs known ids.
 """
 
 from __future__ import annotations
@@ -22,16 +24,18 @@ import numpy as np
 from scipy.stats import chi2
 
 from backends import association as assoc
-from backends import point_landmark
+from backends import bearing, point_landmark
 from backends.candidates import Candidate, CandidateBuffer
 from backends.config import BackendConfig
 from backends.ekf_slam import EkfSlam, joint_innovation
 from backends.motion_models import (OdometryNoise, compose_jacobians, compose_motion, odometry_control,
                                     odometry_jacobians, wrap_angle)
+from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_from_pose
 from pipeline.types import LandmarkObservation, OdometryStep
 
 _PLANAR = np.array([0, 1, 5])  # x, y, yaw rows of a 6x6 control covariance
+_LINEAR_SIGMAS = 3.0  # a bearing update needs the landmark farther than this many standard deviations
 
 
 @dataclass
@@ -63,6 +67,9 @@ class EkfSlamBackend:
     """Drives an EkfSlam over frames and keeps the map's bookkeeping and the consistency record."""
 
     def __init__(self, config: BackendConfig, known_correspondence: bool) -> None:
+        if config.bearing_only and not known_correspondence:
+            raise BadConfigError("backend.bearing_only=true needs known correspondence (backend.association=known): one "
+                                 "bearing cannot be gated against a landmark's position well enough to pick it")
         self.config = config
         self.known = known_correspondence
         self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians)
@@ -78,10 +85,13 @@ class EkfSlamBackend:
         self.discarded = 0
         self.rejected = 0  # known-correspondence observations whose id failed the gate
         self._next_key = 0
+        self._anchored: list[int] = []  # the log ids of the filter's anchors, in the filter's order
+        self._first_rays: dict[int, tuple[float, float, int]] = {}  # log id -> (bearing, variance, frame) of its anchor
         self._gate = assoc.chi2_threshold(config.gate_probability, 2)
         self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
         self._signature_gate = assoc.chi2_threshold(config.gate_probability, 1)
         self.candidates = CandidateBuffer(self._gate, config.candidate_sightings, config.candidate_max_age)
+        self._bearing_gate = assoc.chi2_threshold(config.gate_probability, 1)
         self._known_gate = (np.inf if config.known_gate_probability is None
                             else assoc.chi2_threshold(config.known_gate_probability, 2))
 
@@ -92,7 +102,9 @@ class EkfSlamBackend:
         if self.config.observation_covariance_scale != 1.0:
             scale = self.config.observation_covariance_scale
             observations = tuple(replace(o, R=o.R * scale) for o in observations)
-        if observations:
+        if observations and self.config.bearing_only:
+            seen = self._correct_bearings(index, observations)
+        elif observations:
             pairing = self._associate(observations)
             seen = self._correct(index, observations, pairing)
         else:
@@ -202,6 +214,72 @@ class EkfSlamBackend:
             self._drop_candidate(candidate)
         return seen
 
+    def _correct_bearings(self, index: int, observations: tuple[LandmarkObservation, ...]) -> set[int]:
+        """Bearing-only, known ids: a mapped landmark is corrected by the bearing; an unmapped one
+        waits with the pose of its first sighting (an anchor) until a ray at least
+        ``bearing_min_parallax_deg`` away meets that one in front of both poses."""
+        seen: set[int] = set()
+        for obs in observations:
+            if obs.landmark_id is None:
+                self.discarded += 1
+                continue
+            angle, variance = _bearing_of(obs)
+            j = self.by_log_id.get(obs.landmark_id)
+            if j is not None:
+                if not self._bearing_is_linear(j):
+                    continue
+                corrected = self.filter.update_bearing(j, angle, variance, self._bearing_gate)
+                if corrected is None:
+                    self.rejected += 1
+                    continue
+                nu, S = corrected
+                self.nis.append(float(nu @ np.linalg.solve(S, nu)))
+                self._sighted(self.records[j], obs)
+                self.associations.append((index, self.records[j].key, obs))
+                seen.add(j)
+                continue
+            first = self._first_rays.get(obs.landmark_id)
+            if first is None or index - first[2] > self.config.bearing_anchor_max_frames:
+                self._anchor(obs.landmark_id, angle, variance, index)
+                continue
+            a = self._anchored.index(obs.landmark_id)
+            anchor, pose = self.filter.anchor_pose(a), self.filter.pose
+            ahead = bearing.triangulate(anchor, first[0], pose, angle)[5] > 0
+            if bearing.parallax(anchor, first[0], pose, angle) < np.radians(self.config.bearing_min_parallax_deg) \
+                    or not ahead:
+                continue
+            j = self.filter.add_landmark_from_anchor(a, first[0], first[1], angle, variance)
+            self._anchored.pop(a)
+            del self._first_rays[obs.landmark_id]
+            record = LandmarkRecord(self._next_key, index, log_id=obs.landmark_id)
+            self._next_key += 1
+            self.records.append(record)
+            self.by_log_id[obs.landmark_id] = j
+            self._sighted(record, obs)
+            self.associations.append((index, record.key, obs))
+            seen.add(j)
+        return seen
+
+    def _bearing_is_linear(self, j: int) -> bool:
+        """Whether a bearing update of landmark ``j`` is safe to linearize: it stands farther than
+        three standard deviations of its position relative to the robot (nearer, the bearing turns
+        by tens of degrees within the uncertainty, and one such update can throw the filter off)."""
+        k = 3 + 2 * j
+        P = self.filter.P
+        relative = P[k:k + 2, k:k + 2] + P[:2, :2] - P[:2, k:k + 2] - P[k:k + 2, :2]
+        distance = np.linalg.norm(self.filter.x[k:k + 2] - self.filter.x[:2])
+        return bool(distance > _LINEAR_SIGMAS * np.sqrt(np.linalg.eigvalsh(relative)[-1]))
+
+    def _anchor(self, log_id: int, angle: float, variance: float, index: int) -> None:
+        """Keep the current pose as the first ray's origin for ``log_id`` (replacing a stale one)."""
+        if log_id in self._first_rays:
+            a = self._anchored.index(log_id)
+            self.filter.remove_anchor(a)
+            self._anchored.pop(a)
+        self.filter.add_anchor()
+        self._anchored.append(log_id)
+        self._first_rays[log_id] = (angle, variance, index)
+
     def _overlaps_a_landmark(self, obs: LandmarkObservation) -> bool:
         """Whether a landmark with a signature (a radius) would overlap a mapped one: two trunks
         cannot stand inside each other, so such an observation is of the mapped one, seen badly."""
@@ -293,7 +371,7 @@ class EkfSlamBackend:
                      ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
         out.update(self._association_scores())
         out.update(_consistency("nees", self.nees, 3))
-        out.update(_consistency("nis", self.nis, 2))
+        out.update(_consistency("nis", self.nis, 1 if self.config.bearing_only else 2))
         return out
 
     def _association_scores(self) -> dict:
@@ -315,6 +393,13 @@ class EkfSlamBackend:
         true_ids = {true for true, _ in labelled}
         return {"association_precision": right / max(len(assigned), 1), "association_recall": right / len(labelled),
                 "true_landmarks": len(true_ids)}
+
+
+def _bearing_of(obs: LandmarkObservation) -> tuple[float, float]:
+    """The observation's bearing in the base frame and its variance (R propagated through atan2)."""
+    x, y = obs.z
+    J = np.array([-y, x]) / (x * x + y * y)
+    return float(np.arctan2(y, x)), float(J @ obs.R @ J)
 
 
 def _consistency(name: str, values: list[float], dof: int) -> dict:

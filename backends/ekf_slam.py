@@ -1,6 +1,8 @@
 """The EKF-SLAM filter: a planar pose and N point landmarks in one Gaussian.
 
-The state is (x, y, theta, m1x, m1y, ..., mNx, mNy) with its covariance P, one contiguous array
+The state is (x, y, theta, m1x, m1y, ..., mNx, mNy) with its covariance P, followed by the anchors of
+bearing-only landmarks not yet initialized (each a copy of the pose it was first seen from, see
+``backends.bearing``), one contiguous array
 (reallocated when a landmark is added or removed, which is rarer than an update and costs the same
 O(N^2); a strided view into a larger buffer made every update twice as slow). Every operation touches
 only the rows and columns it must: a prediction changes the pose block and the pose-landmark
@@ -16,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from backends import point_landmark
+from backends import bearing, point_landmark
 from backends.motion_models import wrap_angle
 
 _SYMMETRIZE_EVERY = 64  # updates between two symmetrizing passes
@@ -31,6 +33,7 @@ class EkfSlam:
         self._P = np.zeros((3, 3)) if pose_covariance is None else np.array(pose_covariance, dtype=float)
         self._scratch = np.empty_like(self._P)  # the update's n x n product, kept to avoid a fresh allocation each time
         self.n_landmarks = 0
+        self.n_anchors = 0  # past poses kept for bearing-only landmarks awaiting their second ray
         self.first_estimates = first_estimates
         self._first = self._x.copy()  # each landmark's mean when it was added (its first estimate)
         self._pose_prior = self._x[:3].copy()  # the pose as last predicted, before the corrections
@@ -38,6 +41,10 @@ class EkfSlam:
 
     @property
     def size(self) -> int:
+        return 3 + 2 * self.n_landmarks + 3 * self.n_anchors
+
+    @property
+    def _landmarks_end(self) -> int:
         return 3 + 2 * self.n_landmarks
 
     @property
@@ -60,7 +67,7 @@ class EkfSlam:
 
     def landmarks(self) -> np.ndarray:
         """Landmark means, (N, 2)."""
-        return self._x[3:].reshape(-1, 2).copy()
+        return self._x[3:self._landmarks_end].reshape(-1, 2).copy()
 
     def landmark_covariances(self) -> np.ndarray:
         """The 2x2 marginal covariance of each landmark, (N, 2, 2)."""
@@ -116,7 +123,7 @@ class EkfSlam:
         N = self.n_landmarks
         if N == 0:
             return np.empty(0), np.empty(0)
-        n = self.size
+        n = self._landmarks_end
         h, H_x, H_m = point_landmark.predict_many(self._x[:3], self._x[3:n].reshape(-1, 2))
         if self.first_estimates:
             _, H_x, H_m = point_landmark.predict_many(self._pose_prior, self._first[3:n].reshape(-1, 2))
@@ -136,19 +143,36 @@ class EkfSlam:
     def update(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Correct with landmark ``j`` observed as ``z``; returns the innovation and its S (for NIS)."""
         k = 3 + 2 * j
-        x, P = self._x, self._P
         h, H_x, H_m = self._jacobians(k)
-        PHt = P[:, :3] @ H_x.T + P[:, k:k + 2] @ H_m.T  # n x 2, the only columns of P the update needs
+        return self._correct(k, z - h, H_x, H_m, R)
+
+    def update_bearing(self, j: int, bearing_rad: float, variance: float, gate: float = np.inf
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Correct with landmark ``j`` seen at a bearing only (its innovation wrapped); None, and no
+        correction, when the innovation's squared Mahalanobis distance exceeds ``gate``."""
+        k = 3 + 2 * j
+        h, H_x, H_m = bearing.predict(self._x[:3], self._x[k:k + 2])
+        if self.first_estimates:
+            _, H_x, H_m = bearing.predict(self._pose_prior, self._first[k:k + 2])
+        return self._correct(k, np.array([float(wrap_angle(bearing_rad - h))]), H_x, H_m, np.array([[variance]]), gate)
+
+    def _correct(self, k: int, nu: np.ndarray, H_x: np.ndarray, H_m: np.ndarray, R: np.ndarray,
+                 gate: float = np.inf) -> tuple[np.ndarray, np.ndarray] | None:
+        """The Kalman correction by innovation ``nu`` of a measurement of the pose and the landmark at
+        row ``k``, unless its squared Mahalanobis distance exceeds ``gate``."""
+        x, P = self._x, self._P
+        PHt = P[:, :3] @ H_x.T + P[:, k:k + 2] @ H_m.T  # n x m, the only columns of P the update needs
         S = H_x @ PHt[:3] + H_m @ PHt[k:k + 2] + R
         S = 0.5 * (S + S.T)
-        nu = z - h
         factor = cho_factor(S, lower=True)
+        if np.isfinite(gate) and float(nu @ cho_solve(factor, nu)) > gate:
+            return None
         K = cho_solve(factor, PHt.T).T
         x += K @ nu
         x[2] = wrap_angle(x[2])
-        # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only the n x 2 blocks P H^T
+        # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only the n x m blocks P H^T
         # and K appear: P - K (PH^T)^T - (PH^T) K^T + (K L)(K L)^T with S = L L^T, applied as one
-        # product of n x 6 blocks into a kept buffer (a fresh n x n temporary costs page faults).
+        # product of n x 3m blocks into a kept buffer (a fresh n x n temporary costs page faults).
         KL = K @ np.tril(factor[0])
         np.matmul(np.hstack((KL, -K, -PHt)), np.hstack((KL, PHt, K)).T, out=self._scratch)
         P += self._scratch
@@ -169,16 +193,64 @@ class EkfSlam:
         Its covariance is G_x P_xx G_x^T + G_z R G_z^T and its cross-covariance with the rest of
         the state G_x P_x,: (the new landmark is as uncertain as the pose it was seen from).
         """
-        n = self.size
         m, G_x, G_z = point_landmark.inverse(self._x[:3], z)
+        cross = G_x @ self._P[:3, :]  # 2 x n
+        block = G_x @ self._P[:3, :3] @ G_x.T + G_z @ R @ G_z.T
+        return self._insert_landmark(m, cross, block)
+
+    def add_anchor(self) -> int:
+        """Keep a copy of the current pose (mean, covariance and cross-covariances: it is the same
+        random variable) for a bearing-only landmark first seen from it; returns the anchor's index."""
+        n = self.size
+        P = np.empty((n + 3, n + 3))
+        P[:n, :n] = self._P
+        P[n:, :n] = self._P[:3, :]
+        P[:n, n:] = self._P[:, :3]
+        P[n:, n:] = self._P[:3, :3]
+        self._set(np.concatenate((self._x, self._x[:3])), P, np.concatenate((self._first, self._x[:3])))
+        self.n_anchors += 1
+        return self.n_anchors - 1
+
+    def anchor_pose(self, a: int) -> np.ndarray:
+        r = self._landmarks_end + 3 * a
+        return self._x[r:r + 3].copy()
+
+    def add_landmark_from_anchor(self, a: int, bearing_a: float, variance_a: float, bearing_b: float,
+                                 variance_b: float) -> int:
+        """Initialize a bearing-only landmark where its first ray (from anchor ``a``) meets the one
+        seen now, with the covariance and cross-covariances propagated through the intersection's
+        Jacobians; the anchor is dropped. Returns the landmark's index."""
+        r = self._landmarks_end + 3 * a
+        m, J_a, J_b, j_a, j_b, _ = bearing.triangulate(self._x[r:r + 3], bearing_a, self._x[:3], bearing_b)
+        P = self._P
+        cross = J_a @ P[r:r + 3, :] + J_b @ P[:3, :]  # 2 x n
+        block = (J_a @ P[r:r + 3, r:r + 3] @ J_a.T + J_b @ P[:3, :3] @ J_b.T + J_a @ P[r:r + 3, :3] @ J_b.T
+                 + J_b @ P[:3, r:r + 3] @ J_a.T + variance_a * j_a @ j_a.T + variance_b * j_b @ j_b.T)
+        j = self._insert_landmark(m, cross, block)
+        self.remove_anchor(a)
+        return j
+
+    def remove_anchor(self, a: int) -> None:
+        """Drop an anchor (its landmark was initialized, or never seen again)."""
+        r = self._landmarks_end + 3 * a
+        keep = np.concatenate((np.arange(r), np.arange(r + 3, self.size)))
+        self._set(self._x[keep], self._P[np.ix_(keep, keep)], self._first[keep])
+        self.n_anchors -= 1
+
+    def _insert_landmark(self, m: np.ndarray, cross: np.ndarray, block: np.ndarray) -> int:
+        """Put a landmark with mean ``m``, cross-covariance ``cross`` (2 x n) and covariance ``block``
+        after the last landmark (before the anchors)."""
+        n, e = self.size, self._landmarks_end
+        order = np.concatenate((np.arange(e), [n, n + 1], np.arange(e, n)))
         P = np.empty((n + 2, n + 2))
         P[:n, :n] = self._P
-        cross = G_x @ self._P[:3, :]  # 2 x n
         P[n:, :n] = cross
         P[:n, n:] = cross.T
-        block = G_x @ self._P[:3, :3] @ G_x.T + G_z @ R @ G_z.T
         P[n:, n:] = 0.5 * (block + block.T)
-        self._set(np.concatenate((self._x, m)), P, np.concatenate((self._first, m)))
+        x, first = np.concatenate((self._x, m)), np.concatenate((self._first, m))
+        if self.n_anchors:
+            x, P, first = x[order], P[np.ix_(order, order)], first[order]
+        self._set(x, P, first)
         self.n_landmarks += 1
         return self.n_landmarks - 1
 
@@ -187,7 +259,8 @@ class EkfSlam:
         if not indices:
             return
         keep = np.setdiff1d(np.arange(self.n_landmarks), indices)
-        rows = np.concatenate((np.arange(3), (3 + 2 * keep[:, None] + np.arange(2)).ravel()))
+        rows = np.concatenate((np.arange(3), (3 + 2 * keep[:, None] + np.arange(2)).ravel(),
+                               np.arange(self._landmarks_end, self.size)))
         self._set(self._x[rows], self._P[np.ix_(rows, rows)], self._first[rows])
         self.n_landmarks = len(keep)
 

@@ -32,7 +32,8 @@ _ROWS = [
     ("estimator.landmark_rms_m", "map: landmark RMS error [m]", "{:.3f}"),
     ("estimator.nees_mean", "estimator: NEES mean (dof 3)", "{:.2f}"),
     ("estimator.nees_in_95_band", "estimator: frames with NEES in the 95% band", "{:.1%}"),
-    ("estimator.nis_mean", "estimator: NIS mean (dof 2)", "{:.2f}"),
+    ("estimator.nis_mean", "estimator: NIS mean", "{:.2f}"),
+    ("estimator.nis_dof", "estimator: NIS degrees of freedom", "{:d}"),
     ("evaluation.ape_rmse_m", "estimate: ATE RMSE (SE(3)-aligned, evo) [m]", "{:.3f}"),
     ("map_points_kept", "points kept for the maps", "{:d}"),
 ]
