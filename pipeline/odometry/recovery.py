@@ -34,7 +34,9 @@ def _features(points: np.ndarray, voxel_m: float):  # noqa: ANN202  (Open3D type
 def global_registration(source: np.ndarray, target: np.ndarray, voxel_m: float, iterations: int = 100_000,
                         seed: int = 0) -> GlobalMatch:
     """T_target_source from FPFH correspondences (mutual nearest in feature space) and RANSAC on
-    three-point samples, pruned by edge-length and distance checks; deterministic for a seed."""
+    three-point samples, pruned by edge-length and distance checks. Seeded, but Open3D draws the
+    hypotheses on several threads, so a run may differ from the last (the no-IMU handheld walk: ATE
+    0.70% in one run, 5.1% in another)."""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
