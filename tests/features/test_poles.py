@@ -64,8 +64,12 @@ def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -
     assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score
 
 
-def test_facades_of_a_simulated_city_are_not_poles(tmp_path: Path) -> None:
+@pytest.mark.timeout(300)
+def test_facades_of_a_simulated_city_are_not_poles_and_its_poles_have_an_honest_r(tmp_path: Path) -> None:
     """Beyond ~16 m a facade's columns fall into separate grid cells; the isolation test keeps them
-    from passing for rows of poles (precision was 0.23 without it)."""
-    score = pole_score(tmp_path, "city", 3.0)
+    from passing for rows of poles (precision was 0.23 without it). At 6 m/s the sweep reaches its
+    stamp by the gyroscope: carried by the registered step, R understated the error three times.
+    Measured: precision 0.973, recall 0.934, variance 1.03 / 1.07."""
+    score = pole_score(tmp_path, "city", 10.0)
     assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
+    assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score
