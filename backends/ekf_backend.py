@@ -234,9 +234,8 @@ class EkfSlamBackend:
                     continue
                 nu, S = corrected
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
-                self._sighted(self.records[j], obs)
-                self.associations.append((index, self.records[j].key, obs))
-                seen.add(j)
+                self._sighted(self.records[j], obs)  # not in self.associations: the graph export writes
+                seen.add(j)                            # point observations, and a bearing is not one
                 continue
             first = self._first_rays.get(obs.landmark_id)
             if first is None or index - first[2] > self.config.bearing_anchor_max_frames:
@@ -256,7 +255,6 @@ class EkfSlamBackend:
             self.records.append(record)
             self.by_log_id[obs.landmark_id] = j
             self._sighted(record, obs)
-            self.associations.append((index, record.key, obs))
             seen.add(j)
         return seen
 
