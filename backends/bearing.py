@@ -1,4 +1,5 @@
-"""The bearing-only measurement model and the triangulation that initializes its landmarks.
+"""Bearings: a point observation's bearing-range covariance, the bearing-only measurement model,
+and the triangulation that initializes its landmarks.
 
 A bearing-only sensor (a camera's feature column, a direction finder) sees a landmark m from the
 pose x = (px, py, theta) as b = atan2(my - py, mx - px) - theta, and one bearing cannot place it.
@@ -24,6 +25,15 @@ def predict(pose: np.ndarray, landmark: np.ndarray) -> tuple[float, np.ndarray, 
     H_m = np.array([[-dy / q, dx / q]])
     H_x = np.array([[dy / q, -dx / q, -1.0]])
     return float(wrap_angle(np.arctan2(dy, dx) - pose[2])), H_x, H_m
+
+
+def bearing_range_covariance(z: np.ndarray, R: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Bearing, range and their 2x2 covariance for a robot-frame point z with covariance R."""
+    x, y = z
+    r2 = x * x + y * y
+    r = np.sqrt(r2)
+    J = np.array([[-y / r2, x / r2], [x / r, y / r]])
+    return float(np.arctan2(y, x)), float(r), J @ R @ J.T
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> float:

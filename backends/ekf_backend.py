@@ -243,9 +243,8 @@ class EkfSlamBackend:
                 continue
             a = self._anchored.index(obs.landmark_id)
             anchor, pose = self.filter.anchor_pose(a), self.filter.pose
-            ahead = bearing.triangulate(anchor, first[0], pose, angle)[5] > 0
             if bearing.parallax(anchor, first[0], pose, angle) < np.radians(self.config.bearing_min_parallax_deg) \
-                    or not ahead:
+                    or bearing.triangulate(anchor, first[0], pose, angle)[5] <= 0:  # too little parallax, or behind
                 continue
             j = self.filter.add_landmark_from_anchor(a, first[0], first[1], angle, variance)
             self._anchored.pop(a)
@@ -395,9 +394,8 @@ class EkfSlamBackend:
 
 def _bearing_of(obs: LandmarkObservation) -> tuple[float, float]:
     """The observation's bearing in the base frame and its variance (R propagated through atan2)."""
-    x, y = obs.z
-    J = np.array([-y, x]) / (x * x + y * y)
-    return float(np.arctan2(y, x)), float(J @ obs.R @ J)
+    angle, _, covariance = bearing.bearing_range_covariance(obs.z, obs.R)
+    return angle, float(covariance[0, 0])
 
 
 def _consistency(name: str, values: list[float], dof: int) -> dict:

@@ -19,7 +19,7 @@ import numpy as np
 
 from backends.config import BackendConfig
 from backends.ekf_backend import PoseRecord
-from backends.landmark_graph import bearing_range_covariance
+from backends.bearing import bearing_range_covariance
 from backends.motion_models import compose_motion
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_from_pose

@@ -15,21 +15,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from backends.bearing import bearing_range_covariance
 from backends.motion_models import compose_motion
 from pipeline.geometry import planar_from_pose
 from pipeline.types import LandmarkFrame
 
 _PLANAR = np.array([0, 1, 5])
 _PRIOR_SIGMA = 1e-6  # the first pose is the origin, as the filters start
-
-
-def bearing_range_covariance(z: np.ndarray, R: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """Bearing, range and their 2x2 covariance for a robot-frame point z with covariance R."""
-    x, y = z
-    r2 = x * x + y * y
-    r = np.sqrt(r2)
-    J = np.array([[-y / r2, x / r2], [x / r, y / r]])
-    return float(np.arctan2(y, x)), float(r), J @ R @ J.T
 
 
 @dataclass

@@ -87,6 +87,7 @@ class _GyroHistory:
         self.stamps: deque[int] = deque(maxlen=keep)
         self.rates: deque[np.ndarray] = deque(maxlen=keep)
         self.T_base_imu = np.eye(4)
+        self._arrays: tuple[np.ndarray, np.ndarray] | None = None  # stamps and rates as arrays, until the next add
 
     def add(self, samples: list[ImuSample], T_base_imu: np.ndarray | None) -> None:
         if T_base_imu is not None:
@@ -95,6 +96,7 @@ class _GyroHistory:
             if not self.stamps or s.stamp_ns > self.stamps[-1]:
                 self.stamps.append(s.stamp_ns)
                 self.rates.append(s.angular_velocity)
+                self._arrays = None
 
     def rotation(self, start_ns: int, end_ns: int, stale_ns: int = 250_000_000) -> np.ndarray | None:
         """The base's rotation from ``start_ns`` to ``end_ns`` (rates held between samples and
@@ -108,11 +110,13 @@ class _GyroHistory:
         end_ns = int(times_ns[-1])
         if not self.stamps or self.stamps[-1] < start_ns - stale_ns or end_ns <= start_ns:
             return None
-        stamps = np.array(self.stamps)
+        if self._arrays is None:  # a frame asks several times (prediction, deskew, stamp), between two adds
+            self._arrays = (np.array(self.stamps), np.array(self.rates))
+        stamps, all_rates = self._arrays
         inside = stamps[(stamps > start_ns) & (stamps < end_ns)]
         edges = np.concatenate(([start_ns], inside))
         held = np.maximum(np.searchsorted(stamps, edges, side="right") - 1, 0)  # the rate in force from each edge
-        rates = np.array(self.rates)[held]
+        rates = all_rates[held]
         at_edges = [Rotation.identity()]
         for rate, a, b in zip(rates[:-1], edges[:-1], edges[1:]):
             at_edges.append(at_edges[-1] * Rotation.from_rotvec(rate * (b - a) / 1e9))
