@@ -235,6 +235,9 @@ def _estimator_summary(e: dict) -> str:
         text += f"; NEES mean {e['nees_mean']:.2f} (dof 3), {100 * e['nees_in_95_band']:.0f}% of frames in the 95% band"
     if "nis_mean" in e:
         text += f"; NIS mean {e['nis_mean']:.2f} (dof {e.get('nis_dof', 2)})"
+    if "odometry_bias_rad_per_m" in e:
+        text += (f"; odometry heading bias {e['odometry_bias_rad_per_m']:.5f} +/- {e['odometry_bias_rad_per_m_sigma']:.5f} "
+                 f"rad/m, turn scale {e['odometry_turn_scale']:+.4f} +/- {e['odometry_turn_scale_sigma']:.4f}")
     if "position_rmse_m" in e:
         text += f"; position RMSE {e['position_rmse_m']:.3f} m"
     return text

@@ -54,6 +54,13 @@ class BackendConfig(BaseModel):
     odometry_alphas: tuple[float, float, float, float] = Field(
         (0.0, 0.0, 0.0, 0.0), description="Odometry motion model noise alpha1..alpha4 added to each control's covariance "
         "(rotation noise from rotation, from translation; translation noise from translation, from rotation)")
+    odometry_bias: bool = Field(
+        False, description="Estimate the odometry's systematic heading errors (a turn per metre driven, a scale on each "
+        "turn) in the filter's state, so a drive whose heading drifts one way is corrected (backends.odometry_bias)")
+    odometry_bias_sigma: tuple[float, float] = Field(
+        (0.005, 0.05), description="Prior standard deviations of the heading bias: rad per metre driven, and the turn scale")
+    odometry_bias_walk: tuple[float, float] = Field(
+        (1e-5, 1e-4), description="Random walk of the heading bias per square-root metre driven (the same two units)")
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays consistent")
     association: Literal["auto", "known", "unknown"] = Field(
         "auto", description="Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)")

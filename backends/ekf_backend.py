@@ -24,7 +24,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from backends import association as assoc
-from backends import bearing, point_landmark
+from backends import bearing, odometry_bias, point_landmark
 from backends.candidates import Candidate, CandidateBuffer
 from backends.config import BackendConfig
 from backends.ekf_slam import EkfSlam, joint_innovation
@@ -72,7 +72,7 @@ class EkfSlamBackend:
                                  "bearing cannot be gated against a landmark's position well enough to pick it")
         self.config = config
         self.known = known_correspondence
-        self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians)
+        self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians, **_calibration(config))
         self._odometry_noise = OdometryNoise(*config.odometry_alphas) if any(config.odometry_alphas) else None
         self.records: list[LandmarkRecord] = []
         self.by_log_id: dict[int, int] = {}
@@ -120,6 +120,10 @@ class EkfSlamBackend:
 
     def _predict(self, control: OdometryStep) -> None:
         u = planar_from_pose(control.T_delta)
+        J_bias = walk = None
+        if self.config.odometry_bias:  # the step as the estimated heading bias says it was
+            u, J_bias = odometry_bias.corrected_step(u, self.filter.calibration)
+            walk = odometry_bias.random_walk(u, self.config.odometry_bias_walk)
         Q = control.covariance[np.ix_(_PLANAR, _PLANAR)] * self.config.control_covariance_scale
         if self._odometry_noise is not None:  # the odometry motion model's noise, mapped to (dx, dy, dtheta)
             delta = odometry_control(np.zeros(3), u)
@@ -127,7 +131,7 @@ class EkfSlamBackend:
             Q = Q + V_delta @ np.diag(self._odometry_noise.variances(*delta)) @ V_delta.T
         pose = self.filter.pose
         G, V = compose_jacobians(pose, u)
-        self.filter.predict(compose_motion(pose, u), G, V, Q)
+        self.filter.predict(compose_motion(pose, u), G, V, Q, None if J_bias is None else V @ J_bias, walk)
 
     def _associate(self, observations: tuple[LandmarkObservation, ...]) -> list[int]:
         if self.known:
@@ -261,7 +265,7 @@ class EkfSlamBackend:
         """Whether a bearing update of landmark ``j`` is safe to linearize: it stands farther than
         three standard deviations of its position relative to the robot (nearer, the bearing turns
         by tens of degrees within the uncertainty, and one such update can throw the filter off)."""
-        k = 3 + 2 * j
+        k = self.filter.row(j)
         P = self.filter.P
         relative = P[k:k + 2, k:k + 2] + P[:2, :2] - P[:2, k:k + 2] - P[k:k + 2, :2]
         distance = np.linalg.norm(self.filter.x[k:k + 2] - self.filter.x[:2])
@@ -367,6 +371,10 @@ class EkfSlamBackend:
                      "association": "known" if self.known else
                      ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
         out.update(self._association_scores())
+        if self.config.odometry_bias:
+            (a, b), (sa, sb) = self.filter.calibration, np.sqrt(np.diag(self.filter.calibration_covariance))
+            out.update({"odometry_bias_rad_per_m": float(a), "odometry_bias_rad_per_m_sigma": float(sa),
+                        "odometry_turn_scale": float(b), "odometry_turn_scale_sigma": float(sb)})
         out.update(_consistency("nees", self.nees, 3))
         out.update(_consistency("nis", self.nis, 1 if self.config.bearing_only else 2))
         return out
@@ -390,6 +398,13 @@ class EkfSlamBackend:
         true_ids = {true for true, _ in labelled}
         return {"association_precision": right / max(len(assigned), 1), "association_recall": right / len(labelled),
                 "true_landmarks": len(true_ids)}
+
+
+def _calibration(config: BackendConfig) -> dict:
+    """The filter's calibration states: the odometry's heading bias when it is estimated."""
+    if not config.odometry_bias:
+        return {}
+    return {"calibration": np.zeros(2), "calibration_covariance": np.diag(np.square(config.odometry_bias_sigma))}
 
 
 def _bearing_of(obs: LandmarkObservation) -> tuple[float, float]:

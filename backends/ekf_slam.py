@@ -1,6 +1,8 @@
 """The EKF-SLAM filter: a planar pose and N point landmarks in one Gaussian.
 
-The state is (x, y, theta, m1x, m1y, ..., mNx, mNy) with its covariance P, followed by the anchors of
+The state is (x, y, theta, c1..cC, m1x, m1y, ..., mNx, mNy) with its covariance P: the pose, the
+motion model's calibration parameters when it estimates any (a systematic odometry error, see
+``backends.odometry_bias``; none by default), the landmarks, followed by the anchors of
 bearing-only landmarks not yet initialized (each a copy of the pose it was first seen from, see
 ``backends.bearing``), one contiguous array
 (reallocated when a landmark is added or removed, which is rarer than an update and costs the same
@@ -28,9 +30,17 @@ class EkfSlam:
     """The filter's state and its three operations: predict, correct, add (and remove) landmarks."""
 
     def __init__(self, pose: np.ndarray | None = None, pose_covariance: np.ndarray | None = None,
-                 first_estimates: bool = True) -> None:
-        self._x = np.zeros(3) if pose is None else np.array(pose, dtype=float)
-        self._P = np.zeros((3, 3)) if pose_covariance is None else np.array(pose_covariance, dtype=float)
+                 first_estimates: bool = True, calibration: np.ndarray | None = None,
+                 calibration_covariance: np.ndarray | None = None) -> None:
+        pose = np.zeros(3) if pose is None else np.asarray(pose, dtype=float)
+        pose_covariance = np.zeros((3, 3)) if pose_covariance is None else np.asarray(pose_covariance, dtype=float)
+        c = 0 if calibration is None else len(calibration)
+        self._x = np.concatenate((pose, np.zeros(c) if calibration is None else np.asarray(calibration, dtype=float)))
+        self._P = np.zeros((3 + c, 3 + c))
+        self._P[:3, :3] = pose_covariance
+        if c:
+            self._P[3:, 3:] = calibration_covariance
+        self.base = 3 + c  # the first landmark's row
         self._scratch = np.empty_like(self._P)  # the update's n x n product, kept to avoid a fresh allocation each time
         self.n_landmarks = 0
         self.n_anchors = 0  # past poses kept for bearing-only landmarks awaiting their second ray
@@ -41,11 +51,15 @@ class EkfSlam:
 
     @property
     def size(self) -> int:
-        return 3 + 2 * self.n_landmarks + 3 * self.n_anchors
+        return self.base + 2 * self.n_landmarks + 3 * self.n_anchors
 
     @property
     def _landmarks_end(self) -> int:
-        return 3 + 2 * self.n_landmarks
+        return self.base + 2 * self.n_landmarks
+
+    def row(self, j: int) -> int:
+        """The state row of landmark ``j``'s x."""
+        return self.base + 2 * j
 
     @property
     def x(self) -> np.ndarray:
@@ -65,19 +79,32 @@ class EkfSlam:
     def pose_covariance(self) -> np.ndarray:
         return self._P[:3, :3].copy()
 
+    @property
+    def calibration(self) -> np.ndarray:
+        """The motion model's calibration parameters (empty when it estimates none)."""
+        return self._x[3:self.base].copy()
+
+    @property
+    def calibration_covariance(self) -> np.ndarray:
+        return self._P[3:self.base, 3:self.base].copy()
+
     def landmarks(self) -> np.ndarray:
         """Landmark means, (N, 2)."""
-        return self._x[3:self._landmarks_end].reshape(-1, 2).copy()
+        return self._x[self.base:self._landmarks_end].reshape(-1, 2).copy()
 
     def landmark_covariances(self) -> np.ndarray:
         """The 2x2 marginal covariance of each landmark, (N, 2, 2)."""
-        rows = 3 + 2 * np.arange(self.n_landmarks)
+        rows = self.base + 2 * np.arange(self.n_landmarks)
         P = self._P
         return np.stack((np.stack((P[rows, rows], P[rows, rows + 1]), -1),
                          np.stack((P[rows + 1, rows], P[rows + 1, rows + 1]), -1)), -2)
 
-    def predict(self, pose: np.ndarray, G: np.ndarray, V: np.ndarray, M: np.ndarray) -> None:
+    def predict(self, pose: np.ndarray, G: np.ndarray, V: np.ndarray, M: np.ndarray,
+                G_calibration: np.ndarray | None = None, calibration_noise: np.ndarray | None = None) -> None:
         """Move the pose to a motion model's mean ``pose`` with Jacobians G, V and control noise M.
+
+        With calibration parameters in the state, ``G_calibration`` (3 x C) is the motion's Jacobian
+        with respect to them and ``calibration_noise`` (C x C) their random walk over the step.
 
         With first-estimate Jacobians (Huang, Mourikis and Roumeliotis, 2008) G is evaluated at the
         previous prediction instead of the corrected pose, for a motion composed in the pose's frame:
@@ -89,12 +116,19 @@ class EkfSlam:
             G = G.copy()
             G[0, 2], G[1, 2] = -(pose[1] - self._pose_prior[1]), pose[0] - self._pose_prior[0]
         self._pose_prior = np.array(pose, dtype=float)
-        P = self._P
-        pose_block = G @ P[:3, :3] @ G.T + V @ M @ V.T
-        P[:3, :3] = 0.5 * (pose_block + pose_block.T)
-        if n > 3:
-            P[:3, 3:n] = G @ P[:3, 3:n]
-            P[3:n, :3] = P[:3, 3:n].T
+        P, v = self._P, self.base
+        F = G
+        if v > 3:  # the Jacobian of the vehicle block (pose and calibration): the calibration stays
+            F = np.eye(v)
+            F[:3, :3], F[:3, 3:] = G, G_calibration
+        vehicle = F @ P[:v, :v] @ F.T
+        vehicle[:3, :3] += V @ M @ V.T
+        if v > 3 and calibration_noise is not None:
+            vehicle[3:, 3:] += calibration_noise
+        P[:v, :v] = 0.5 * (vehicle + vehicle.T)
+        if n > v:
+            P[:v, v:n] = F @ P[:v, v:n]
+            P[v:n, :v] = P[:v, v:n].T
         self._x[:3] = pose
         self._x[2] = wrap_angle(pose[2])
 
@@ -107,7 +141,7 @@ class EkfSlam:
 
     def innovation(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """nu = z - h and S = H P H^T + R of observing landmark ``j`` as ``z``."""
-        k = 3 + 2 * j
+        k = self.row(j)
         h, H_x, H_m = self._jacobians(k)
         P = self._P
         HPHt = (H_x @ P[:3, :3] @ H_x.T + H_m @ P[k:k + 2, k:k + 2] @ H_m.T
@@ -123,13 +157,13 @@ class EkfSlam:
         N = self.n_landmarks
         if N == 0:
             return np.empty(0), np.empty(0)
-        n = self._landmarks_end
-        h, H_x, H_m = point_landmark.predict_many(self._x[:3], self._x[3:n].reshape(-1, 2))
+        b, n = self.base, self._landmarks_end
+        h, H_x, H_m = point_landmark.predict_many(self._x[:3], self._x[b:n].reshape(-1, 2))
         if self.first_estimates:
-            _, H_x, H_m = point_landmark.predict_many(self._pose_prior, self._first[3:n].reshape(-1, 2))
+            _, H_x, H_m = point_landmark.predict_many(self._pose_prior, self._first[b:n].reshape(-1, 2))
         P = self._P
-        rows = 3 + 2 * np.arange(N)
-        P_xm = P[:3, 3:n].reshape(3, N, 2).transpose(1, 0, 2)  # (N, 3, 2)
+        rows = b + 2 * np.arange(N)
+        P_xm = P[:3, b:n].reshape(3, N, 2).transpose(1, 0, 2)  # (N, 3, 2)
         P_mm = np.stack((np.stack((P[rows, rows], P[rows, rows + 1]), -1),
                          np.stack((P[rows + 1, rows], P[rows + 1, rows + 1]), -1)), -2)
         cross = H_x @ P_xm @ H_m.T
@@ -142,7 +176,7 @@ class EkfSlam:
 
     def update(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Correct with landmark ``j`` observed as ``z``; returns the innovation and its S (for NIS)."""
-        k = 3 + 2 * j
+        k = self.row(j)
         h, H_x, H_m = self._jacobians(k)
         return self._correct(k, z - h, H_x, H_m, R)
 
@@ -150,7 +184,7 @@ class EkfSlam:
                        ) -> tuple[np.ndarray, np.ndarray] | None:
         """Correct with landmark ``j`` seen at a bearing only (its innovation wrapped); None, and no
         correction, when the innovation's squared Mahalanobis distance exceeds ``gate``."""
-        k = 3 + 2 * j
+        k = self.row(j)
         h, H_x, H_m = bearing.predict(self._x[:3], self._x[k:k + 2])
         if self.first_estimates:
             _, H_x, H_m = bearing.predict(self._pose_prior, self._first[k:k + 2])
@@ -259,7 +293,7 @@ class EkfSlam:
         if not indices:
             return
         keep = np.setdiff1d(np.arange(self.n_landmarks), indices)
-        rows = np.concatenate((np.arange(3), (3 + 2 * keep[:, None] + np.arange(2)).ravel(),
+        rows = np.concatenate((np.arange(self.base), (self.base + 2 * keep[:, None] + np.arange(2)).ravel(),
                                np.arange(self._landmarks_end, self.size)))
         self._set(self._x[rows], self._P[np.ix_(rows, rows)], self._first[rows])
         self.n_landmarks = len(keep)
@@ -275,7 +309,7 @@ def joint_innovation(filter_: EkfSlam, pairs: list[tuple[int, np.ndarray, np.nda
     P = filter_._P
     H_rows, nus, Rs, columns = [], [], [], []
     for j, z, R in pairs:
-        k = 3 + 2 * j
+        k = filter_.row(j)
         h, H_x, H_m = filter_._jacobians(k)
         H_rows.append((H_x, H_m, k))
         nus.append(z - h)

@@ -34,6 +34,8 @@ _ROWS = [
     ("estimator.nees_in_95_band", "estimator: frames with NEES in the 95% band", "{:.1%}"),
     ("estimator.nis_mean", "estimator: NIS mean", "{:.2f}"),
     ("estimator.nis_dof", "estimator: NIS degrees of freedom", "{:d}"),
+    ("estimator.odometry_bias_rad_per_m", "estimator: odometry heading bias [rad/m]", "{:.5f}"),
+    ("estimator.odometry_turn_scale", "estimator: odometry turn scale error", "{:.4f}"),
     ("evaluation.ape_rmse_m", "estimate: ATE RMSE (SE(3)-aligned, evo) [m]", "{:.3f}"),
     ("map_points_kept", "points kept for the maps", "{:d}"),
 ]

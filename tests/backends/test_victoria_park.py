@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 
 import numpy as np
 import open3d as o3d
@@ -50,14 +51,46 @@ def test_known_correspondence_map_is_within_a_metre_of_gtsam_batch(frames: list)
     assert np.sqrt(np.mean(errors ** 2)) <= 1.0
 
 
+# Three pairs of the log's ids stand 0.15, 0.61 and 0.83 m apart in GTSAM's batch solution and are
+# never seen in the same frame (33-49 sightings each): most likely one trunk each, labelled twice
+# (trunks that near do show as two: 4969 and 4985, 0.33 m apart, are seen together). The association
+# cannot split them, and the scoring counts each pair's minority against it (105 of the run's 117
+# wrong pairings).
+ONE_TREE_TWO_IDS = {756: 108, 189: 34, 179: 41}
+
+
+def test_the_log_gives_three_trees_two_ids(frames: list) -> None:
+    for a, b in ONE_TREE_TWO_IDS.items():
+        assert not any({a, b} <= {o.landmark_id for o in f.observations} for f in frames)
+
+
 def test_hidden_ids_are_recovered_by_mahalanobis_association(frames: list) -> None:
-    """With configs/victoria_park.yaml: precision 0.958 and recall 0.955 against the hidden ids, 190
-    landmarks. Below the targets of 0.99 / 0.95 / 151 +/- 5 (see the issue's note); this guards the
-    figure from getting worse."""
+    """With configs/victoria_park.yaml (the odometry's heading bias estimated in the filter):
+    precision 0.970, recall 0.968, 147 landmarks. The precision target of 0.99 is missed by the three
+    trees with two ids: scored with each pair as one id, the same run's precision is above 0.99."""
     config = load_config(ROOT / "configs" / "victoria_park.yaml").backend
-    m = run_filter(frames, config, known=False).metrics()
-    assert m["association_precision"] >= 0.95 and m["association_recall"] >= 0.95, m
-    assert m["landmarks"] < 200
+    backend = run_filter(frames, config, known=False)
+    m = backend.metrics()
+    assert m["association_precision"] >= 0.965 and m["association_recall"] >= 0.95, m
+    assert 146 <= m["landmarks"] <= 156, m
+    # 0.0018 rad/m: a least-squares fit of the batch solution's turns against the odometry's, per metre driven
+    assert abs(m["odometry_bias_rad_per_m"] - 0.0018) < 3 * m["odometry_bias_rad_per_m_sigma"], m
+    assert _precision_with_pairs_merged(backend) > 0.99
+
+
+def _precision_with_pairs_merged(backend: EkfSlamBackend) -> float:
+    """Association precision as EkfSlamBackend scores it, with ONE_TREE_TWO_IDS read as one id each."""
+    def label(true_id: int) -> int:
+        return ONE_TREE_TWO_IDS.get(true_id, true_id)
+    majority = {}
+    for record in backend.records:
+        votes = Counter()
+        for true_id, count in record.true_ids.items():
+            votes[label(true_id)] += count
+        if votes:
+            majority[record.key] = votes.most_common(1)[0][0]
+    assigned = [(label(t), key) for t, key in backend.observation_log if t is not None and key is not None]
+    return sum(1 for t, key in assigned if majority.get(key) == t) / len(assigned)
 
 
 def test_cli_run_writes_a_complete_run_folder(tmp_path) -> None:
