@@ -6,9 +6,10 @@ wheelbase scales every turn (type B). Both are constant for a drive, unknown, an
 drift without bound, which the control covariance (zero-mean noise) cannot describe. The step's
 heading becomes dtheta' = dtheta + a * dx + b * dtheta; with (a, b) in the filter's state, landmarks
 seen again teach the filter the bias and every later step is corrected. Known limit: b's regressor
-is the measured turn, whose own noise also enters the heading innovation, so the EKF's b is biased
-by about -var(turn noise) / E[turn^2] (errors in variables; -0.02 with 0.2 degrees of noise on
-1.4 degree turns, negligible where the turns are large against their noise).
+is the measured turn, whose own noise also enters the heading innovation, so the EKF's b comes out
+low, by up to var(turn noise) / E[turn^2] (errors in variables: 0.019 for 0.2 degrees of noise on
+1.4-degree turns, where a simulated figure of eight measured 0.006 on average, -1.2 sigma;
+negligible where the turns are large against their noise).
 """
 
 from __future__ import annotations

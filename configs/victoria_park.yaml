@@ -8,7 +8,8 @@
 # solution gives. Its turns are noisier than the file states, hence the control scale. A third of the
 # trees are seen once or twice (28 once, 15 twice) and the log has no clutter, so probation is off:
 # a landmark counts from its first sighting and is never removed.
-# Any control scale 5-10 with an observation scale 0.15-0.35 gives the same association within 0.005.
+# Control scales 5-7 with observation scales 0.15-0.35, and 10 with 0.15-0.25, give the same association
+# within 0.005 (10 with 0.35, and 14 with 0.25, fall apart: a second map again).
 backend:
   association: unknown
   observation_covariance_scale: 0.25
