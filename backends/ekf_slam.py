@@ -34,8 +34,9 @@ class EkfSlam:
                  calibration_covariance: np.ndarray | None = None) -> None:
         pose = np.zeros(3) if pose is None else np.asarray(pose, dtype=float)
         pose_covariance = np.zeros((3, 3)) if pose_covariance is None else np.asarray(pose_covariance, dtype=float)
-        c = 0 if calibration is None else len(calibration)
-        self._x = np.concatenate((pose, np.zeros(c) if calibration is None else np.asarray(calibration, dtype=float)))
+        calibration = np.zeros(0) if calibration is None else np.asarray(calibration, dtype=float)
+        c = len(calibration)
+        self._x = np.concatenate((pose, calibration))
         self._P = np.zeros((3 + c, 3 + c))
         self._P[:3, :3] = pose_covariance
         if c:
