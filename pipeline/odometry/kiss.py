@@ -152,6 +152,7 @@ def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarr
 _SENSOR_GUESSES = ("wheel_odometry", "imu", "wheel_odometry+imu")  # predictions measured by a sensor
 _GYRO_GUESSES = ("imu", "wheel_odometry+imu")  # predictions whose rotation the gyroscope measured
 _DEGENERATE_ITERATIONS = 20
+_EMPTY_TIMES = np.zeros(0)
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
 _INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
 _DEGENERACY_SAMPLE = 500  # points the degeneracy check looks at (the share it measures needs no more)
@@ -282,8 +283,13 @@ class KissOdometry:
             if rotations is not None:
                 self.times.imu_deskewed += 1
                 deskewed = _deskew_by_rotations(cloud.points_xyz, times, rotations, sweep_motion[:3, 3], T_bs[:3, :3])
-                return self._range_filter.preprocess(deskewed, np.zeros(len(cloud)), np.eye(4))
+                return self._range_filtered(deskewed)
         return self._preprocessor.preprocess(cloud.points_xyz, times, sweep_motion)
+
+    def _range_filtered(self, points: np.ndarray) -> np.ndarray:
+        """``points`` within the range limits. No times are passed: the filter does not deskew, and
+        pybind copies a time array element by element (2.4 ms of 3 per 64 x 1024 sweep)."""
+        return self._range_filter.preprocess(points, _EMPTY_TIMES, np.eye(4))
 
     def step(self, frame: SensorFrame) -> OdometryStep:
         cloud = frame.data
@@ -300,7 +306,7 @@ class KissOdometry:
             predicted = np.eye(4)
         deskew = self.config.deskew and times is not None and (guess != "none")
         points = self._undistort(cloud, times, start_ns, end_ns, predicted, guess, T_bs) if deskew else \
-            self._range_filter.preprocess(cloud.points_xyz, np.zeros(len(cloud)), np.eye(4))
+            self._range_filtered(cloud.points_xyz)
         frame_points = voxel_down_sample(points, self.voxel_size * 0.5)
         source = voxel_down_sample(frame_points, self.voxel_size * 1.5)
         if len(source) < 10:
