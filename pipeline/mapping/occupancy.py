@@ -82,16 +82,17 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
     shape = tuple(int(v) for v in np.ceil((high - low) / resolution)[::-1])  # rows (y), columns (x)
     hits_count = np.zeros(shape[0] * shape[1], dtype=np.int32)
     free_count = np.zeros_like(hits_count)
-    crossed = np.zeros(hits_count.size, dtype=bool)  # kept across scans: a mask per scan, no sorting
-    ended = np.zeros_like(crossed)
+    ended = np.zeros(hits_count.size, dtype=bool)  # kept across scans, reset where set: no work per cell of the grid
+    last_sample = np.zeros(hits_count.size, dtype=np.int64)
     for start, ends in rays:
         free, hit = _cells_of(start, ends, low, resolution, shape)
-        crossed[free] = True
+        hit = np.unique(hit)  # each cell counts once per scan
         ended[hit] = True
-        crossed &= ~ended  # a cell with an obstacle is not also seen free by its own scan
-        hits_count += ended  # each cell counts once per scan
-        free_count += crossed
-        crossed[free] = False
+        order = np.arange(len(free))
+        last_sample[free] = order  # the last write wins: one sample per cell keeps its own number
+        free = free[(last_sample[free] == order) & ~ended[free]]  # an obstacle's cell is not also free in its scan
+        hits_count[hit] += 1
+        free_count[free] += 1
         ended[hit] = False
     log_odds = (_L_OCCUPIED * hits_count + _L_FREE * free_count).reshape(shape)
     observed = ((hits_count + free_count) > 0).reshape(shape)
@@ -100,20 +101,20 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
 
 def _cells_of(start: np.ndarray, ends: np.ndarray, low: np.ndarray, resolution: float,
               shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices of the cells the rays pass through (free) and end in (hit), repeats included."""
-    step = resolution / 2
-    lengths = np.linalg.norm(ends - start, axis=1)
-    samples = np.maximum(np.floor(lengths / step).astype(np.int64), 0)
-    ray_of = np.repeat(np.arange(len(ends)), samples)
+    """Flat indices of the cells the rays pass through (free) and end in (hit), repeats included.
+    Samples every half cell in the grid's own units (one multiply-add per sample and axis); the grid
+    spans every start and end, so the samples between them need no clipping."""
+    origin = (start - low) / resolution
+    offsets = (ends - start) / resolution
+    half_cells = 2 * np.linalg.norm(offsets, axis=1)
+    samples = np.floor(half_cells).astype(np.int64)
+    steps = offsets / np.maximum(half_cells, 1e-9)[:, None]  # half a cell along each ray
     position = np.arange(samples.sum()) - np.repeat(np.cumsum(samples) - samples, samples)
-    fraction = position * step / np.maximum(lengths[ray_of], 1e-9)
-    points = start + fraction[:, None] * (ends[ray_of] - start)
-
-    def flat(p: np.ndarray) -> np.ndarray:
-        cell = np.floor((p - low) / resolution).astype(np.int64)
-        return np.clip(cell[:, 1], 0, shape[0] - 1) * shape[1] + np.clip(cell[:, 0], 0, shape[1] - 1)
-
-    return flat(points), flat(ends)
+    columns = (origin[0] + position * np.repeat(steps[:, 0], samples)).astype(np.int64)  # >= 0: truncation floors
+    rows = (origin[1] + position * np.repeat(steps[:, 1], samples)).astype(np.int64)
+    hit = np.floor((ends - low) / resolution).astype(np.int64)
+    hit_flat = np.minimum(hit[:, 1], shape[0] - 1) * shape[1] + np.minimum(hit[:, 0], shape[1] - 1)
+    return np.minimum(rows, shape[0] - 1) * shape[1] + np.minimum(columns, shape[1] - 1), hit_flat
 
 
 def write_map_server(folder: Path, grid: OccupancyGrid, stem: str = "occupancy") -> list[Path]:
