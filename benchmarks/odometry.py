@@ -5,8 +5,9 @@ same sweeps as KITTI ``.bin`` files (the form kiss_icp_pipeline's generic loader
 loader fails on mcap-ros2-support's messages, see the README). Both commands run whole, as a user
 runs them, with the same range limits and voxel size; each is timed from start to exit, so
 reading, deskewing and writing results all count. kiss_icp_pipeline reads no per-point time from
-.bin files, so it does not deskew: slamkit runs without deskew writing poses only (like for like:
-``mapping.enabled=false``), then with its maps, grid, results MCAP and plots, then with deskew too.
+.bin files, so it does not deskew, and it writes poses only: slamkit runs without deskew writing its
+KITTI and TUM poses (like for like: ``mapping.enabled=false``, ``output.formats=[tum,kitti]``), then
+with its maps, grid, results MCAP and plots, then with deskew too.
 Target: ratio of at least 1.0.
 Run: ``.venv/bin/python benchmarks/odometry.py [--duration 10]``.
 """
@@ -62,11 +63,12 @@ def main() -> None:
         peer = timed([str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)],
                      tmp_path)
         ours = {}
-        for label, deskew, mapping in (("no deskew, poses only", "false", "false"), ("no deskew, all outputs", "false", "true"),
-                                       ("deskew, all outputs", "true", "true")):
+        poses_only = ["--set", "mapping.enabled=false", "--set", "output.formats=[tum,kitti]"]
+        for label, deskew, outputs in (("no deskew, poses only", "false", poses_only), ("no deskew, all outputs", "false", []),
+                                       ("deskew, all outputs", "true", [])):
             ours[label] = timed([str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
                                  "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
-                                 "--set", f"odometry.deskew={deskew}", "--set", f"mapping.enabled={mapping}"], tmp_path)
+                                 "--set", f"odometry.deskew={deskew}", *outputs], tmp_path)
     print(f"{frames} sweeps of 64 x 1024 points (city, {args.duration:.0f} s)")
     print(f"kiss_icp_pipeline (.bin, no deskew):        {frames / peer:6.2f} frames/s ({peer:.1f} s)")
     for label, elapsed in ours.items():

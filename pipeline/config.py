@@ -17,6 +17,7 @@ from features.config import FeaturesConfig
 from pipeline.errors import BadConfigError
 from pipeline.mapping.config import MappingConfig
 from pipeline.odometry.config import OdometryConfig
+from pipeline.output_config import OutputConfig
 from pipeline.sources.config import SourceConfig
 
 M = TypeVar("M", bound=BaseModel)
@@ -32,6 +33,7 @@ class SlamkitConfig(BaseModel):
     features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="Landmark extraction")
     backend: BackendConfig = Field(default_factory=BackendConfig, description="The estimator (EKF-SLAM)")
     mapping: MappingConfig = Field(default_factory=MappingConfig, description="Point-cloud map and occupancy grid")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="Which files the run folder gets")
 
 
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:

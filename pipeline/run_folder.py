@@ -26,11 +26,10 @@ from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.occupancy import build_grid, write_map_server
 from pipeline.mapping.results_mcap import write_results_mcap
 from pipeline.mapping.scan_store import KeptScan, ScanStore
+from pipeline.output_config import FORMATS
 from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_text,
                               write_trajectory_csv, write_tum)
 from pipeline.types import LandmarkObservation, OdometryStep, Trajectory
-
-FORMATS = ("tum", "kitti", "csv", "ply", "pcd", "occupancy", "g2o", "mcap", "landmarks", "plots")
 
 
 @dataclass

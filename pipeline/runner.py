@@ -306,7 +306,7 @@ def _write(result: RunResult, config: SlamkitConfig) -> None:
     metrics.json is complete."""
     record = record_of(result)
     started = time.perf_counter()
-    write_outputs(result.folder, record, config.mapping)
+    write_outputs(result.folder, record, config.mapping, {"tum", *config.output.formats})
     save_record(result.folder, record)
     if record.truth and record.steps:
         result.metrics["evaluation"] = _evaluation(result.folder)

@@ -31,7 +31,7 @@ def test_unknown_key_names_key_and_valid_keys(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: min_range_m"):
         load_config(None, ["odometry.voxel_size=1"])
-    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry, features, backend, mapping\)"):
+    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry, features, backend, mapping, output\)"):
         load_config(None, ["mapper.resolution=1"])
 
 
@@ -52,3 +52,9 @@ def test_printed_defaults_load_back_as_the_defaults() -> None:
     text = config_as_yaml(SlamkitConfig())
     assert "# Topic of the primary sensor" in text
     assert SlamkitConfig.model_validate(yaml.safe_load(text)) == SlamkitConfig()
+
+
+def test_output_formats_are_checked() -> None:
+    assert load_config(None, ["output.formats=[tum, kitti]"]).output.formats == ["tum", "kitti"]
+    with pytest.raises(BadConfigError, match=r"'output.formats.1': Input should be 'tum', 'kitti'"):
+        load_config(None, ["output.formats=[tum, ply2]"])

@@ -143,3 +143,18 @@ def test_an_interrupted_run_writes_complete_maps(tmp_path: Path) -> None:
     assert read_pgm(folder / "occupancy.pgm").size > 0
     assert "**Incomplete:** interrupted by the user" in (folder / "report.md").read_text()
     assert not list(folder.glob(".*"))
+
+
+def test_output_formats_choose_the_files_and_export_writes_the_rest(tmp_path: Path) -> None:
+    cfg = SimulationConfig(world="city", duration_s=1.0, seed=4)
+    cfg.lidar.beams, cfg.lidar.columns = 16, 360
+    simulate(cfg, tmp_path / "city.mcap")
+    config = SlamkitConfig()
+    config.output.formats = ["kitti"]
+    folder = run(tmp_path / "city.mcap", config, "none", tmp_path / "runs").folder
+    written = {p.name for p in folder.iterdir()}
+    assert {"trajectory.kitti", "trajectory.tum", "ground_truth.tum", "record.npz", "metrics.json"} <= written
+    assert not written & {"trajectory.png", "map.ply", "occupancy.pgm", "pose_graph.g2o", "results.mcap", "trajectory.csv"}
+    assert json.loads((folder / "metrics.json").read_text())["evaluation"]["matched_poses"] > 5
+    assert run_cli("export", str(folder), "--format", "ply", "--out", str(tmp_path)).returncode == 0
+    assert len(o3d.io.read_point_cloud(str(tmp_path / "map.ply")).points) > 1000
