@@ -9,7 +9,8 @@ reading, deskewing and writing results all count. kiss_icp_pipeline reads no per
 KITTI and TUM poses (like for like: ``mapping.enabled=false``, ``output.formats=[tum,kitti]``), then
 with its maps, grid, results MCAP and plots, then with deskew too.
 Target: ratio of at least 1.0.
-Run: ``.venv/bin/python benchmarks/odometry.py [--duration 10]``.
+Each command runs ``--repeat`` times, interleaved, and its fastest run counts.
+Run: ``.venv/bin/python benchmarks/odometry.py [--duration 10] [--repeat 3]``.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def timed(command: list[str], cwd: Path) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each command; the fastest counts")
     args = parser.parse_args()
     bin_dir = Path(sys.executable).parent
     with tempfile.TemporaryDirectory() as tmp:
@@ -60,18 +62,21 @@ def main() -> None:
         (tmp_path / "kiss.yaml").write_text(
             "out_dir: results\ndata:\n  max_range: 100.0\n  min_range: 1.0\n  deskew: true\nmapping:\n  voxel_size: 1.0\n"
         )
-        peer = timed([str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)],
-                     tmp_path)
-        ours = {}
+        commands = {"peer": [str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)]}
         poses_only = ["--set", "mapping.enabled=false", "--set", "output.formats=[tum,kitti]"]
         for label, deskew, outputs in (("no deskew, poses only", "false", poses_only), ("no deskew, all outputs", "false", []),
                                        ("deskew, all outputs", "true", [])):
-            ours[label] = timed([str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
-                                 "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
-                                 "--set", f"odometry.deskew={deskew}", *outputs], tmp_path)
-    print(f"{frames} sweeps of 64 x 1024 points (city, {args.duration:.0f} s)")
+            commands[label] = [str(bin_dir / "slamkit"), "run", str(log), "--out", str(tmp_path / "runs"),
+                               "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
+                               "--set", f"odometry.deskew={deskew}", *outputs]
+        best = {label: float("inf") for label in commands}
+        for _ in range(args.repeat):  # interleaved, best of each: the machines are shared and noisy
+            for label, command in commands.items():
+                best[label] = min(best[label], timed(command, tmp_path))
+        peer = best.pop("peer")
+    print(f"{frames} sweeps of 64 x 1024 points (city, {args.duration:.0f} s), fastest of {args.repeat} runs each")
     print(f"kiss_icp_pipeline (.bin, no deskew):        {frames / peer:6.2f} frames/s ({peer:.1f} s)")
-    for label, elapsed in ours.items():
+    for label, elapsed in best.items():
         print(f"slamkit run --backend none (MCAP, {label + '):':24s} {frames / elapsed:6.2f} frames/s ({elapsed:.1f} s)"
               f"  ratio to kiss_icp_pipeline {peer / elapsed:.2f}")
 
