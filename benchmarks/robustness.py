@@ -3,7 +3,7 @@ recovery, and (``--accuracy``) slamkit next to plain KISS-ICP where KISS-ICP los
 
 Cost: slamkit's odometry over a simulated city drive (64 x 1024 sweeps, ``--duration`` s), each part
 timed in the same run and printed as a ratio to KISS-ICP's registration on the same frame; one
-recovery (FPFH + RANSAC and ICP refinement) on the real scan pair turned by 45 degrees.
+recovery (the heading search; FPFH + RANSAC and ICP refinement) on the real scan pair turned by 45 degrees.
 Accuracy: ATE (SE(3)-aligned, % of the path) of the library's KissICP with its defaults and of
 slamkit on a handheld walk at 2 Hz keyframes with and without IMU, and on a bare hallway.
 Run: ``.venv/bin/python benchmarks/robustness.py [--duration 10] [--accuracy]``.
@@ -71,7 +71,7 @@ def detection_cost(duration: float) -> float:
         print(f"  {name:15s} {1000 * totals[name] / n:6.1f} ms per frame   ratio to KISS-ICP's registration "
               f"{totals[name] / base:.2f}")
     print(f"  lost frames {len(odometry.robustness.lost)}, recovered {len(odometry.robustness.recovered)}, "
-          f"degenerate {len(odometry.robustness.degenerate)}")
+          f"searched {len(odometry.robustness.searched)}, degenerate {len(odometry.robustness.degenerate)}")
     return base / n
 
 
@@ -84,14 +84,18 @@ def recovery_cost(step_s: float) -> None:
 
     clouds = [np.asarray(o3d.io.read_point_cloud(str(SCAN_PAIR / f"{name}.ply")).points) for name in ("target", "source")]
     turn = Rotation.from_euler("z", 45, degrees=True).as_matrix()
-    odometry = KissOdometry(OdometryConfig())
-    totals: dict[str, float] = defaultdict(float)
-    odometry._recover = _timed(totals, "recovery", odometry._recover)
-    for index, points in enumerate((clouds[0], clouds[1] @ turn.T)):
-        cloud = PointCloud(index * 100_000_000 + 1, "lidar", points)
-        odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
-    print(f"one recovery (scan pair turned 45 degrees, {len(clouds[1])} points): {totals['recovery']:.2f} s, "
-          f"ratio to the city's KISS-ICP registration {totals['recovery'] / step_s:.1f}; recovered {odometry.robustness.recovered}")
+    for label, search in (("heading search", True), ("FPFH + RANSAC and ICP", False)):
+        odometry = KissOdometry(OdometryConfig(robustness={"heading_search": search}))
+        totals: dict[str, float] = defaultdict(float)
+        odometry._searched_prediction = _timed(totals, "recovery", odometry._searched_prediction)
+        odometry._recover = _timed(totals, "recovery", odometry._recover)
+        for index, points in enumerate((clouds[0], clouds[1] @ turn.T)):
+            cloud = PointCloud(index * 100_000_000 + 1, "lidar", points)
+            odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
+        r = odometry.robustness
+        print(f"one recovery by {label} (scan pair turned 45 degrees, {len(clouds[1])} points): {totals['recovery']:.3f} s, "
+              f"ratio to the city's KISS-ICP registration {totals['recovery'] / step_s:.1f}; searched {r.searched}, "
+              f"recovered {r.recovered}")
 
 
 def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:

@@ -18,6 +18,7 @@ _ROWS = [
     ("kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),
     ("robustness.lost_frames", "odometry: frames judged lost (not recovered)", "{:d}"),
     ("robustness.recovered_frames", "odometry: lost frames recovered by global registration", "{:d}"),
+    ("robustness.searched_frames", "odometry: predictions replaced by the heading search", "{:d}"),
     ("robustness.degenerate_frames", "odometry: frames with an unconstrained direction", "{:d}"),
     ("estimator.landmarks", "map: landmarks", "{:d}"),
     ("estimator.confirmed_landmarks", "map: confirmed landmarks", "{:d}"),

@@ -69,13 +69,19 @@ class FailureDetector:
         points = self._previous.data if self._previous is not None else np.zeros((0, 3))
         return points @ self._previous_pose[:3, :3].T + self._previous_pose[:3, 3]
 
+    def overlaps(self, points_map: np.ndarray) -> np.ndarray:
+        """Per point of ``points_map``: within the overlap distance of the previous sweep."""
+        if self._previous is None:
+            return np.ones(len(points_map), dtype=bool)
+        R, t = self._previous_pose[:3, :3], self._previous_pose[:3, 3]
+        distances, _ = self._previous.query((points_map - t) @ R, distance_upper_bound=self.overlap_m)
+        return np.isfinite(distances)
+
     def fitness(self, points_map: np.ndarray) -> tuple[float, int]:
         """Share and count of ``points_map`` within the overlap distance of the previous sweep."""
         if self._previous is None or len(points_map) == 0:
             return 1.0, len(points_map)
-        R, t = self._previous_pose[:3, :3], self._previous_pose[:3, 3]
-        distances, _ = self._previous.query((points_map - t) @ R, distance_upper_bound=self.overlap_m)
-        inliers = int(np.count_nonzero(np.isfinite(distances)))
+        inliers = int(np.count_nonzero(self.overlaps(points_map)))
         return inliers / len(points_map), inliers
 
     def check(self, source: np.ndarray, pose: np.ndarray, initial: np.ndarray, threshold: float,
@@ -104,6 +110,7 @@ class RobustnessReport:
 
     lost: list[int] = field(default_factory=list)  # judged lost and not recovered
     recovered: list[int] = field(default_factory=list)  # judged lost, then re-registered globally
+    searched: list[int] = field(default_factory=list)  # the prediction replaced by the heading search's
     degenerate: list[int] = field(default_factory=list)
     degenerate_axes: Counter = field(default_factory=Counter)  # the dominant axis of each unconstrained direction
     reasons: Counter = field(default_factory=Counter)
@@ -113,6 +120,7 @@ class RobustnessReport:
         fitness = np.array(self.fitness) if self.fitness else np.ones(1)
         return {"lost_frames": len(self.lost), "lost_frame_indices": self.lost,
                 "recovered_frames": len(self.recovered), "recovered_frame_indices": self.recovered,
+                "searched_frames": len(self.searched), "searched_frame_indices": self.searched,
                 "lost_reasons": dict(self.reasons), "degenerate_frames": len(self.degenerate),
                 "degenerate_frame_indices": self.degenerate, "degenerate_axes": dict(self.degenerate_axes),
                 "fitness_min": float(fitness.min()), "fitness_median": float(np.median(fitness))}

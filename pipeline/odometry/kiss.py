@@ -28,7 +28,7 @@ from pipeline.errors import BadDataError
 from pipeline.geometry import adjoint, interpolate_pose, invert_pose, local_surfaces, scale_motion
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
-from pipeline.odometry.recovery import global_registration
+from pipeline.odometry.recovery import global_registration, heading_search
 from pipeline.types import ImuSample, OdometryStep, PointCloud, SensorFrame, WheelOdometry
 
 log = logging.getLogger(__name__)
@@ -155,6 +155,7 @@ _DEGENERATE_ITERATIONS = 20
 _EMPTY_TIMES = np.zeros(0)
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
 _INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
+_SEARCH_SAMPLE = 500  # points the heading search scores each heading by
 _DEGENERACY_SAMPLE = 500  # points the degeneracy check looks at (the share it measures needs no more)
 _DEGENERACY_MEMORY = 5  # frames whose median least observed share also decides
 
@@ -345,6 +346,8 @@ class KissOdometry:
         """The registered pose and the frame's state: tracked, recovered (lost, then registered
         globally) or lost; the checks and the recovery are recorded in ``self.robustness``."""
         sigma = self._threshold.get_threshold()
+        if self._detector is not None and self.config.robustness.heading_search and not predicted_by_sensor:
+            initial = self._searched_prediction(source, initial)
         registration = self._degenerate_registration if degeneracy.any else self._registration
         pose = registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
         if degeneracy.any:
@@ -383,8 +386,27 @@ class KissOdometry:
         """A new pose for a lost frame: FPFH + RANSAC against the previous sweep, refined by ICP on the map."""
         voxel = self.config.robustness.recovery_voxel_m or self.voxel_size
         match = global_registration(frame_points, self._detector.previous_points_map(), voxel)
+        return self._refine(source, match.T, sigma)
+
+    def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray:
+        """``initial``, or the heading search's pose about the last one when the prediction leaves the
+        sweep overlapping the previous one less than a healthy frame must and the search finds more.
+        ICP then starts within reach, and the adaptive threshold learns the search's residual error
+        instead of a missed swing (which raised it to 19 m on the walk, and every ICP after with it)."""
+        sample = source[:: max(1, len(source) // _SEARCH_SAMPLE)]
+        predicted = float(self._detector.overlaps(_transform(initial, sample)).mean())
+        if predicted >= self.config.robustness.min_fitness:
+            return initial
+        searched, share = heading_search(sample, self._detector.overlaps, self._last_pose)
+        if share <= predicted:
+            return initial
+        self.robustness.searched.append(self._index)
+        return searched
+
+    def _refine(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
+        """ICP on the map from a global guess: first within a wide threshold, then KISS-ICP's own."""
         coarse = max(3 * sigma, 2 * self.voxel_size)
-        pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
+        pose = self._registration.align_points_to_map(source, self._map, start, coarse, coarse / 3)
         return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
     def _motion_to(self, reference_ns: int, end_ns: int, guess: str, T_bs: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ from pipeline.odometry.config import OdometryConfig, RobustnessConfig
 from pipeline.odometry.health import Degeneracy, FailureDetector
 from pipeline.odometry.kiss import KissOdometry, _deskew_by_rotations, _GyroHistory
 from pipeline.odometry.peer import plain_kiss_icp
+from pipeline.odometry.recovery import heading_search
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
@@ -115,6 +116,21 @@ def test_a_wrong_registration_is_judged_lost() -> None:
     assert bad.lost and "low overlap" in bad.reasons and "disagrees with the prediction" in bad.reasons
 
 
+def test_the_heading_search_finds_a_swing_about_the_vertical_with_its_pitch_and_roll() -> None:
+    rng = np.random.default_rng(1)  # a courtyard: 20 pillars, a wall on one side, the ground
+    centres, pillar, around = rng.uniform(-15, 15, (20, 2)), rng.integers(0, 20, 30_000), rng.uniform(0, 2 * np.pi, 30_000)
+    scene = np.vstack((
+        np.column_stack((centres[pillar] + 0.3 * np.column_stack((np.cos(around), np.sin(around))), rng.uniform(-1.5, 3, 30_000))),
+        np.column_stack((rng.uniform(-15, 10, 8000), np.full(8000, 16.0), rng.uniform(-1.5, 4, 8000))),
+        np.column_stack((rng.uniform(-15, 15, (10_000, 2)), np.full(10_000, -1.5)))))
+    reference = cKDTree(scene)
+    turn = Rotation.from_euler("ZYX", [-110, 6, -4], degrees=True).as_matrix()
+    swung = scene[::10] @ turn  # the scene seen by a sensor turned by ``turn``
+    T, share = heading_search(swung, lambda p: np.isfinite(reference.query(p, distance_upper_bound=0.2)[0]), np.eye(4))
+    # Measured: 1.4 degrees off (the grid's 2.5 degree pitch and roll steps), 90% overlapping.
+    assert np.degrees(Rotation.from_matrix(turn.T @ T[:3, :3]).magnitude()) < 2.5 and share > 0.8
+
+
 def _frames(log: Path) -> list[SensorFrame]:
     return list(McapSource(log, SourceConfig()))
 
@@ -156,8 +172,10 @@ def test_handheld_at_2_hz_without_an_imu_reports_its_lost_frames(tmp_path: Path)
     steps = [odometry.step(frame) for frame in frames]
     poses = np.stack([step.T_odom_base for step in steps])
     report = odometry.robustness
-    # Every swing outruns the constant-velocity prediction: frames are judged lost, most recovered.
-    assert len(report.recovered) > 5 and report.reasons["low overlap"] > 5
+    # Every swing outruns the constant-velocity prediction: the heading search replaces it on most frames,
+    # and the overlap check still judges frames lost (a sweep swung within its 0.1 s overlaps the last one
+    # little even at its true pose: median 0.36 on the 60 s walk), each reported and most re-registered.
+    assert len(report.searched) > 0.6 * len(frames) and report.reasons["low overlap"] > 5
     assert set(report.lost).isdisjoint(report.recovered)
     for index in report.lost:  # a lost frame's step tells the backends it is a guess
         assert np.all(np.sqrt(np.diag(steps[index].covariance)[:3]) >= 0.5)
@@ -184,18 +202,22 @@ def test_a_bare_hallway_keeps_the_wheels_along_it(tmp_path: Path) -> None:
 
 
 @pytest.mark.realdata
-def test_a_45_degree_unpredicted_turn_between_two_real_scans_is_recovered() -> None:
+@pytest.mark.parametrize("heading_search", [True, False], ids=["heading search", "FPFH + RANSAC"])
+def test_a_45_degree_unpredicted_turn_between_two_real_scans_is_recovered(heading_search: bool) -> None:
     folder = shared_file("scan-pair-3d")
     source = np.asarray(o3d.io.read_point_cloud(str(folder / "source.ply")).points)
     target = np.asarray(o3d.io.read_point_cloud(str(folder / "target.ply")).points)
     turn = np.eye(4)
     turn[:3, :3] = Rotation.from_euler("z", 45, degrees=True).as_matrix()
     truth = np.loadtxt(folder / "T_target_source.txt") @ np.linalg.inv(turn)  # the turned source in the target
-    odometry = KissOdometry(OdometryConfig(voxel_size_m=0.5))
+    odometry = KissOdometry(OdometryConfig(voxel_size_m=0.5, robustness=RobustnessConfig(heading_search=heading_search)))
     for index, points in enumerate((target, source @ turn[:3, :3].T)):
         cloud = PointCloud(T0 + index * 100_000_000, "lidar", points)
         step = odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
-    assert odometry.robustness.recovered == [1]
+    if heading_search:  # the search finds the turn before ICP, so the frame is not lost
+        assert odometry.robustness.searched == [1] and odometry.robustness.lost == odometry.robustness.recovered == []
+    else:  # ICP from the prediction fails, the frame is judged lost and registered globally
+        assert odometry.robustness.recovered == [1]
     error = np.linalg.inv(truth) @ step.T_odom_base
     # Measured: 0.8 cm and 0.15 degrees, as registering the unturned pair.
     assert np.linalg.norm(error[:3, 3]) < 0.05
