@@ -278,7 +278,6 @@ class KissOdometry:
         interval = max(end_ns - since, 1)
         # The motion over the sweep itself, for KISS-ICP's deskew over normalized time [0, 1].
         sweep_motion = scale_motion(predicted, (end_ns - start_ns) / interval) if self._index else predicted
-        self.times.deskewed += 1
         if guess in _GYRO_GUESSES:
             rotations = self._gyro.rotations(start_ns, np.linspace(start_ns, end_ns, _DESKEW_BINS).astype(np.int64))
             if rotations is not None:
@@ -308,11 +307,19 @@ class KissOdometry:
         deskew = self.config.deskew and times is not None and (guess != "none")
         points = self._undistort(cloud, times, start_ns, end_ns, predicted, guess, T_bs) if deskew else \
             self._range_filtered(cloud.points_xyz)
-        frame_points = voxel_down_sample(points, self.voxel_size * 0.5)
-        source = voxel_down_sample(frame_points, self.voxel_size * 1.5)
-        if len(source) < 10:
-            raise BadDataError(f"frame {frame.index}: only {len(source)} points left after range limits and voxelizing")
+        frame_points, source = self._voxelized(points, frame.index)
         initial = self._last_pose @ predicted
+        searched = None
+        if self._index > 0 and self._detector is not None and self.config.robustness.heading_search and \
+                guess not in _SENSOR_GUESSES:
+            searched = self._searched_prediction(source, initial)
+        if searched is not None:
+            initial = searched
+            if deskew:  # deskewed by the motion the search has just overruled: take the sweep as measured
+                deskew = False
+                points = self._range_filtered(cloud.points_xyz)
+                frame_points, source = self._voxelized(points, frame.index)
+        self.times.deskewed += int(deskew)
         sigma = self._gyro_sigma if deskew and guess in _GYRO_GUESSES else self._sigma
         information = point_to_plane_information(source) / sigma**2
         dense = cKDTree(frame_points)  # for the degeneracy check, then as the next frame's overlap reference
@@ -341,13 +348,19 @@ class KissOdometry:
         self._last_pose, self._last_end_ns = pose, end_ns
         return self._report(frame, pose, information, degeneracy, state == "lost", start_ns, end_ns, deskew, guess)
 
+    def _voxelized(self, points: np.ndarray, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """The sweep thinned for the map (half a voxel) and for registering (1.5 voxels), as KISS-ICP does."""
+        frame_points = voxel_down_sample(points, self.voxel_size * 0.5)
+        source = voxel_down_sample(frame_points, self.voxel_size * 1.5)
+        if len(source) < 10:
+            raise BadDataError(f"frame {index}: only {len(source)} points left after range limits and voxelizing")
+        return frame_points, source
+
     def _register(self, source: np.ndarray, frame_points: np.ndarray, initial: np.ndarray, degeneracy: Degeneracy,
                   predicted_by_sensor: bool) -> tuple[np.ndarray, str]:
         """The registered pose and the frame's state: tracked, recovered (lost, then registered
         globally) or lost; the checks and the recovery are recorded in ``self.robustness``."""
         sigma = self._threshold.get_threshold()
-        if self._detector is not None and self.config.robustness.heading_search and not predicted_by_sensor:
-            initial = self._searched_prediction(source, initial)
         registration = self._degenerate_registration if degeneracy.any else self._registration
         pose = registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
         if degeneracy.any:
@@ -388,18 +401,19 @@ class KissOdometry:
         match = global_registration(frame_points, self._detector.previous_points_map(), voxel)
         return self._refine(source, match.T, sigma)
 
-    def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray:
-        """``initial``, or the heading search's pose about the last one when the prediction leaves the
-        sweep overlapping the previous one less than a healthy frame must and the search finds more.
-        ICP then starts within reach, and the adaptive threshold learns the search's residual error
-        instead of a missed swing (which raised it to 19 m on the walk, and every ICP after with it)."""
+    def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray | None:
+        """The heading search's pose about the last one when the prediction ``initial`` leaves the
+        sweep overlapping the previous one less than a healthy frame must and the search finds more
+        (else None). ICP then starts within reach, and the adaptive threshold learns the search's
+        residual error instead of a missed swing (which raised it to 19 m on the walk, and every ICP
+        after with it)."""
         sample = source[:: max(1, len(source) // _SEARCH_SAMPLE)]
         predicted = float(self._detector.overlaps(_transform(initial, sample)).mean())
         if predicted >= self.config.robustness.min_fitness:
-            return initial
+            return None
         searched, share = heading_search(sample, self._detector.overlaps, self._last_pose)
         if share <= predicted:
-            return initial
+            return None
         self.robustness.searched.append(self._index)
         return searched
 
