@@ -37,7 +37,8 @@ class RobustnessConfig(BaseModel):
         5.0, gt=0, description="A frame whose rotation differs more from an IMU or wheel prediction is lost")
     heading_search: bool = Field(
         True, description="When a prediction no sensor measured leaves the sweep overlapping the previous one less than "
-        "min_fitness, start ICP from the best of 72 headings about the last pose instead (a sensor swung by hand)")
+        "min_fitness, start ICP from the rotation of the last pose that overlaps most instead: 72 headings, then "
+        "pitch and roll within 15 degrees (a sensor swung by hand)")
     recover: bool = Field(True, description="Re-register a lost frame globally (FPFH + RANSAC) against the previous sweep")
     recovery_voxel_m: float | None = Field(None, gt=0, description="Voxel of the global registration; None takes the map voxel")
     degeneracy_threshold: float = Field(

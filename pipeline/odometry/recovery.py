@@ -40,8 +40,9 @@ def global_registration(source: np.ndarray, target: np.ndarray, voxel_m: float, 
     """T_target_source from FPFH correspondences (mutual nearest in feature space) and RANSAC on
     three-point samples, pruned by edge-length and distance checks. Seeded, but Open3D draws the
     hypotheses on several threads, so a run may differ from the last (the no-IMU handheld walk, before
-    the heading search re-predicted its frames: ATE 0.70% in one run, 5.1% in another). Open3D's fast global registration is repeatable on one pair,
-    but the walk still varied with it (KISS-ICP's reductions run on several threads too) and did worse."""
+    the heading search re-predicted its frames: ATE 0.70% in one run, 5.1% in another). Open3D's fast
+    global registration is repeatable on one pair, but the walk still varied with it (KISS-ICP's
+    reductions run on several threads too) and did worse."""
     import open3d as o3d
 
     registration = o3d.pipelines.registration
