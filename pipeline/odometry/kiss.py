@@ -399,7 +399,9 @@ class KissOdometry:
         """A new pose for a lost frame: FPFH + RANSAC against the previous sweep, refined by ICP on the map."""
         voxel = self.config.robustness.recovery_voxel_m or self.voxel_size
         match = global_registration(frame_points, self._detector.previous_points_map(), voxel)
-        return self._refine(source, match.T, sigma)
+        coarse = max(3 * sigma, 2 * self.voxel_size)
+        pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
+        return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
     def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray | None:
         """The heading search's pose about the last one when the prediction ``initial`` leaves the
@@ -416,12 +418,6 @@ class KissOdometry:
             return None
         self.robustness.searched.append(self._index)
         return searched
-
-    def _refine(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
-        """ICP on the map from a global guess: first within a wide threshold, then KISS-ICP's own."""
-        coarse = max(3 * sigma, 2 * self.voxel_size)
-        pose = self._registration.align_points_to_map(source, self._map, start, coarse, coarse / 3)
-        return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
     def _motion_to(self, reference_ns: int, end_ns: int, guess: str, T_bs: np.ndarray) -> np.ndarray:
         """The sensor's motion from the sweep's end back to ``reference_ns``: the last registered motion
