@@ -39,6 +39,9 @@ class RobustnessConfig(BaseModel):
         True, description="When a prediction no sensor measured leaves the sweep overlapping the previous one less than "
         "min_fitness, start ICP from the rotation of the last pose that overlaps most instead: 72 headings, then "
         "pitch and roll within 15 degrees (a sensor swung by hand)")
+    continuous_time: bool = Field(
+        True, description="Fit the poses at a searched sweep's first and last point together to the map (CT-ICP), "
+        "and deskew the sweep by them: nothing measured how a sensor swung by hand turned within the sweep")
     recover: bool = Field(True, description="Re-register a lost frame globally (FPFH + RANSAC) against the previous sweep")
     recovery_voxel_m: float | None = Field(None, gt=0, description="Voxel of the global registration; None takes the map voxel")
     degeneracy_threshold: float = Field(

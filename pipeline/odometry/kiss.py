@@ -27,6 +27,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from pipeline.errors import BadDataError
 from pipeline.geometry import adjoint, interpolate_pose, invert_pose, local_surfaces, scale_motion
 from pipeline.odometry.config import OdometryConfig
+from pipeline.odometry.continuous import SweepMotion, register_sweep
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
 from pipeline.odometry.recovery import global_registration, heading_search
 from pipeline.types import ImuSample, OdometryStep, PointCloud, SensorFrame, WheelOdometry
@@ -42,6 +43,7 @@ class TimeReport:
 
     deskewed: int = 0
     imu_deskewed: int = 0  # of those, rotated point by point by the integrated gyroscope
+    continuous: int = 0  # of those, by the begin and end poses the continuous-time registration fitted
     skipped: dict[str, int] = field(default_factory=dict)
 
     def skip(self, reason: str) -> None:
@@ -211,6 +213,7 @@ class KissOdometry:
         self._velocity: tuple[np.ndarray, int] | None = None  # latest sensor motion and its duration (ns)
         self._T_base_sensor: np.ndarray | None = None
         self._index = 0
+        self._sweep: SweepMotion | None = None  # the last sweep's fitted begin and end poses, when it was fitted
         self.last_points_base: np.ndarray | None = None  # the last frame, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
@@ -333,6 +336,16 @@ class KissOdometry:
         pose, state = initial, "first"
         if self._index > 0:
             pose, state = self._register(source, frame_points, initial, degeneracy, guess in _SENSOR_GUESSES)
+        self._sweep = None
+        if searched is not None and state != "lost" and times is not None and self.config.deskew and \
+                self.config.robustness.continuous_time:
+            self._sweep, points = self._registered_sweep(cloud.points_xyz, times, pose)
+            pose = self._sweep.end
+            frame_points, _ = self._voxelized(points, frame.index)
+            dense = cKDTree(frame_points)
+            deskew = True
+            self.times.deskewed += 1
+            self.times.continuous += 1
         if state != "lost":  # a lost frame's points would corrupt the map and the next overlap check
             self._map.update(frame_points, pose)
             if self._detector is not None:
@@ -403,6 +416,18 @@ class KissOdometry:
         pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
         return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
+    def _registered_sweep(self, points: np.ndarray, times: np.ndarray, pose: np.ndarray) -> tuple[SweepMotion, np.ndarray]:
+        """The begin and end poses of a sweep ICP registered as one rigid cloud at ``pose``, fitted
+        together to the map, and the sweep (range-limited) deskewed by them to its last point."""
+        ranges = np.linalg.norm(points, axis=1)
+        keep = (ranges > self.config.min_range_m) & (ranges < self.config.max_range_m)
+        points, fractions = points[keep], times[keep] / max(float(times[keep].max()), 1e-9)
+        sample = _voxel_sample(points, 1.5 * self.voxel_size)
+        sigma = self._threshold.get_threshold()
+        motion = register_sweep(points[sample], fractions[sample], SweepMotion(pose, pose), self._map.point_cloud(),
+                                3 * sigma, sigma)
+        return motion, motion.deskewed(points, fractions)
+
     def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray | None:
         """The heading search's pose about the last one when the prediction ``initial`` leaves the
         sweep overlapping the previous one less than a healthy frame must and the search finds more
@@ -442,7 +467,9 @@ class KissOdometry:
         """The step in the base frame at the configured reference time, with its covariance."""
         reference = {"stamp": frame.stamp_ns, "start": start_ns, "end": end_ns}[self.config.reference_time]
         T_bs = self._T_base_sensor
-        if reference != end_ns:
+        if self._sweep is not None:  # the fitted sweep knows the pose at any instant within it
+            pose_end = self._sweep.at((reference - start_ns) / max(end_ns - start_ns, 1))
+        elif reference != end_ns:
             pose_end = pose_end @ self._motion_to(reference, end_ns, guess, T_bs)
         T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
         T_delta = invert_pose(self._last_reported) @ T_odom_base
@@ -461,6 +488,13 @@ class KissOdometry:
         self._last_reported = T_odom_base
         self._index += 1
         return step
+
+
+def _voxel_sample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Indices of one point per occupied voxel (the first), so per-point data can follow the thinning."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
 
 
 def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
