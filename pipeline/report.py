@@ -19,6 +19,7 @@ _ROWS = [
     ("robustness.lost_frames", "odometry: frames judged lost (not recovered)", "{:d}"),
     ("robustness.recovered_frames", "odometry: lost frames recovered by global registration", "{:d}"),
     ("robustness.searched_frames", "odometry: predictions replaced by the heading search", "{:d}"),
+    ("continuous_time_frames", "odometry: sweeps deskewed by their fitted begin and end poses", "{:d}"),
     ("robustness.degenerate_frames", "odometry: frames with an unconstrained direction", "{:d}"),
     ("estimator.landmarks", "map: landmarks", "{:d}"),
     ("estimator.confirmed_landmarks", "map: confirmed landmarks", "{:d}"),

@@ -282,6 +282,7 @@ def _odometry_metrics(odometry: KissOdometry | LaserOdometry) -> dict:
     """How the LiDAR odometry deskewed, and which frames it judged lost, recovered or degenerate."""
     if isinstance(odometry, KissOdometry):
         return {"deskewed_frames": odometry.times.deskewed, "imu_deskewed_frames": odometry.times.imu_deskewed,
+                "continuous_time_frames": odometry.times.continuous,
                 "deskew_skipped": odometry.times.skipped, "robustness": odometry.robustness.metrics()}
     return {}
 

@@ -50,6 +50,16 @@ class TimeReport:
         self.skipped[reason] = self.skipped.get(reason, 0) + 1
 
 
+@dataclass
+class _FittedSweep:
+    """A sweep fitted in continuous time: its begin and end poses, its points deskewed by them to its
+    last point, and those thinned for the map."""
+
+    motion: SweepMotion
+    points: np.ndarray
+    frame_points: np.ndarray
+
+
 class _OdometryHistory:
     """Recent wheel-odometry poses, interpolated at any time in between."""
 
@@ -213,7 +223,7 @@ class KissOdometry:
         self._velocity: tuple[np.ndarray, int] | None = None  # latest sensor motion and its duration (ns)
         self._T_base_sensor: np.ndarray | None = None
         self._index = 0
-        self._sweep: SweepMotion | None = None  # the last sweep's fitted begin and end poses, when it was fitted
+        self._fitted: _FittedSweep | None = None  # the last sweep, when fitted in continuous time
         self.last_points_base: np.ndarray | None = None  # the last frame, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
         self.times = TimeReport()
@@ -333,15 +343,13 @@ class KissOdometry:
         self._weakest.append(degeneracy.weakest)
         if np.median(self._weakest) < threshold:
             degeneracy.unconstrained[0] = True
-        pose, state = initial, "first"
+        bent = searched is not None and times is not None and self.config.deskew and self.config.robustness.continuous_time
+        pose, state, self._fitted = initial, "first", None
         if self._index > 0:
-            pose, state = self._register(source, frame_points, initial, degeneracy, guess in _SENSOR_GUESSES)
-        self._sweep = None
-        if searched is not None and state != "lost" and times is not None and self.config.deskew and \
-                self.config.robustness.continuous_time:
-            self._sweep, points = self._registered_sweep(cloud.points_xyz, times, pose)
-            pose = self._sweep.end
-            frame_points, _ = self._voxelized(points, frame.index)
+            pose, state = self._register(source, frame_points, initial, degeneracy, guess in _SENSOR_GUESSES,
+                                         (cloud.points_xyz, times) if bent else None)
+        if self._fitted is not None:  # deskewed by its fitted begin and end poses: the map takes it so
+            points, frame_points = self._fitted.points, self._fitted.frame_points
             dense = cKDTree(frame_points)
             deskew = True
             self.times.deskewed += 1
@@ -370,9 +378,14 @@ class KissOdometry:
         return frame_points, source
 
     def _register(self, source: np.ndarray, frame_points: np.ndarray, initial: np.ndarray, degeneracy: Degeneracy,
-                  predicted_by_sensor: bool) -> tuple[np.ndarray, str]:
+                  predicted_by_sensor: bool, bent: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, str]:
         """The registered pose and the frame's state: tracked, recovered (lost, then registered
-        globally) or lost; the checks and the recovery are recorded in ``self.robustness``."""
+        globally) or lost; the checks and the recovery are recorded in ``self.robustness``.
+
+        A ``bent`` sweep (its points and times: nothing measured its motion) is fitted in continuous
+        time once its rigid registration is accepted. A bent sweep judged lost is fitted from the best
+        pose found and accepted as recovered if it then overlaps the previous sweep enough: the check
+        itself sees the sweep as measured, which overlaps little even at its true pose."""
         sigma = self._threshold.get_threshold()
         registration = self._degenerate_registration if degeneracy.any else self._registration
         pose = registration.align_points_to_map(source, self._map, initial, 3 * sigma, sigma)
@@ -388,7 +401,7 @@ class KissOdometry:
         if check is None or not check.lost:
             self.robustness.fitness.append(1.0 if check is None else check.fitness)
             self._threshold.update_model_deviation(invert_pose(initial) @ pose)
-            return pose, "tracked"
+            return (pose if bent is None else self._fit_sweep(*bent, pose, sigma)[0]), "tracked"
         self.robustness.reasons.update(check.reasons)
         candidates = [(check.fitness, pose), (self._detector.fitness(_transform(initial, source))[0], initial)]
         if self.config.robustness.recover:
@@ -397,9 +410,17 @@ class KissOdometry:
             if fitness >= self.config.robustness.min_fitness and fitness > check.fitness:
                 self.robustness.recovered.append(self._index)
                 self.robustness.fitness.append(fitness)
-                return recovered, "recovered"
+                return (recovered if bent is None else self._fit_sweep(*bent, recovered, sigma)[0]), "recovered"
             candidates.append((fitness, recovered))
         fitness, pose = max(candidates, key=lambda c: c[0])
+        if bent is not None:
+            fitted, fitted_source = self._fit_sweep(*bent, pose, sigma)
+            fitted_fitness = self._detector.fitness(_transform(fitted, fitted_source))[0]
+            if fitted_fitness >= self.config.robustness.min_fitness:
+                self.robustness.recovered.append(self._index)
+                self.robustness.fitness.append(fitted_fitness)
+                return fitted, "recovered"
+            self._fitted = None  # the sweep stays as measured
         (log.warning if not self.robustness.lost else log.debug)(
             "frame %d: lost (%s; overlap %.2f); kept the best of registration, prediction and recovery (overlap %.2f)%s",
             self._index, ", ".join(check.reasons), check.fitness, fitness,
@@ -416,17 +437,21 @@ class KissOdometry:
         pose = self._registration.align_points_to_map(source, self._map, match.T, coarse, coarse / 3)
         return self._registration.align_points_to_map(source, self._map, pose, 3 * sigma, sigma)
 
-    def _registered_sweep(self, points: np.ndarray, times: np.ndarray, pose: np.ndarray) -> tuple[SweepMotion, np.ndarray]:
-        """The begin and end poses of a sweep ICP registered as one rigid cloud at ``pose``, fitted
-        together to the map, and the sweep (range-limited) deskewed by them to its last point."""
+    def _fit_sweep(self, points: np.ndarray, times: np.ndarray, pose: np.ndarray, sigma: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """A sweep registered as one rigid cloud at ``pose``, its begin and end poses then fitted
+        together to the map (kept in ``self._fitted`` with the sweep deskewed by them to its last
+        point): the end pose, and the deskewed sweep thinned for registering."""
         ranges = np.linalg.norm(points, axis=1)
         keep = (ranges > self.config.min_range_m) & (ranges < self.config.max_range_m)
         points, fractions = points[keep], times[keep] / max(float(times[keep].max()), 1e-9)
         sample = _voxel_sample(points, 1.5 * self.voxel_size)
-        sigma = self._threshold.get_threshold()
         motion = register_sweep(points[sample], fractions[sample], SweepMotion(pose, pose), self._map.point_cloud(),
                                 3 * sigma, sigma)
-        return motion, motion.deskewed(points, fractions)
+        deskewed = motion.deskewed(points, fractions)
+        frame_points, source = self._voxelized(deskewed, self._index)
+        self._fitted = _FittedSweep(motion, deskewed, frame_points)
+        return motion.end, source
 
     def _searched_prediction(self, source: np.ndarray, initial: np.ndarray) -> np.ndarray | None:
         """The heading search's pose about the last one when the prediction ``initial`` leaves the
@@ -467,8 +492,8 @@ class KissOdometry:
         """The step in the base frame at the configured reference time, with its covariance."""
         reference = {"stamp": frame.stamp_ns, "start": start_ns, "end": end_ns}[self.config.reference_time]
         T_bs = self._T_base_sensor
-        if self._sweep is not None:  # the fitted sweep knows the pose at any instant within it
-            pose_end = self._sweep.at((reference - start_ns) / max(end_ns - start_ns, 1))
+        if self._fitted is not None:  # the fitted sweep knows the pose at any instant within it
+            pose_end = self._fitted.motion.at((reference - start_ns) / max(end_ns - start_ns, 1))
         elif reference != end_ns:
             pose_end = pose_end @ self._motion_to(reference, end_ns, guess, T_bs)
         T_odom_base = T_bs @ pose_end @ invert_pose(T_bs)
