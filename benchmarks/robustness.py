@@ -3,15 +3,18 @@ recovery, and (``--accuracy``) slamkit next to plain KISS-ICP where KISS-ICP los
 
 Cost: slamkit's odometry over a simulated city drive (64 x 1024 sweeps, ``--duration`` s), each part
 timed in the same run and printed as a ratio to KISS-ICP's registration on the same frame; one
-recovery (the heading search; FPFH + RANSAC and ICP refinement) on the real scan pair turned by 45 degrees.
+recovery (the heading search; FPFH + RANSAC and ICP refinement) on the real scan pair turned by 45 degrees;
+one continuous-time fit of a sweep bent by a hand's swing.
 Accuracy: ATE (SE(3)-aligned, % of the path) of the library's KissICP with its defaults and of
-slamkit on a handheld walk at 2 Hz keyframes with and without IMU, and on a bare hallway.
+slamkit on a handheld walk at 2 Hz keyframes with and without IMU (without: also with the sweeps
+as measured, and deskewed by their true motion, the best any deskew could do), and on a bare hallway.
 Run: ``.venv/bin/python benchmarks/robustness.py [--duration 10] [--accuracy]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -29,7 +32,8 @@ from pipeline.odometry.config import OdometryConfig  # noqa: E402
 from pipeline.odometry.kiss import KissOdometry  # noqa: E402
 from pipeline.odometry.peer import plain_kiss_icp  # noqa: E402
 from pipeline.simulation.config import SimulationConfig  # noqa: E402
-from pipeline.simulation.simulate import simulate  # noqa: E402
+from pipeline.simulation.simulate import build_world_and_track, simulate  # noqa: E402
+from pipeline.simulation.trajectory import PoseTrack  # noqa: E402
 from pipeline.sources.config import SourceConfig  # noqa: E402
 from pipeline.sources.mcap_source import McapSource  # noqa: E402
 from pipeline.types import PointCloud, SensorFrame, SensorKind  # noqa: E402
@@ -98,16 +102,57 @@ def recovery_cost(step_s: float) -> None:
               f"recovered {r.recovered}")
 
 
+def continuous_time_cost(step_s: float) -> None:
+    """One continuous-time fit of a bent sweep, on a 10 s handheld walk at 2 Hz without IMU."""
+    cfg = SimulationConfig(world="campus", duration_s=10.0, seed=0)
+    cfg.motion.profile, cfg.lidar.frame_rate_hz, cfg.imu.enabled = "handheld", 2.0, False
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "walk.mcap"
+        simulate(cfg, log)
+        frames = list(McapSource(log, SourceConfig()))
+    odometry = KissOdometry(OdometryConfig())
+    totals: dict[str, float] = defaultdict(float)
+    timed_fit = _timed(totals, "fit", kiss.register_sweep)
+
+    def counted_fit(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        totals["fits"] += 1
+        return timed_fit(*args, **kwargs)
+
+    kiss.register_sweep = counted_fit
+    for frame in frames:
+        odometry.step(frame)
+    per_fit = totals["fit"] / max(totals["fits"], 1)
+    print(f"one continuous-time fit (handheld walk, 10 s, no IMU; {totals['fits']:.0f} fits, "
+          f"{odometry.times.continuous} of {len(frames)} sweeps deskewed so): {per_fit:.3f} s, ratio to the city's "
+          f"KISS-ICP registration {per_fit / step_s:.1f}")
+
+
 def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:
     truth = np.stack([f.ground_truth.T[:3, 3] for f in frames])
     return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
 
 
+def _truly_deskewed(frames: list[SensorFrame], track: PoseTrack, start_ns: int) -> list[SensorFrame]:
+    """The frames with each sweep deskewed by its true motion (the simulator's track at every point's
+    time) to its stamp, and no per-point time left: what the odometry could do at best."""
+    out = []
+    for frame in frames:
+        cloud, T_bs = frame.data, frame.T_base_sensor
+        R, p = track.at((cloud.start_ns - start_ns) / 1e9 + cloud.times)
+        world = np.einsum("nij,nj->ni", R, cloud.points_xyz @ T_bs[:3, :3].T + T_bs[:3, 3]) + p
+        T_map_sensor = track.matrices(np.array([(frame.stamp_ns - start_ns) / 1e9]))[0] @ T_bs
+        local = (world - T_map_sensor[:3, 3]) @ T_map_sensor[:3, :3]
+        out.append(dataclasses.replace(frame, data=dataclasses.replace(cloud, points_xyz=local, times=None)))
+    return out
+
+
 def accuracy() -> None:
-    cases = [("handheld, 2 Hz keyframes, IMU", "campus", {"motion.profile": "handheld", "frame_rate": 2.0}, {}),
-             ("handheld, 2 Hz keyframes, no IMU", "campus", {"motion.profile": "handheld", "frame_rate": 2.0},
-              {"initial_guess": "constant_velocity"}),
-             ("handheld, 2 Hz keyframes, no IMU, no deskew", "campus", {"motion.profile": "handheld", "frame_rate": 2.0},
+    walk = {"motion.profile": "handheld", "frame_rate": 2.0}
+    cases = [("handheld, 2 Hz keyframes, IMU", "campus", walk, {}),
+             ("handheld, 2 Hz keyframes, no IMU", "campus", walk, {"initial_guess": "constant_velocity"}),
+             ("the same, sweeps as measured (deskew off)", "campus", walk,
+              {"initial_guess": "constant_velocity", "deskew": False}),
+             ("the same, sweeps deskewed by their true motion", "campus", {**walk, "oracle": True},
               {"initial_guess": "constant_velocity", "deskew": False}),
              ("bare hallway, wheels, voxel 0.3 m", "hallway", {}, {"voxel_size_m": 0.3})]
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,12 +164,15 @@ def accuracy() -> None:
             if not log.exists():
                 simulate(cfg, log)
             frames = list(McapSource(log, SourceConfig()))
+            if sim.get("oracle"):
+                frames = _truly_deskewed(frames, build_world_and_track(cfg)[1], cfg.start_time_ns)
             peer = _ate_percent(plain_kiss_icp(frames, voxel_size_m=odo.get("voxel_size_m")), frames)
             odometry = KissOdometry(OdometryConfig(**odo))
             ours = _ate_percent(np.stack([odometry.step(f).T_odom_base for f in frames]), frames)
             r = odometry.robustness
-            print(f"{label:45s} KISS-ICP {peer:6.2f}%   slamkit {ours:5.2f}%   (lost {len(r.lost)}, recovered "
-                  f"{len(r.recovered)}, degenerate {len(r.degenerate)} of {len(frames)} frames)")
+            print(f"{label:47s} KISS-ICP {peer:6.2f}%   slamkit {ours:5.2f}%   (lost {len(r.lost)}, recovered "
+                  f"{len(r.recovered)}, degenerate {len(r.degenerate)}, searched {len(r.searched)}, fitted in continuous "
+                  f"time {odometry.times.continuous} of {len(frames)} frames)")
 
 
 def main() -> None:
@@ -134,6 +182,7 @@ def main() -> None:
     args = parser.parse_args()
     step_s = detection_cost(args.duration)
     recovery_cost(step_s)
+    continuous_time_cost(step_s)
     if args.accuracy:
         accuracy()
 

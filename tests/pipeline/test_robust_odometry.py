@@ -161,7 +161,7 @@ def test_handheld_at_2_hz_with_an_imu(handheld_minute: Path, tmp_path: Path) -> 
     assert _ate_percent(plain_kiss_icp(frames), frames) > 10.0
 
 
-def test_handheld_at_2_hz_without_an_imu_reports_its_lost_frames(tmp_path: Path) -> None:
+def test_handheld_at_2_hz_without_an_imu_searches_fits_and_checks_its_sweeps(tmp_path: Path) -> None:
     path = tmp_path / "handheld-blind.mcap"
     cfg = SimulationConfig(world="campus", duration_s=15.0, seed=2)
     cfg.motion.profile, cfg.lidar.frame_rate_hz, cfg.imu.enabled = "handheld", 2.0, False
@@ -174,17 +174,18 @@ def test_handheld_at_2_hz_without_an_imu_reports_its_lost_frames(tmp_path: Path)
     report = odometry.robustness
     # Every swing outruns the constant-velocity prediction: the heading search replaces it on most frames,
     # and the overlap check still judges frames lost (a sweep swung within its 0.1 s overlaps the last one
-    # little even at its true pose: median 0.36 on the 60 s walk), each reported and most re-registered.
+    # little even at its true pose: median 0.36 on the 60 s walk), each reported and re-registered.
     assert len(report.searched) > 0.6 * len(frames) and report.reasons["low overlap"] > 5
-    # The searched sweeps that were not lost are deskewed by their fitted begin and end poses.
-    assert odometry.times.continuous >= 0.5 * len(frames)
+    # Each searched sweep not lost is deskewed by its fitted begin and end poses (measured: 29 of 30).
+    assert odometry.times.continuous >= 0.8 * len(frames)
     assert all(steps[i].deskewed for i in report.searched if i not in report.lost)
     assert set(report.lost).isdisjoint(report.recovered)
     for index in report.lost:  # a lost frame's step tells the backends it is a guess
         assert np.all(np.sqrt(np.diag(steps[index].covariance)[:3]) >= 0.5)
-    # Measured: 1.22% of the path (2.51% with the sweeps as measured, odometry.robustness.continuous_time=false).
+    # Measured: 0.63% of the path, no frame lost (2.79% and 12 lost with the sweeps as measured:
+    # odometry.robustness.continuous_time=false).
     ours, kiss = _ate_percent(poses, frames), _ate_percent(plain_kiss_icp(frames), frames)
-    assert ours < 0.25 * kiss and ours < 2.0
+    assert ours < 0.25 * kiss and ours < 1.2
 
 
 def test_a_bare_hallway_keeps_the_wheels_along_it(tmp_path: Path) -> None:
