@@ -444,7 +444,7 @@ class KissOdometry:
         point): the end pose, and the deskewed sweep thinned for registering."""
         ranges = np.linalg.norm(points, axis=1)
         keep = (ranges > self.config.min_range_m) & (ranges < self.config.max_range_m)
-        points, fractions = points[keep], times[keep] / max(float(times[keep].max()), 1e-9)
+        points, fractions = points[keep], times[keep] / max(float(times.max()), 1e-9)  # 1 at the step's end time
         sample = _voxel_sample(points, 1.5 * self.voxel_size)
         motion = register_sweep(points[sample], fractions[sample], SweepMotion(pose, pose), self._map.point_cloud(),
                                 3 * sigma, sigma)
@@ -516,9 +516,11 @@ class KissOdometry:
 
 
 def _voxel_sample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Indices of one point per occupied voxel (the first), so per-point data can follow the thinning."""
+    """Indices of one point per occupied voxel (the first), so per-point data can follow the thinning.
+    The voxel's three indices are raveled into one integer: np.unique over rows is ten times slower."""
     keys = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    keys -= keys.min(axis=0)
+    _, first = np.unique(np.ravel_multi_index(keys.T, tuple(keys.max(axis=0) + 1)), return_index=True)
     return np.sort(first)
 
 
