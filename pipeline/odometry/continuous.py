@@ -69,17 +69,28 @@ def _perturbed(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
 
 def register_sweep(points: np.ndarray, fractions: np.ndarray, start: SweepMotion, map_points: np.ndarray,
                    max_distance: float, kernel: float, iterations: int = 20, tolerance: float = 1e-4,
-                   tree: cKDTree | None = None) -> SweepMotion:
+                   coarse: float = 3.0) -> SweepMotion:
     """The begin and end poses that fit ``points`` (sensor frame, at ``fractions`` of the sweep) to
     the planes of ``map_points``, from ``start``.
 
     Each point's pose is the interpolation at its time; a motion of the begin pose moves it by
     (1 - fraction) of that motion, one of the end pose by fraction of it, which gives the 12
     columns of the Jacobian. Correspondences farther than ``max_distance`` are dropped, the rest
-    weighed by a Geman-McClure kernel of scale ``kernel`` (KISS-ICP's kernel and threshold).
+    weighed by a Geman-McClure kernel of scale ``kernel`` (KISS-ICP's kernel and threshold). A first
+    pass at ``coarse`` times both lets the points of the sweep's far end, which a rigid start
+    places farthest off, pull the pose there.
     """
-    tree = tree if tree is not None else cKDTree(map_points)
+    tree = cKDTree(map_points, balanced_tree=False)  # median splits build slower and query no faster here
     motion = SweepMotion(start.begin.copy(), start.end.copy())
+    for scale in (coarse, 1.0):
+        motion = _gauss_newton(points, fractions, motion, tree, scale * max_distance, scale * kernel, iterations, tolerance)
+    return motion
+
+
+def _gauss_newton(points: np.ndarray, fractions: np.ndarray, motion: SweepMotion, tree: cKDTree, max_distance: float,
+                  kernel: float, iterations: int, tolerance: float) -> SweepMotion:
+    """Gauss-Newton steps of ``register_sweep`` at one correspondence distance and kernel."""
+    map_points = tree.data
     k = min(_NEIGHBOURS, len(map_points))
     for _ in range(iterations):
         world = motion.to_map(points, fractions)

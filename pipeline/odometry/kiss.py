@@ -178,7 +178,7 @@ def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     Computed on an evenly strided subsample and scaled to the full count, to stay cheap."""
     stride = max(1, len(points) // _INFORMATION_SAMPLE)
     sample = points[::stride]
-    _, neighbours = cKDTree(sample).query(sample, k=min(8, len(sample)))
+    _, neighbours = cKDTree(sample, balanced_tree=False).query(sample, k=min(8, len(sample)))
     normals = local_surfaces(sample[neighbours])[1]
     J = np.hstack((normals, np.cross(sample, normals)))  # d(n . (R p + t)) / d(t, rotation)
     return len(points) / len(sample) * (J.T @ J)
@@ -335,7 +335,9 @@ class KissOdometry:
         self.times.deskewed += int(deskew)
         sigma = self._gyro_sigma if deskew and guess in _GYRO_GUESSES else self._sigma
         information = point_to_plane_information(source) / sigma**2
-        dense = cKDTree(frame_points)  # for the degeneracy check, then as the next frame's overlap reference
+        # For the degeneracy check, then as the next frame's overlap reference. Without median splits
+        # the tree builds in 1.6 ms instead of 2.6 (10k points) and answers as fast.
+        dense = cKDTree(frame_points, balanced_tree=False)
         threshold = self.config.robustness.degeneracy_threshold
         degeneracy = Degeneracy.of(source[:: max(1, len(source) // _DEGENERACY_SAMPLE)], dense, 2 * self.voxel_size,
                                    threshold)
@@ -350,7 +352,7 @@ class KissOdometry:
                                          (cloud.points_xyz, times) if bent else None)
         if self._fitted is not None:  # deskewed by its fitted begin and end poses: the map takes it so
             points, frame_points = self._fitted.points, self._fitted.frame_points
-            dense = cKDTree(frame_points)
+            dense = cKDTree(frame_points, balanced_tree=False)
             deskew = True
             self.times.deskewed += 1
             self.times.continuous += 1
