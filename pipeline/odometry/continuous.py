@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import local_surfaces
+from pipeline.geometry import interpolate_pose, local_surfaces
 
 _BINS = 256  # times the rotation is interpolated at (20 degrees over a sweep: 0.08 degrees apart)
 _NEIGHBOURS = 6  # map points a correspondence's plane is fitted to
@@ -42,10 +42,7 @@ class SweepMotion:
 
     def at(self, fraction: float) -> np.ndarray:
         """The pose at ``fraction`` of the sweep."""
-        R, t = self.poses_at(np.array([fraction]))
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R[0], t[0]
-        return T
+        return interpolate_pose(self.begin, self.end, float(np.clip(fraction, 0.0, 1.0)))
 
     def to_map(self, points: np.ndarray, fractions: np.ndarray) -> np.ndarray:
         """``points`` (sensor frame, each at its own time) in the map frame."""
