@@ -1,10 +1,12 @@
-"""The closed-form local surfaces against LAPACK's eigendecomposition."""
+"""The closed-form geometry against the libraries' own: local surfaces against LAPACK's
+eigendecomposition, pose interpolation against scipy's Slerp."""
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
-from pipeline.geometry import local_surfaces
+from pipeline.geometry import interpolate_pose, local_surfaces
 
 
 def _patches(rng: np.random.Generator, count: int, spread: tuple[float, float, float]) -> np.ndarray:
@@ -31,3 +33,19 @@ def test_local_surfaces_equal_eigh_on_planes_and_blobs() -> None:
 def test_local_surfaces_of_identical_points_are_finite() -> None:
     spreads, normals = local_surfaces(np.ones((4, 6, 3)))
     assert np.all(spreads == 0) and np.all(np.isfinite(normals))
+
+
+def test_interpolate_pose_follows_slerp_and_lerp() -> None:
+    rng = np.random.default_rng(5)
+    for angle in (1e-9, 0.3, 3.0):  # nearly none, a usual turn, nearly half a turn
+        T0, T1 = np.eye(4), np.eye(4)
+        T0[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        axis = rng.normal(size=3)
+        T1[:3, :3] = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix() @ T0[:3, :3]
+        T0[:3, 3], T1[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack((T0[:3, :3], T1[:3, :3]))))
+        for fraction in (0.0, 0.25, 0.5, 0.9, 1.0):
+            T = interpolate_pose(T0, T1, fraction)
+            np.testing.assert_allclose(T[:3, :3], slerp(fraction).as_matrix(), atol=1e-12)
+            np.testing.assert_allclose(T[:3, 3], (1 - fraction) * T0[:3, 3] + fraction * T1[:3, 3], atol=1e-12)
+            np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
