@@ -158,12 +158,14 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
             f"with row_step {row_step} need {needed}"
         )
     points = np.ndarray(shape=(height, width), dtype=dtype, buffer=data, strides=(row_step, point_step)).reshape(-1)
-    xyz = _xyz_float64(points, fields, formats[0], data, row_step == width * point_step or height == 1)
-    finite = np.isfinite(xyz @ np.ones(3))  # NaN and Inf survive the sum; cheaper than isfinite().all(1)
+    raw_xyz = _raw_xyz(points, fields, formats[0], data, row_step == width * point_step or height == 1)
+    # NaN and Inf survive the sum (in float64: no finite float32 overflows it), cheaper than isfinite().all(1).
+    finite = np.isfinite(raw_xyz @ np.ones(3))
     dropped = int(len(finite) - np.count_nonzero(finite))
     keep: slice | np.ndarray = slice(None) if dropped == 0 else finite
-    if dropped:
-        xyz = xyz[keep]
+    # Selected before the cast: an organized sweep's no-returns (a sixth of the city's) cost nothing, and
+    # selecting in the log's float32 moves half the bytes (0.9 against 1.9 ms for 64 x 1024 points).
+    xyz = (raw_xyz[keep] if dropped else raw_xyz).astype(np.float64)
 
     times = None
     start_ns = stamp_ns
@@ -195,15 +197,14 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
     )
 
 
-def _xyz_float64(points: np.ndarray, fields: dict[str, Any], x_format: str, data: Any, unpadded: bool) -> np.ndarray:
-    """The (N, 3) float64 coordinates: one strided cast when x, y, z lie side by side (the usual
-    layout), three field copies otherwise."""
+def _raw_xyz(points: np.ndarray, fields: dict[str, Any], x_format: str, data: Any, unpadded: bool) -> np.ndarray:
+    """The (N, 3) coordinates: a strided view of the message in its own type when x, y, z lie side by
+    side (the usual layout), else three field copies into float64."""
     x, y, z = fields["x"], fields["y"], fields["z"]
     size = np.dtype(x_format).itemsize
     if unpadded and x.datatype == y.datatype == z.datatype and y.offset == x.offset + size and z.offset == y.offset + size:
-        side_by_side = np.ndarray(shape=(len(points), 3), dtype=x_format, buffer=data, offset=x.offset,
-                                  strides=(points.strides[0], size))
-        return side_by_side.astype(np.float64)
+        return np.ndarray(shape=(len(points), 3), dtype=x_format, buffer=data, offset=x.offset,
+                          strides=(points.strides[0], size))
     xyz = np.empty((len(points), 3), dtype=np.float64)
     for i, axis in enumerate("xyz"):
         xyz[:, i] = points[axis]
