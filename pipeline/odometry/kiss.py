@@ -166,7 +166,8 @@ _GYRO_GUESSES = ("imu", "wheel_odometry+imu")  # predictions whose rotation the 
 _DEGENERATE_ITERATIONS = 20
 _EMPTY_TIMES = np.zeros(0)
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
-_INFORMATION_SAMPLE = 1000  # points the covariance is computed from (scaled to all of them)
+_INFORMATION_SAMPLE = 1000  # points whose neighbourhoods give the covariance's surface normals
+_INFORMATION_QUERIES = 500  # of those, points the covariance sums over (scaled to all of them)
 _SEARCH_SAMPLE = 500  # points the heading search scores each heading by
 _DEGENERACY_SAMPLE = 500  # points the degeneracy check looks at (the share it measures needs no more)
 _DEGENERACY_MEMORY = 5  # frames whose median least observed share also decides
@@ -175,13 +176,15 @@ _DEGENERACY_MEMORY = 5  # frames whose median least observed share also decides
 def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     """The 6x6 information (per unit residual variance) of aligning ``points`` to surfaces, with
     normals from each point's neighbours: rank-deficient along directions no surface constrains.
-    Computed on an evenly strided subsample and scaled to the full count, to stay cheap."""
-    stride = max(1, len(points) // _INFORMATION_SAMPLE)
-    sample = points[::stride]
-    _, neighbours = cKDTree(sample, balanced_tree=False).query(sample, k=min(8, len(sample)))
+    Summed over an evenly strided subsample and scaled to the full count, to stay cheap: the normals
+    come from the neighbours among up to 2,000 points, the sum from about 500 of them (a sum over all
+    1,800 of a city sweep cost twice as much and moved the simulated park's NEES by nothing measurable)."""
+    sample = points[:: max(1, len(points) // _INFORMATION_SAMPLE)]
+    queries = sample[:: max(1, len(sample) // _INFORMATION_QUERIES)]
+    _, neighbours = cKDTree(sample, balanced_tree=False).query(queries, k=min(8, len(sample)))
     normals = local_surfaces(sample[neighbours])[1]
-    J = np.hstack((normals, np.cross(sample, normals)))  # d(n . (R p + t)) / d(t, rotation)
-    return len(points) / len(sample) * (J.T @ J)
+    J = np.hstack((normals, np.cross(queries, normals)))  # d(n . (R p + t)) / d(t, rotation)
+    return len(points) / len(queries) * (J.T @ J)
 
 
 class KissOdometry:
