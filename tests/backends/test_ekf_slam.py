@@ -129,6 +129,30 @@ def test_joint_innovation_of_one_pairing_is_the_single_one() -> None:
     np.testing.assert_allclose(d2[0], nu1 @ np.linalg.solve(S1, nu1))
 
 
+@pytest.mark.parametrize("first_estimates", [True, False])
+def test_gate_all_equals_each_landmarks_innovation(first_estimates: bool) -> None:
+    """The gate's entry-by-entry S against H P H^T of each landmark, with calibration states in the
+    state and a covariance filled by motion and corrections."""
+    rng = np.random.default_rng(7)
+    ekf = EkfSlam(pose=POSE, pose_covariance=np.diag([0.5, 0.4, 0.1]), first_estimates=first_estimates,
+                  calibration=np.zeros(2), calibration_covariance=np.diag([1e-4, 1e-3]))
+    R = np.array([[0.2, 0.05], [0.05, 0.3]])
+    for _ in range(12):
+        ekf.add_landmark(rng.uniform(-8, 8, 2), R)
+    for step in range(20):
+        u = np.array([0.5, 0.05, 0.1])
+        G, V = compose_jacobians(ekf.pose, u)
+        ekf.predict(compose_motion(ekf.pose, u), G, V, np.diag([0.01, 0.01, 0.003]), rng.normal(size=(3, 2)) * 0.1)
+        j = step % ekf.n_landmarks
+        ekf.update(j, point_landmark.predict(ekf.pose, ekf.landmarks()[j])[0] + rng.normal(size=2) * 0.2, R)
+    z = rng.uniform(-5, 5, 2)
+    d2, log_det = ekf.gate_all(z, R)
+    for j in range(ekf.n_landmarks):
+        nu, S = ekf.innovation(j, z, R)
+        np.testing.assert_allclose(d2[j], nu @ np.linalg.solve(S, nu), rtol=1e-10)
+        np.testing.assert_allclose(log_det[j], np.log(np.linalg.det(S)), rtol=1e-10, atol=1e-12)
+
+
 def run_backend(frames, config: BackendConfig, known: bool) -> EkfSlamBackend:
     backend = EkfSlamBackend(config, known)
     for f in frames:
