@@ -31,10 +31,9 @@ from backends.ekf_slam import EkfSlam, joint_innovation
 from backends.motion_models import (OdometryNoise, compose_jacobians, compose_motion, odometry_control,
                                     odometry_jacobians, wrap_angle)
 from pipeline.errors import BadConfigError
-from pipeline.geometry import planar_from_pose
+from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkObservation, OdometryStep
 
-_PLANAR = np.array([0, 1, 5])  # x, y, yaw rows of a 6x6 control covariance
 _LINEAR_SIGMAS = 3.0  # a bearing update needs the landmark farther than this many standard deviations
 
 
@@ -124,7 +123,7 @@ class EkfSlamBackend:
         if self.config.odometry_bias:  # the step as the estimated heading bias says it was
             u, J_bias = odometry_bias.corrected_step(u, self.filter.calibration)
             walk = odometry_bias.random_walk(u, self.config.odometry_bias_walk)
-        Q = control.covariance[np.ix_(_PLANAR, _PLANAR)] * self.config.control_covariance_scale
+        Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
         if self._odometry_noise is not None:  # the odometry motion model's noise, mapped to (dx, dy, dtheta)
             delta = odometry_control(np.zeros(3), u)
             _, V_delta = odometry_jacobians(np.zeros(3), delta)

@@ -19,10 +19,9 @@ from backends.config import BackendConfig
 from backends.ekf_backend import PoseRecord, _consistency
 from backends.motion_models import compose_jacobians, compose_motion, wrap_angle
 from pipeline.errors import BadConfigError
-from pipeline.geometry import planar_from_pose
+from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkObservation, OdometryStep
 
-_PLANAR = np.array([0, 1, 5])
 
 
 def read_landmark_map(path: Path) -> list[dict]:
@@ -61,7 +60,7 @@ class EkfLocalizationBackend:
     def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
                 scanned: bool = True, truth: np.ndarray | None = None) -> None:
         u = planar_from_pose(control.T_delta)
-        Q = control.covariance[np.ix_(_PLANAR, _PLANAR)] * self.config.control_covariance_scale
+        Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
         G, V = compose_jacobians(self.x, u)
         self.x = compose_motion(self.x, u)
         self.P = G @ self.P @ G.T + V @ Q @ V.T

@@ -22,10 +22,9 @@ from backends.ekf_backend import PoseRecord
 from backends.bearing import bearing_range_covariance
 from backends.motion_models import compose_motion
 from pipeline.errors import BadConfigError
-from pipeline.geometry import planar_from_pose
+from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkObservation, OdometryStep
 
-_PLANAR = np.array([0, 1, 5])
 _PRIOR_SIGMA = 1e-6
 X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
 
@@ -60,7 +59,7 @@ class GraphSlamBackend:
             factors.add(gtsam.PriorFactorPose2(X(0), gtsam.Pose2(0, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, _PRIOR_SIGMA)))
         else:
             u = planar_from_pose(control.T_delta)
-            Q = control.covariance[np.ix_(_PLANAR, _PLANAR)] * self.config.control_covariance_scale
+            Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
             factors.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(*u), gtsam.noiseModel.Gaussian.Covariance(Q)))
             pose = compose_motion(self._last_pose, u)
         values.insert(X(k), gtsam.Pose2(*pose))

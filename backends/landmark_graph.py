@@ -17,10 +17,9 @@ import numpy as np
 
 from backends.bearing import bearing_range_covariance
 from backends.motion_models import compose_motion
-from pipeline.geometry import planar_from_pose
+from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkFrame
 
-_PLANAR = np.array([0, 1, 5])
 _PRIOR_SIGMA = 1e-6  # the first pose is the origin, as the filters start
 
 
@@ -53,7 +52,7 @@ def solve_landmark_log(frames: Iterable[LandmarkFrame], initial_poses: np.ndarra
         i = frame.index
         if i > 0:
             u = planar_from_pose(frame.control.T_delta)
-            Q = frame.control.covariance[np.ix_(_PLANAR, _PLANAR)]
+            Q = planar_covariance(frame.control.covariance)
             graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(*u), gtsam.noiseModel.Gaussian.Covariance(Q)))
             pose = compose_motion(pose, u)
         initial.insert(X(i), gtsam.Pose2(*(pose if initial_poses is None else initial_poses[i])))

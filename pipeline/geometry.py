@@ -30,6 +30,14 @@ def planar_from_pose(T: np.ndarray) -> np.ndarray:
     return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
 
 
+_PLANAR_ROWS, _PLANAR_COLUMNS = np.array([[0], [1], [5]]), np.array([0, 1, 5])  # x, y, yaw of (x y z roll pitch yaw)
+
+
+def planar_covariance(covariance: np.ndarray) -> np.ndarray:
+    """The (x, y, yaw) 3x3 block of a 6x6 (x, y, z, roll, pitch, yaw) covariance."""
+    return covariance[_PLANAR_ROWS, _PLANAR_COLUMNS]
+
+
 def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
     """The w, x, y, z unit quaternion of a rotation matrix (or of each of (N, 3, 3)), with w >= 0."""
     q = Rotation.from_matrix(R).as_quat(scalar_first=True)
