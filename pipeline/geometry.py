@@ -92,9 +92,11 @@ def local_surfaces(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     batched eigh calls LAPACK once per matrix: on a frame's few thousand neighbourhoods this is
     several times faster. Accurate to ~1e-15 of the largest spread.
     """
-    x, y, z = np.moveaxis(neighbourhoods - neighbourhoods.mean(axis=1, keepdims=True), 2, 0)
-    xx, yy, zz = (x * x).sum(1), (y * y).sum(1), (z * z).sum(1)
-    xy, xz, yz = (x * y).sum(1), (x * z).sum(1), (y * z).sum(1)
+    # einsum's sums over the neighbours: numpy's mean and sum over a middle axis took 2.5x as long.
+    centroids = np.einsum("nkj->nj", neighbourhoods) / neighbourhoods.shape[1]
+    x, y, z = np.moveaxis(neighbourhoods - centroids[:, None, :], 2, 0)
+    xx, yy, zz = (np.einsum("nk,nk->n", a, a) for a in (x, y, z))
+    xy, xz, yz = np.einsum("nk,nk->n", x, y), np.einsum("nk,nk->n", x, z), np.einsum("nk,nk->n", y, z)
     q = (xx + yy + zz) / 3.0
     a, b, c = xx - q, yy - q, zz - q
     p = np.sqrt((a * a + b * b + c * c + 2 * (xy * xy + xz * xz + yz * yz)) / 6.0)
@@ -104,9 +106,13 @@ def local_surfaces(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     largest = q + 2 * p * np.cos(phi)
     smallest = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
     spreads = np.column_stack((smallest, 3 * q - largest - smallest, largest))
-    rows = np.stack((np.column_stack((xx - smallest, xy, xz)), np.column_stack((xy, yy - smallest, yz)),
-                     np.column_stack((xz, yz, zz - smallest))))
-    candidates = np.stack((np.cross(rows[0], rows[1]), np.cross(rows[0], rows[2]), np.cross(rows[1], rows[2])), axis=1)
+    # The rows of scatter - smallest * I are (u, xy, xz), (xy, v, yz), (xz, yz, w); their pairwise cross
+    # products, written out (np.cross on (N, 3) rows cost as much as the rest of this function).
+    u, v, w = xx - smallest, yy - smallest, zz - smallest
+    candidates = np.stack((
+        np.column_stack((xy * yz - xz * v, xz * xy - u * yz, u * v - xy * xy)),
+        np.column_stack((xy * w - xz * yz, xz * xz - u * w, u * yz - xy * xz)),
+        np.column_stack((v * w - yz * yz, yz * xz - xy * w, xy * yz - v * xz))), axis=1)
     lengths = np.einsum("nci,nci->nc", candidates, candidates)
     best = np.argmax(lengths, axis=1)
     index = np.arange(len(xx))
