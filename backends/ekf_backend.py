@@ -138,7 +138,9 @@ class EkfSlamBackend:
         N = self.filter.n_landmarks
         d2 = np.empty((len(observations), N))
         log_det = np.empty((len(observations), N))
-        signatures = self._signatures()  # once per frame, for every observation's gate
+        # Once per frame, for every observation's gate; not at all when no observation has a signature.
+        signed = self.config.use_signature and any(o.signature is not None for o in observations)
+        signatures = self._signatures() if signed else (np.empty(0), np.empty(0))
         for i, obs in enumerate(observations):
             d2[i], log_det[i] = self.filter.gate_all(obs.z, obs.R)
             self._add_signature_distance(obs, d2[i], signatures)
