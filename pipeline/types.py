@@ -41,8 +41,9 @@ def check_pose(owner: str, name: str, value: Any) -> np.ndarray:
     T = _as_array(owner, name, value, np.float64, (4, 4))
     if not np.isfinite(T.sum()):  # one reduction: NaN or Inf anywhere makes the sum non-finite
         raise BadDataError(f"{owner}.{name}: pose has NaN or Inf entries")
-    if abs(T[3, 0]) + abs(T[3, 1]) + abs(T[3, 2]) + abs(T[3, 3] - 1.0) > 1e-8:
-        raise BadDataError(f"{owner}.{name}: last row must be [0 0 0 1], got {T[3].tolist()}")
+    last = T[3].tolist()  # Python floats: four numpy scalar reads cost more than the conversion
+    if abs(last[0]) + abs(last[1]) + abs(last[2]) + abs(last[3] - 1.0) > 1e-8:
+        raise BadDataError(f"{owner}.{name}: last row must be [0 0 0 1], got {last}")
     return T
 
 

@@ -10,6 +10,7 @@ applied there). Read line by line; a malformed line is an error naming the file 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -107,7 +108,7 @@ class LandmarkLogSource:
             values = [float(p) for p in parts[1:]]
         except ValueError as exc:
             raise BadLogError(f"{self.path}:{number}: {keyword}: {exc}") from exc
-        if not np.all(np.isfinite(values)):
+        if not all(map(math.isfinite, values)):
             raise BadLogError(f"{self.path}:{number}: {keyword} has NaN or Inf values")
         return values
 
