@@ -23,7 +23,6 @@ from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkObservation, OdometryStep
 
 
-
 def read_landmark_map(path: Path) -> list[dict]:
     """The landmarks of a run's ``landmarks.json`` (errors name the file and what is wrong)."""
     try:

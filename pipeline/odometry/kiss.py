@@ -177,8 +177,8 @@ def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     """The 6x6 information (per unit residual variance) of aligning ``points`` to surfaces, with
     normals from each point's neighbours: rank-deficient along directions no surface constrains.
     Summed over an evenly strided subsample and scaled to the full count, to stay cheap: the normals
-    come from the neighbours among up to 2,000 points, the sum from about 500 of them (a sum over all
-    1,800 of a city sweep cost twice as much and moved the simulated park's NEES by nothing measurable)."""
+    come from the neighbours among up to 2,000 points, the sum from about 500 of them (summing over all
+    of them cost twice as much and moved the simulated park's NEES by nothing measurable)."""
     sample = points[:: max(1, len(points) // _INFORMATION_SAMPLE)]
     queries = sample[:: max(1, len(sample) // _INFORMATION_QUERIES)]
     _, neighbours = cKDTree(sample, balanced_tree=False).query(queries, k=min(8, len(sample)))
