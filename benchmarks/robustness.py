@@ -1,4 +1,5 @@
-"""What holding track costs, and what it buys: failure detection and degeneracy checks per frame, one
+"""What holding track costs, and what it buys: failure detection and degeneracy checks per frame (with
+the other work slamkit adds to KISS-ICP's: the step covariance, the heading search, the report), one
 recovery, and (``--accuracy``) slamkit next to plain KISS-ICP where KISS-ICP loses track.
 
 Cost: slamkit's odometry over a simulated city drive (64 x 1024 sweeps, ``--duration`` s), each part
@@ -64,6 +65,10 @@ def detection_cost(duration: float) -> float:
     detector.remember = _timed(totals, "failure checks", detector.remember)
     health.Degeneracy.of = _timed(totals, "degeneracy", health.Degeneracy.of)
     kiss.cKDTree = _timed(totals, "k-d trees", kiss.cKDTree)  # the sweep's, shared by both checks (and the covariance's)
+    # Its own k-d tree is counted in both rows.
+    kiss.point_to_plane_information = _timed(totals, "step covariance", kiss.point_to_plane_information)
+    odometry._searched_prediction = _timed(totals, "heading search", odometry._searched_prediction)
+    odometry._report = _timed(totals, "step report", odometry._report)
     start = time.perf_counter()
     for frame in frames:
         odometry.step(frame)
@@ -71,7 +76,8 @@ def detection_cost(duration: float) -> float:
     n = len(frames)
     print(f"{n} sweeps of 64 x 1024 (city, {duration:.0f} s): {1000 * total / n:.1f} ms per frame in all")
     base = totals["registration"]
-    for name in ("registration", "failure checks", "degeneracy", "k-d trees"):
+    for name in ("registration", "failure checks", "degeneracy", "k-d trees", "step covariance", "heading search",
+                 "step report"):
         print(f"  {name:15s} {1000 * totals[name] / n:6.1f} ms per frame   ratio to KISS-ICP's registration "
               f"{totals[name] / base:.2f}")
     print(f"  lost frames {len(odometry.robustness.lost)}, recovered {len(odometry.robustness.recovered)}, "
