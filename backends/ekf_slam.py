@@ -18,7 +18,6 @@ exactly zero, and a scalar Kalman filter per landmark is the same estimate.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 from backends import bearing, point_landmark
 from backends.motion_models import wrap_angle
@@ -207,17 +206,24 @@ class EkfSlam:
         PHt = P[:, :3] @ H_x.T + P[:, k:k + 2] @ H_m.T  # n x m, the only columns of P the update needs
         S = H_x @ PHt[:3] + H_m @ PHt[k:k + 2] + R
         S = 0.5 * (S + S.T)
-        factor = cho_factor(S, lower=True)
-        if np.isfinite(gate) and float(nu @ cho_solve(factor, nu)) > gate:
+        # numpy's Cholesky and inverse of the m x m S: scipy's cho_factor and cho_solve cost three times
+        # as much in argument checks at this size. cholesky raises LinAlgError if S is not positive definite.
+        L, S_inv = np.linalg.cholesky(S), np.linalg.inv(S)
+        if np.isfinite(gate) and float(nu @ S_inv @ nu) > gate:
             return None
-        K = cho_solve(factor, PHt.T).T
+        K = PHt @ S_inv
         x += K @ nu
         x[2] = wrap_angle(x[2])
         # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only the n x m blocks P H^T
         # and K appear: P - K (PH^T)^T - (PH^T) K^T + (K L)(K L)^T with S = L L^T, applied as one
         # product of n x 3m blocks into a kept buffer (a fresh n x n temporary costs page faults).
-        KL = K @ np.tril(factor[0])
-        np.matmul(np.hstack((KL, -K, -PHt)), np.hstack((KL, PHt, K)).T, out=self._scratch)
+        m = len(nu)
+        left, right = np.empty((len(x), 3 * m)), np.empty((len(x), 3 * m))  # [KL, -K, -PH^T], [KL, PH^T, K]
+        left[:, :m] = right[:, :m] = K @ L
+        np.negative(K, out=left[:, m:2 * m])
+        np.negative(PHt, out=left[:, 2 * m:])
+        right[:, m:2 * m], right[:, 2 * m:] = PHt, K
+        np.matmul(left, right.T, out=self._scratch)
         P += self._scratch
         self._updates += 1
         if self._updates % _SYMMETRIZE_EVERY == 0:
