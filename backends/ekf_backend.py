@@ -332,9 +332,10 @@ class EkfSlamBackend:
         N = self.filter.n_landmarks
         if N == 0:
             return
-        z, _, _ = point_landmark.predict_many(self.filter.pose, self.filter.landmarks())
-        in_view = (np.hypot(z[:, 0], z[:, 1]) < self.config.view_range_m) & (
-            np.abs(np.arctan2(z[:, 1], z[:, 0])) < np.radians(self.config.view_fov_deg) / 2)
+        means = self.filter.x[self.filter.base:self.filter.base + 2 * N]
+        zx, zy = point_landmark.observe_many(self.filter.x[:3], means[0::2], means[1::2])
+        in_view = (np.hypot(zx, zy) < self.config.view_range_m) & (
+            np.abs(np.arctan2(zy, zx)) < np.radians(self.config.view_fov_deg) / 2)
         doomed = []
         for j in np.flatnonzero(in_view):
             if j in seen:

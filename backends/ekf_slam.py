@@ -160,7 +160,7 @@ class EkfSlam:
         if N == 0:
             return np.empty(0), np.empty(0)
         b, n, P = self.base, self._landmarks_end, self._P
-        h = point_landmark.predict_many(self._x[:3], self._x[b:n].reshape(-1, 2))[0]
+        h1, h2 = point_landmark.observe_many(self._x[:3], self._x[b:n:2], self._x[b + 1:n:2])
         pose, landmarks = (self._pose_prior, self._first[b:n]) if self.first_estimates else (self._x[:3], self._x[b:n])
         c, s = np.cos(pose[2]), np.sin(pose[2])
         dx, dy = landmarks[0::2] - pose[0], landmarks[1::2] - pose[1]
@@ -178,7 +178,7 @@ class EkfSlam:
         S11 = cc * d11 + 2 * cs * d12 + ss * d22 + 2 * f1 * a + t * a * a + R[0, 0]
         S22 = ss * d11 - 2 * cs * d12 + cc * d22 + 2 * f2 * e + t * e * e + R[1, 1]
         S12 = cs * (d22 - d11) + (cc - ss) * d12 + f1 * e + f2 * a + t * a * e + R[0, 1]
-        nu1, nu2 = z[0] - h[:, 0], z[1] - h[:, 1]
+        nu1, nu2 = z[0] - h1, z[1] - h2
         det = S11 * S22 - S12 * S12
         return (S22 * nu1 * nu1 - 2 * S12 * nu1 * nu2 + S11 * nu2 * nu2) / det, np.log(det)
 

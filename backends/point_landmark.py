@@ -22,15 +22,12 @@ def predict(pose: np.ndarray, landmark: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.array([zx, zy]), H_x, H_m
 
 
-def predict_many(pose: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """h, H_x (N, 2, 3) and the shared H_m (2, 2) for N landmarks at once (association's gate)."""
+def observe_many(pose: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """h for N landmarks at (xs, ys) at once, as its two coordinates (N,) and (N,): the association's
+    gate and the probation's view test need no Jacobians (the gate writes S out itself)."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = landmarks - pose[:2]
-    z = np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]))
-    H_x = np.empty((len(landmarks), 2, 3))
-    H_x[:, 0, 0], H_x[:, 0, 1], H_x[:, 0, 2] = -c, -s, z[:, 1]
-    H_x[:, 1, 0], H_x[:, 1, 1], H_x[:, 1, 2] = s, -c, -z[:, 0]
-    return z, H_x, np.array([[c, s], [-s, c]])
+    dx, dy = xs - pose[0], ys - pose[1]
+    return c * dx + s * dy, -s * dx + c * dy
 
 
 def inverse(pose: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

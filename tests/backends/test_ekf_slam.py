@@ -30,10 +30,9 @@ def test_point_landmark_jacobians_match_finite_differences() -> None:
     np.testing.assert_allclose(m, LANDMARK, atol=1e-12)  # the inverse model inverts the model
     np.testing.assert_allclose(G_x, plain_numeric(lambda p: point_landmark.inverse(p, z)[0], POSE), atol=1e-7)
     np.testing.assert_allclose(G_z, plain_numeric(lambda zz: point_landmark.inverse(POSE, zz)[0], z), atol=1e-7)
-    zs, H_xs, H_ms = point_landmark.predict_many(POSE, np.stack((LANDMARK, LANDMARK + 1)))
-    np.testing.assert_allclose(zs[0], z)
-    np.testing.assert_allclose(H_xs[0], H_x)
-    np.testing.assert_allclose(H_ms, H_m)
+    zx, zy = point_landmark.observe_many(POSE, np.array([LANDMARK[0], LANDMARK[0] + 1]), np.array([LANDMARK[1], LANDMARK[1] + 1]))
+    np.testing.assert_allclose([zx[0], zy[0]], z)
+    np.testing.assert_allclose([zx[1], zy[1]], point_landmark.predict(POSE, LANDMARK + 1)[0])
 
 
 def test_compose_jacobians_match_finite_differences() -> None:
