@@ -23,6 +23,8 @@ def _as_array(owner: str, name: str, value: Any, dtype: Any, shape: tuple[int | 
         array = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
         raise BadDataError(f"{owner}.{name}: cannot be read as {np.dtype(dtype).name}: {exc}") from exc
+    if array.shape == shape:  # the usual case, decided without the loop below (a step builds five of these)
+        return array
     if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
         wanted = "x".join("N" if s is None else str(s) for s in shape)
         raise BadDataError(f"{owner}.{name}: expected shape ({wanted}), got {array.shape}")
