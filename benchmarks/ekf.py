@@ -4,7 +4,7 @@ The baseline is the same correction written as the textbooks write it, in the sa
 full 2 x (2N+3) Jacobian H, K = P H^T (H P H^T + R)^-1 with full products, and the Joseph form
 (I - KH) P (I - KH)^T + K R K^T with n x n matrices, O(n^3). slamkit's update reads the pose and
 landmark columns only (O(n^2)). Targets: Victoria Park (read + filter) at most 2 s.
-Run: ``.venv/bin/python benchmarks/ekf.py [--sizes 100 1000 5000]``.
+Run: ``.venv/bin/python benchmarks/ekf.py [--sizes 100 1000 5000] [--repeat 3]``.
 """
 
 from __future__ import annotations
@@ -81,12 +81,20 @@ def time_per_update(landmarks: int, repeats: int, dense: bool) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
+    parser.add_argument("--repeat", type=int, default=3, help="Victoria Park runs of each kind; the fastest counts")
     args = parser.parse_args()
     if VICTORIA.is_file():
-        for association in ("known", "unknown"):
-            seconds, metrics = victoria_park_seconds(VICTORIA, association)
+        best: dict[str, float] = {}
+        landmarks: dict[str, int] = {}
+        for _ in range(args.repeat):  # interleaved, best of each: the machines are shared and noisy
+            for association in ("known", "unknown"):
+                seconds, metrics = victoria_park_seconds(VICTORIA, association)
+                best[association] = min(best.get(association, np.inf), seconds)
+                landmarks[association] = metrics["landmarks"]
+        for association, seconds in best.items():
             print(f"Victoria Park, {association} correspondence: {seconds:.2f} s for 6969 frames "
-                  f"({metrics['landmarks']} landmarks); target at most 2 s: {'met' if seconds <= 2 else 'missed'}")
+                  f"({landmarks[association]} landmarks), fastest of {args.repeat}; target at most 2 s: "
+                  f"{'met' if seconds <= 2 else 'missed'}")
     else:
         print(f"Victoria Park skipped: {VICTORIA} is absent")
     print(f"{'N':>6} {'slamkit (ms)':>13} {'textbook dense (ms)':>20} {'speed-up':>9}")
