@@ -52,6 +52,8 @@ def maximum_likelihood(d2: np.ndarray, log_det: np.ndarray, gate: float, new_thr
             result[i] = j
             taken_obs.add(i)
             taken_lm.add(j)
+            if len(taken_obs) == M:  # every observation paired: the rest of the order changes nothing
+                break
     for i in range(M):
         if result[i] == DISCARD:
             result[i] = unpaired_decision(d2[i], new_threshold)
