@@ -161,10 +161,11 @@ class EkfSlam:
             return np.empty(0), np.empty(0)
         b, n, P = self.base, self._landmarks_end, self._P
         h1, h2 = point_landmark.observe_many(self._x[:3], self._x[b:n:2], self._x[b + 1:n:2])
-        pose, landmarks = (self._pose_prior, self._first[b:n]) if self.first_estimates else (self._x[:3], self._x[b:n])
+        pose = self._pose_prior if self.first_estimates else self._x[:3]
+        lin_x, lin_y = point_landmark.observe_many(pose, self._first[b:n:2], self._first[b + 1:n:2]) \
+            if self.first_estimates else (h1, h2)
+        a, e = lin_y, -lin_x  # h' = d h / d theta = (z_y, -z_x) at the linearization point
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        dx, dy = landmarks[0::2] - pose[0], landmarks[1::2] - pose[1]
-        a, e = -s * dx + c * dy, -(c * dx + s * dy)  # h' = d h / d theta = (z_y, -z_x) at the linearization point
         diagonal, above = np.diagonal(P)[b:n], np.diagonal(P, 1)[b:n]
         cross = P[:3, b:n]  # pose rows against the landmark columns (x, y interleaved)
         # D = cov(m - p): P_mm - P_pm - P_pm^T + P_pp.
