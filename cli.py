@@ -82,9 +82,9 @@ def _progress_seconds(total_s: float) -> Iterator[Callable[[float], None]]:
 
 
 def _config(config: Path | None, overrides: list[str] | None, topic: str | None = None,
-            skip_corrupt: bool = False) -> SlamkitConfig:
-    """The run config from a file and overrides, then the shortcuts --topic and --skip-corrupt."""
-    cfg = load_config(config, overrides)
+            skip_corrupt: bool = False, backend: str | None = None) -> SlamkitConfig:
+    """The run config from a file and overrides, then the shortcuts --backend, --topic and --skip-corrupt."""
+    cfg = load_config(config, overrides, backend=backend)
     if topic is not None:
         cfg.source.primary_topic = topic
     if skip_corrupt:
@@ -155,11 +155,12 @@ def info(
 @app.command("config")
 def show_config(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of commented YAML")] = False,
+    backend: Annotated[str | None, typer.Option("--backend", help="Show this estimator's keys: none, ekf or graph")] = None,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
     """Print the config (the defaults, or a file with overrides applied) with each key's description."""
-    cfg = _config(config, overrides)
+    cfg = _config(config, overrides, backend=backend)
     if as_json:
         console.print_json(cfg.model_dump_json())
     else:
@@ -168,39 +169,25 @@ def show_config(
 
 @app.command("run")
 def run_log(
-    log: Annotated[Path, typer.Argument(help="MCAP or CARMEN log")],
-    backend: Annotated[str, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph")] = "none",
+    log: Annotated[Path, typer.Argument(help="MCAP, CARMEN or landmark log")],
+    backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph "
+                                                "(sets backend.kind; default none)")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,
     skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
-    """Run the pipeline over a log (MCAP or CARMEN) and write a run folder (runs/<log>-<time>/, runs/latest)."""
+    """Run the pipeline over a log and write a run folder (runs/<log>-<time>/, runs/latest)."""
     from pipeline.report import metric_rows
     from pipeline.runner import run
 
-    cfg = _config(config, overrides, topic, skip_corrupt)
-    result = run(log, cfg, backend, out, progress=lambda frames, total: _progress(frames, total, "odometry"))
+    cfg = _config(config, overrides, topic, skip_corrupt, backend)
+    result = run(log, cfg, out, progress=lambda frames, total: _progress(frames, total, "odometry"))
     m = result.metrics
-    summary = f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s)"
-    if "distance_m" in m:
-        summary += f", {m['distance_m']:.1f} m"
-    if "drift_percent" in m:
-        summary += f"; against ground truth: final error {m['final_error_m']:.3f} m ({m['drift_percent']:.2f}% of the path)"
-    if "kitti_drift_percent" in m:
-        summary += f", KITTI drift {m['kitti_drift_percent']:.2f}% over {m['kitti_segments']} segments"
-    console.print(summary, highlight=False)
-    robust = m.get("robustness", {})
-    if robust.get("lost_frames") or robust.get("recovered_frames"):
-        lost = robust["lost_frame_indices"]
-        reasons = ", ".join(f"{reason} {count}" for reason, count in robust["lost_reasons"].items())
-        console.print(f"[yellow]odometry judged {len(lost) + robust['recovered_frames']} frames lost[/] ({reasons}): "
-                      f"{robust['recovered_frames']} recovered by global registration, {len(lost)} not"
-                      + (f" (frames {', '.join(map(str, lost[:20]))}{', ...' if len(lost) > 20 else ''})" if lost else ""),
-                      highlight=False)
-    if "estimator" in m:
-        console.print(_estimator_summary(m["estimator"]), highlight=False)
+    console.print(f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s), "
+                  f"backend {m['backend']}", highlight=False)
+    _print_lost_frames(m["odometry"].get("robustness", {}))
     table = Table("figure", "value", title="run figures (report.md)", title_justify="left")
     for label, value in metric_rows(m):
         table.add_row(escape(label), value)
@@ -211,36 +198,15 @@ def run_log(
         raise typer.Exit(130 if result.interrupted.startswith("interrupted") else 1)
 
 
-def _estimator_summary(e: dict) -> str:
-    """One line on the estimator: map size, association quality, consistency."""
-    if e.get("mode") == "graph" and "loop_closures" in e:
-        text = (f"graph SLAM (iSAM2, loop closure): {e['poses']} poses, {e['loop_closures']} loop closures "
-                f"({e['loop_candidates_tested']} candidates verified by ICP), final cost {e['final_cost']:.2f}")
-        if "position_rmse_m" in e:
-            text += (f"; position RMSE {e['position_rmse_m']:.3f} m against {e['odometry_position_rmse_m']:.3f} m "
-                     "for odometry alone")
-        return text
-    if e.get("mode") == "graph":
-        return (f"graph SLAM (iSAM2, known correspondence): {e['landmarks']} landmarks, {e['factors']} factors, final cost "
-                f"{e['final_cost']:.2f}; {e['isam2_ms_per_step_mean']:.2f} ms per step (max {e['isam2_ms_per_step_max']:.1f})")
-    if e.get("mode") == "localization":
-        text = (f"EKF localization ({e['association']} correspondence) on a map of {e['map_landmarks']} landmarks: "
-                f"{e['corrections']} corrections, {e['rejected_observations']} observations unmatched")
-    else:
-        text = f"EKF-SLAM ({e['association']} correspondence): {e['landmarks']} landmarks ({e['confirmed_landmarks']} confirmed)"
-    if "association_precision" in e:
-        text += (f"; association precision {e['association_precision']:.3f}, recall {e['association_recall']:.3f} "
-                 f"against the log's ids ({e['true_landmarks']} landmarks)")
-    if "nees_mean" in e:
-        text += f"; NEES mean {e['nees_mean']:.2f} (dof 3), {100 * e['nees_in_95_band']:.0f}% of frames in the 95% band"
-    if "nis_mean" in e:
-        text += f"; NIS mean {e['nis_mean']:.2f} (dof {e.get('nis_dof', 2)})"
-    if "odometry_bias_rad_per_m" in e:
-        text += (f"; odometry heading bias {e['odometry_bias_rad_per_m']:.5f} +/- {e['odometry_bias_rad_per_m_sigma']:.5f} "
-                 f"rad/m, turn scale {e['odometry_turn_scale']:+.4f} +/- {e['odometry_turn_scale_sigma']:.4f}")
-    if "position_rmse_m" in e:
-        text += f"; position RMSE {e['position_rmse_m']:.3f} m"
-    return text
+def _print_lost_frames(robust: dict) -> None:
+    """A warning line when the odometry judged frames lost: how many it recovered, which it did not."""
+    if not (robust.get("lost_frames") or robust.get("recovered_frames")):
+        return
+    lost = robust["lost_frame_indices"]
+    reasons = ", ".join(f"{reason} {count}" for reason, count in robust["lost_reasons"].items())
+    shown = f" (frames {', '.join(map(str, lost[:20]))}{', ...' if len(lost) > 20 else ''})" if lost else ""
+    console.print(f"[yellow]odometry judged {len(lost) + robust['recovered_frames']} frames lost[/] ({reasons}): "
+                  f"{robust['recovered_frames']} recovered by global registration, {len(lost)} not{shown}", highlight=False)
 
 
 @app.command("features")
@@ -440,7 +406,8 @@ def main() -> None:
     """Entry point of the console script."""
     debug = "--debug" in sys.argv
     try:
-        app(standalone_mode=False, prog_name="slamkit")
+        code = app(standalone_mode=False, prog_name="slamkit")  # click returns a typer.Exit's code here
+        sys.exit(code if isinstance(code, int) else 0)
     except SlamkitError as exc:
         err.print(f"[red]error:[/] {exc}", highlight=False)
         sys.exit(exc.exit_code)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backends.motion_models import wrap_angle
+from pipeline.geometry import wrap_angle
 
 
 def predict(pose: np.ndarray, landmark: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

@@ -9,7 +9,6 @@ with it (Mahalanobis gate), it joins the map; if none comes within ``max_age`` f
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,7 +20,7 @@ class Candidate:
     covariance: np.ndarray
     hits: int
     last_frame: int
-    true_ids: Counter = field(default_factory=Counter)  # the hidden ids of its observations (scoring)
+    refs: list[tuple[int, int]] = field(default_factory=list)  # (frame, observation) of each sighting, oldest first
 
 
 class CandidateBuffer:
@@ -31,8 +30,10 @@ class CandidateBuffer:
         self.gate, self.needed, self.max_age = gate, needed, max_age
         self.items: list[Candidate] = []
 
-    def offer(self, frame: int, mean: np.ndarray, covariance: np.ndarray, true_id: int | None) -> Candidate | None:
-        """Add a world-frame sighting; returns the candidate (taken out of the buffer) once it has enough."""
+    def offer(self, ref: tuple[int, int], mean: np.ndarray, covariance: np.ndarray) -> Candidate | None:
+        """Add a world-frame sighting (``ref``: its frame and index there); returns the candidate (taken
+        out of the buffer) once it has enough."""
+        frame = ref[0]
         best, best_d2 = None, self.gate
         for candidate in self.items:
             d = mean - candidate.mean
@@ -48,8 +49,7 @@ class CandidateBuffer:
             best.mean = best.covariance @ (info_a @ best.mean + info_b @ mean)
         best.hits += 1
         best.last_frame = frame
-        if true_id is not None:
-            best.true_ids[true_id] += 1
+        best.refs.append(ref)
         if best.hits >= self.needed:
             self.items.remove(best)
             return best

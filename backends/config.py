@@ -1,10 +1,21 @@
-"""The estimator's config: association, landmark probation and where landmarks are expected."""
+"""The estimators' configs: one model per backend, told apart by ``kind`` (``--backend`` sets it).
+
+Fields whose best value depends on the sensor (a spinning LiDAR sees all around; KISS-ICP's steps
+are correlated) default to None and are filled in once by ``pipeline.config.resolve``, so the
+run folder's ``config.yaml`` holds the values that ran.
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
+
+
+_CONTROL_SCALE = ("Multiply every control covariance by this (logs that understate their odometry noise); None: 1, "
+                  "or 3 for LiDAR odometry, whose steps' errors are correlated (docs/backends.md)")
+_OBSERVATION_SCALE = "Multiply every observation covariance R by this (logs that misstate their sensor noise)"
+_ASSOCIATION = "Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)"
 
 
 class LoopClosureConfig(BaseModel):
@@ -25,6 +36,13 @@ class LoopClosureConfig(BaseModel):
     landmark_gate_m: float = Field(1.0, gt=0, description="An observation joins the nearest mapped pole within this")
     landmark_min_sightings: int = Field(3, ge=1, description="Sightings before a pole joins the graph (probation)")
     landmark_height_sigma_m: float = Field(0.5, gt=0, description="Standard deviation of a pole foot's height")
+    landmark_radius_tolerance_m: float = Field(
+        0.15, ge=0, description="An observation joins a mapped pole only if their radii differ by at most this plus "
+        "landmark_radius_sigmas of the observed radius's standard deviation")
+    landmark_radius_sigmas: float = Field(3.0, ge=0, description="See landmark_radius_tolerance_m")
+    landmark_huber_width: float = Field(
+        1.345, gt=0, description="Width (in sigmas) of the Huber kernel on landmark factors: 1.345 keeps 95% of the "
+        "least-squares efficiency on Gaussian residuals")
     max_verified: int = Field(3, ge=1, description="Most candidates verified by ICP per keyframe (the best descriptors first)")
     search_radius_m: float = Field(8.0, ge=0, description="Old keyframes this near the current estimate are candidates too")
     max_drift_fraction: float = Field(
@@ -39,18 +57,15 @@ class LoopClosureConfig(BaseModel):
     kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
 
 
-class BackendConfig(BaseModel):
-    """EKF-SLAM options (``--set backend.KEY=VALUE``)."""
+class EkfConfig(BaseModel):
+    """EKF-SLAM and EKF localization (``--backend ekf``, ``--set backend.KEY=VALUE``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig,
-                                    description="Loop closure of LiDAR logs (--backend graph)")
+    kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf or graph (--backend)")
     map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping (EKF localization)")
-    control_covariance_scale: float = Field(
-        1.0, gt=0, description="Multiply every control covariance by this (logs that understate their odometry noise)")
-    observation_covariance_scale: float = Field(
-        1.0, gt=0, description="Multiply every observation covariance R by this (logs that misstate their sensor noise)")
+    control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
+    observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
     odometry_alphas: tuple[float, float, float, float] = Field(
         (0.0, 0.0, 0.0, 0.0), description="Odometry motion model noise alpha1..alpha4 added to each control's covariance "
         "(rotation noise from rotation, from translation; translation noise from translation, from rotation)")
@@ -62,8 +77,7 @@ class BackendConfig(BaseModel):
     odometry_bias_walk: tuple[float, float] = Field(
         (1e-5, 1e-4), description="Random walk of the heading bias per square-root metre driven (the same two units)")
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays consistent")
-    association: Literal["auto", "known", "unknown"] = Field(
-        "auto", description="Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)")
+    association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
     known_gate_probability: float | None = Field(
         None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "
         "landmark as a wrong id (off by default: after a long loop true revisits reach D^2 of 80)")
@@ -80,8 +94,12 @@ class BackendConfig(BaseModel):
     existence_miss: float = Field(0.35, ge=0, description="Existence log-odds taken per scan where the landmark was expected in view but not seen")
     existence_max: float = Field(4.0, gt=0, description="Cap on the existence log-odds (so a landmark that vanishes is removed in time)")
     existence_remove: float = Field(-1.0, description="A landmark whose existence log-odds falls below this is removed")
-    view_range_m: float = Field(15.0, gt=0, description="Landmarks nearer than this (and inside the field of view) are expected to be seen")
-    view_fov_deg: float = Field(160.0, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected to be seen")
+    view_range_m: float | None = Field(
+        None, gt=0, description="Landmarks nearer than this (and inside the field of view) are expected to be seen; None: "
+        "15 m, or for a spinning LiDAR 0.8 of the pole extractor's range")
+    view_fov_deg: float | None = Field(
+        None, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected to be seen; None: 160 "
+        "degrees, or 360 for a spinning LiDAR")
     use_signature: bool = Field(True, description="Use observation signatures (e.g. trunk radius) in association when they are given")
     bearing_only: bool = Field(
         False, description="EKF: use only each observation's bearing (its range dropped, as a camera or a direction finder "
@@ -90,3 +108,47 @@ class BackendConfig(BaseModel):
         30.0, gt=0, lt=90, description="Bearing-only: the angle between a landmark's first ray and a later one that initializes it")
     bearing_anchor_max_frames: int = Field(
         300, ge=1, description="Bearing-only: frames a first sighting waits for enough parallax before it is taken again from the pose then")
+
+
+class GraphConfig(BaseModel):
+    """Graph SLAM with GTSAM (``--backend graph``): landmark logs with their ids, LiDAR logs with loop closure."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf or graph (--backend)")
+    loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="Loop closure of LiDAR logs")
+    control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
+    observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
+    association: Literal["auto", "known", "unknown"] = Field(
+        "auto", description=_ASSOCIATION + "; a landmark log's graph needs known")
+
+
+class NoBackendConfig(BaseModel):
+    """No estimator: the odometry is the estimate (``--backend none``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["none"] = Field("none", description="The estimator: none, ekf or graph (--backend)")
+
+
+BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig, Field(discriminator="kind")]
+
+
+C = TypeVar("C", EkfConfig, GraphConfig)
+_LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
+_LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
+
+
+def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float) -> C:
+    """``config`` with every sensor-dependent field that is None set for the sensor: for a spinning
+    LiDAR the view all around out to most of the pole range and the control scale of correlated
+    steps; else a forward 160-degree view of 15 m and the controls as stated."""
+    changes: dict = {}
+    if config.control_covariance_scale is None:
+        changes["control_covariance_scale"] = _LIDAR_CONTROL_SCALE if spinning_lidar else 1.0
+    if isinstance(config, EkfConfig):
+        if config.view_fov_deg is None:
+            changes["view_fov_deg"] = 360.0 if spinning_lidar else 160.0
+        if config.view_range_m is None:
+            changes["view_range_m"] = _LIDAR_VIEW_SHARE * pole_range_m if spinning_lidar else 15.0
+    return config.model_copy(update=changes) if changes else config

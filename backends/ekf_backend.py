@@ -9,30 +9,30 @@ confirmed after ``min_sightings``, and a candidate falling below ``existence_rem
 removed. Confirmed landmarks are never removed: trees and poles are missed often (occlusion, a
 detector's misses), and removing a real landmark throws away the loop closures it would give.
 With known correspondence no landmark is removed; an optional wide gate rejects observations whose
-id looks wrong (Victoria Park has a few, with innovations of 5-10 m). NEES (against truth, when
-given) and NIS (per correction) are kept so a run can tell whether its filter is consistent.
+id looks wrong (Victoria Park has a few, with innovations of 5-10 m). NIS (per correction) is kept;
+NEES and the association's precision are evaluation's (``pipeline.evaluation``), from the trajectory's
+covariances and from what became of each observation (``Estimate.decisions``): the filter never sees truth.
 With ``bearing_only`` each observation keeps only its bearing (variance propagated from its R) and
 a landmark is initialized with delay from two rays (``backends.bearing``); that needs known ids.
 """
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from backends import association as assoc
 from backends import bearing, odometry_bias, point_landmark
 from backends.candidates import Candidate, CandidateBuffer
-from backends.config import BackendConfig
+from backends.config import EkfConfig, with_sensor_defaults
 from backends.ekf_slam import EkfSlam, joint_innovation
-from backends.motion_models import (OdometryNoise, compose_jacobians, compose_motion, odometry_control,
-                                    odometry_jacobians, wrap_angle)
+from pipeline.motion_models import OdometryNoise, compose_jacobians, compose_motion, odometry_control, odometry_jacobians
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_covariance, planar_from_pose
-from pipeline.types import LandmarkObservation, OdometryStep
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, OdometryStep, PoseRecord
+
+ObservationRef = tuple[int, int]  # (frame, index of the observation in its frame)
 
 _LINEAR_SIGMAS = 3.0  # a bearing update needs the landmark farther than this many standard deviations
 
@@ -48,37 +48,24 @@ class LandmarkRecord:
     existence: float = 0.0
     signature: float | None = None
     signature_variance: float = 0.0
-    true_ids: Counter = field(default_factory=Counter)  # the hidden ids of its observations (scoring)
-
-
-@dataclass
-class PoseRecord:
-    """One pose of an estimate: planar (x, y, yaw) with its 3x3 covariance, and the full pose ``T``
-    where the estimator has one (the 3D graph)."""
-
-    stamp_ns: int
-    pose: np.ndarray
-    covariance: np.ndarray
-    T: np.ndarray | None = None
 
 
 class EkfSlamBackend:
     """Drives an EkfSlam over frames and keeps the map's bookkeeping and the consistency record."""
 
-    def __init__(self, config: BackendConfig, known_correspondence: bool) -> None:
+    def __init__(self, config: EkfConfig, known_correspondence: bool) -> None:
         if config.bearing_only and not known_correspondence:
             raise BadConfigError("backend.bearing_only=true needs known correspondence (backend.association=known): one "
                                  "bearing cannot be gated against a landmark's position well enough to pick it")
-        self.config = config
+        self.config = config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
         self.known = known_correspondence
         self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians, **_calibration(config))
         self._odometry_noise = OdometryNoise(*config.odometry_alphas) if any(config.odometry_alphas) else None
         self.records: list[LandmarkRecord] = []
         self.by_log_id: dict[int, int] = {}
         self.trajectory: list[PoseRecord] = []
-        self.nees: list[float] = []
         self.nis: list[float] = []
-        self.observation_log: list[tuple[int, int | None]] = []  # (hidden id, landmark key or None)
+        self.decisions: list[tuple[int, int, int | None]] = []  # (frame, observation, landmark key or None)
         self.associations: list[tuple[int, int, LandmarkObservation]] = []  # (frame, landmark key, observation) used
         self.removed = 0
         self.discarded = 0
@@ -94,10 +81,10 @@ class EkfSlamBackend:
         self._known_gate = (np.inf if config.known_gate_probability is None
                             else assoc.chi2_threshold(config.known_gate_probability, 2))
 
-    def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
-                scanned: bool = True, truth: np.ndarray | None = None) -> None:
+    def step(self, frame: EstimatorInput) -> None:
         """One frame: predict, associate, correct, add, probation."""
-        self._predict(control)
+        index, observations = frame.index, frame.observations
+        self._predict(frame.control)
         if self.config.observation_covariance_scale != 1.0:
             scale = self.config.observation_covariance_scale
             observations = tuple(replace(o, R=o.R * scale) for o in observations)
@@ -108,14 +95,9 @@ class EkfSlamBackend:
             seen = self._correct(index, observations, pairing)
         else:
             seen = set()
-        if scanned and not self.known:
+        if frame.scanned and not self.known:
             self._probation(seen)
-        pose, cov = self.filter.pose, self.filter.pose_covariance
-        self.trajectory.append(PoseRecord(stamp_ns, pose, cov))
-        if truth is not None:
-            error = truth - pose
-            error[2] = wrap_angle(error[2])
-            self.nees.append(float(error @ np.linalg.solve(cov, error)) if np.linalg.det(cov) > 0 else np.nan)
+        self.trajectory.append(PoseRecord(frame.stamp_ns, self.filter.pose, self.filter.pose_covariance))
 
     def _predict(self, control: OdometryStep) -> None:
         u = planar_from_pose(control.T_delta)
@@ -182,27 +164,28 @@ class EkfSlamBackend:
 
     def _correct(self, index: int, observations: tuple[LandmarkObservation, ...], pairing: list[int]) -> set[int]:
         seen: set[int] = set()
-        new: list[LandmarkObservation] = []
-        for obs, j in zip(observations, pairing):
+        new: list[tuple[LandmarkObservation, ObservationRef, Candidate | None]] = []
+        for i, (obs, j) in enumerate(zip(observations, pairing)):
+            ref = (index, i)
             if j >= 0:
                 nu, S = self.filter.update(j, obs.z, obs.R)
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
-                self._sighted(self.records[j], obs)
+                self._sighted(self.records[j], obs, ref)
                 self.associations.append((index, self.records[j].key, obs))
                 seen.add(j)
             elif j == assoc.NEW:
-                new.append((obs, None))
+                new.append((obs, ref, None))
             elif self.known:
                 self.discarded += 1
-                self.observation_log.append((obs.landmark_id, None))
+                self.decisions.append((*ref, None))
             else:
-                ripe = self._offer_candidate(index, obs)
+                ripe = self._offer_candidate(ref, obs)
                 if ripe is not None:
-                    new.append((obs, ripe))
-        for obs, candidate in new:  # after the corrections, so new landmarks start from the corrected pose
+                    new.append((obs, ref, ripe))
+        for obs, ref, candidate in new:  # after the corrections, so new landmarks start from the corrected pose
             if not self.known and self._overlaps_a_landmark(obs):
                 self.discarded += 1 if candidate is None else candidate.hits
-                self.observation_log.append((obs.landmark_id, None))
+                self.decisions.append((*ref, None))
                 continue
             j = self.filter.add_landmark(obs.z, obs.R)
             record = LandmarkRecord(self._next_key, index, log_id=obs.landmark_id if self.known else None)
@@ -211,8 +194,8 @@ class EkfSlamBackend:
             if record.log_id is not None:
                 self.by_log_id[record.log_id] = j
             if candidate is not None:  # its earlier sightings count for the landmark it became
-                self._absorb(record, candidate, obs)
-            self._sighted(record, obs)
+                self._absorb(record, candidate)
+            self._sighted(record, obs, ref)
             self.associations.append((index, record.key, obs))
             seen.add(j)
         for candidate in self.candidates.expire(index):
@@ -224,7 +207,7 @@ class EkfSlamBackend:
         waits with the pose of its first sighting (an anchor) until a ray at least
         ``bearing_min_parallax_deg`` away meets that one in front of both poses."""
         seen: set[int] = set()
-        for obs in observations:
+        for i, obs in enumerate(observations):
             if obs.landmark_id is None:
                 self.discarded += 1
                 continue
@@ -239,7 +222,7 @@ class EkfSlamBackend:
                     continue
                 nu, S = corrected
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
-                self._sighted(self.records[j], obs)  # not in self.associations: the graph export writes
+                self._sighted(self.records[j], obs, (index, i))  # not in self.associations: the graph export writes
                 seen.add(j)                            # point observations, and a bearing is not one
                 continue
             first = self._first_rays.get(obs.landmark_id)
@@ -258,7 +241,7 @@ class EkfSlamBackend:
             self._next_key += 1
             self.records.append(record)
             self.by_log_id[obs.landmark_id] = j
-            self._sighted(record, obs)
+            self._sighted(record, obs, (index, i))
             seen.add(j)
         return seen
 
@@ -292,32 +275,25 @@ class EkfSlamBackend:
         radii = np.nan_to_num(self._signatures()[0])
         return bool(np.any(distance < radii + obs.signature))
 
-    def _offer_candidate(self, index: int, obs: LandmarkObservation) -> Candidate | None:
+    def _offer_candidate(self, ref: ObservationRef, obs: LandmarkObservation) -> Candidate | None:
         """An ambiguous observation goes to the candidate buffer, in the world frame."""
         mean, G_x, G_z = point_landmark.inverse(self.filter.pose, obs.z)
         covariance = G_x @ self.filter.pose_covariance @ G_x.T + G_z @ obs.R @ G_z.T
-        return self.candidates.offer(index, mean, covariance, obs.landmark_id)
+        return self.candidates.offer(ref, mean, covariance)
 
-    def _absorb(self, record: LandmarkRecord, candidate: Candidate, last: LandmarkObservation) -> None:
-        earlier = candidate.true_ids.copy()
-        if last.landmark_id is not None:
-            earlier[last.landmark_id] -= 1  # the last sighting is logged by _sighted
-        for true_id, count in earlier.items():
-            record.true_ids[true_id] += count
-            self.observation_log.extend([(true_id, record.key)] * count)
+    def _absorb(self, record: LandmarkRecord, candidate: Candidate) -> None:
+        """A ripe candidate's earlier sightings go to the landmark it became (its last is ``_sighted``'s)."""
+        self.decisions.extend((*ref, record.key) for ref in candidate.refs[:-1])
         record.sightings += candidate.hits - 1
 
     def _drop_candidate(self, candidate: Candidate) -> None:
         self.discarded += candidate.hits
-        for true_id, count in candidate.true_ids.items():
-            self.observation_log.extend([(true_id, None)] * count)
+        self.decisions.extend((*ref, None) for ref in candidate.refs)
 
-    def _sighted(self, record: LandmarkRecord, obs: LandmarkObservation) -> None:
+    def _sighted(self, record: LandmarkRecord, obs: LandmarkObservation, ref: ObservationRef) -> None:
         record.sightings += 1
         record.existence = min(record.existence + self.config.existence_hit, self.config.existence_max)
-        if obs.landmark_id is not None:
-            record.true_ids[obs.landmark_id] += 1
-        self.observation_log.append((obs.landmark_id, record.key))
+        self.decisions.append((*ref, record.key))
         if self.config.use_signature and obs.signature is not None:
             if record.signature is None:
                 record.signature, record.signature_variance = obs.signature, obs.signature_variance
@@ -365,44 +341,27 @@ class EkfSlamBackend:
         return table
 
     def metrics(self) -> dict:
-        """Map size, association quality against hidden ids, and NEES/NIS consistency."""
+        """Map size, what became of the observations, and the odometry bias when estimated."""
         confirmed = sum(1 for r in self.records if r.sightings >= self.config.min_sightings or self.known)
-        out: dict = {"landmarks": len(self.records), "confirmed_landmarks": confirmed,
+        out: dict = {"mode": "ekf_slam", "landmarks": len(self.records), "confirmed_landmarks": confirmed,
                      "removed_landmarks": self.removed, "discarded_observations": self.discarded,
                      "rejected_by_gate": self.rejected,
                      "association": "known" if self.known else
                      ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
-        out.update(self._association_scores())
         if self.config.odometry_bias:
             (a, b), (sa, sb) = self.filter.calibration, np.sqrt(np.diag(self.filter.calibration_covariance))
             out.update({"odometry_bias_rad_per_m": float(a), "odometry_bias_rad_per_m_sigma": float(sa),
                         "odometry_turn_scale": float(b), "odometry_turn_scale_sigma": float(sb)})
-        out.update(_consistency("nees", self.nees, 3))
-        out.update(_consistency("nis", self.nis, 1 if self.config.bearing_only else 2))
         return out
 
-    def _association_scores(self) -> dict:
-        """Precision and recall of the association against the log's ids (when the filter did not use them).
-
-        Each map landmark stands for the id most of its observations had; an observation is right when it
-        went to a landmark standing for its own id. Precision: right over observations given to a
-        landmark; recall: right over all observations with an id.
-        """
-        if self.known:
-            return {}
-        pending = [(true, None) for c in self.candidates.items for true, n in c.true_ids.items() for _ in range(n)]
-        labelled = [(true, key) for true, key in self.observation_log + pending if true is not None]
-        if not labelled:
-            return {}
-        majority = {r.key: r.true_ids.most_common(1)[0][0] for r in self.records if r.true_ids}
-        assigned = [(true, key) for true, key in labelled if key is not None]
-        right = sum(1 for true, key in assigned if majority.get(key) == true)
-        true_ids = {true for true, _ in labelled}
-        return {"association_precision": right / max(len(assigned), 1), "association_recall": right / len(labelled),
-                "true_landmarks": len(true_ids)}
+    def result(self) -> Estimate:
+        """The path, the map, and every observation's fate (those still waiting as candidates: none)."""
+        pending = [(*ref, None) for c in self.candidates.items for ref in c.refs]
+        return Estimate(list(self.trajectory), self.landmark_table(), list(self.associations), self.decisions + pending,
+                        list(self.nis), 1 if self.config.bearing_only else 2, metrics=self.metrics())
 
 
-def _calibration(config: BackendConfig) -> dict:
+def _calibration(config: EkfConfig) -> dict:
     """The filter's calibration states: the odometry's heading bias when it is estimated."""
     if not config.odometry_bias:
         return {}
@@ -413,13 +372,3 @@ def _bearing_of(obs: LandmarkObservation) -> tuple[float, float]:
     """The observation's bearing in the base frame and its variance (R propagated through atan2)."""
     angle, _, covariance = bearing.bearing_range_covariance(obs.z, obs.R)
     return angle, float(covariance[0, 0])
-
-
-def _consistency(name: str, values: list[float], dof: int) -> dict:
-    """Mean of a chi-square statistic and the share of values inside its two-sided 95% band."""
-    data = np.asarray([v for v in values if np.isfinite(v)])
-    if data.size == 0:
-        return {}
-    low, high = chi2.ppf(0.025, dof), chi2.ppf(0.975, dof)
-    return {f"{name}_mean": float(data.mean()), f"{name}_dof": dof,
-            f"{name}_in_95_band": float(np.mean((data >= low) & (data <= high))), f"{name}_count": int(data.size)}

@@ -15,12 +15,11 @@ import numpy as np
 
 from backends import association as assoc
 from backends import point_landmark
-from backends.config import BackendConfig
-from backends.ekf_backend import PoseRecord, _consistency
-from backends.motion_models import compose_jacobians, compose_motion, wrap_angle
+from backends.config import EkfConfig, with_sensor_defaults
+from pipeline.motion_models import compose_jacobians, compose_motion
 from pipeline.errors import BadConfigError
-from pipeline.geometry import planar_covariance, planar_from_pose
-from pipeline.types import LandmarkObservation, OdometryStep
+from pipeline.geometry import planar_covariance, planar_from_pose, wrap_angle
+from pipeline.types import Estimate, EstimatorInput, PoseRecord, LandmarkObservation
 
 
 def read_landmark_map(path: Path) -> list[dict]:
@@ -39,10 +38,10 @@ def read_landmark_map(path: Path) -> list[dict]:
 
 
 class EkfLocalizationBackend:
-    """A pose filter against a fixed map; the same outputs as EKF-SLAM (trajectory, NEES/NIS)."""
+    """A pose filter against a fixed map; the same outputs as EKF-SLAM (trajectory, NIS)."""
 
-    def __init__(self, config: BackendConfig, table: list[dict], known_correspondence: bool) -> None:
-        self.config = config
+    def __init__(self, config: EkfConfig, table: list[dict], known_correspondence: bool) -> None:
+        self.config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
         self.table = table
         self.map = np.array([[lm["x"], lm["y"]] for lm in table])
         self.map_covariances = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in table])
@@ -50,34 +49,32 @@ class EkfLocalizationBackend:
         self.known = known_correspondence and bool(self.by_log_id)
         self.x, self.P = np.zeros(3), np.zeros((3, 3))
         self.trajectory: list[PoseRecord] = []
-        self.nees: list[float] = []
+        self.decisions: list[tuple[int, int, int | None]] = []
         self.nis: list[float] = []
         self.associations: list[tuple[int, int, LandmarkObservation]] = []
         self.rejected = 0
         self._gate = assoc.chi2_threshold(config.gate_probability, 2)
 
-    def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
-                scanned: bool = True, truth: np.ndarray | None = None) -> None:
-        u = planar_from_pose(control.T_delta)
-        Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
+    def step(self, frame: EstimatorInput) -> None:
+        """Predict with the control, then correct by each observation that pairs with a mapped landmark."""
+        u = planar_from_pose(frame.control.T_delta)
+        Q = planar_covariance(frame.control.covariance) * self.config.control_covariance_scale
         G, V = compose_jacobians(self.x, u)
         self.x = compose_motion(self.x, u)
         self.P = G @ self.P @ G.T + V @ Q @ V.T
-        for obs in observations:
+        for i, obs in enumerate(frame.observations):
             R = obs.R * self.config.observation_covariance_scale
             j = self._pair(obs, R)
             if j is None:
                 self.rejected += 1
+                self.decisions.append((frame.index, i, None))
                 continue
             nu, S = self._update(j, obs.z, R)
             self.nis.append(float(nu @ np.linalg.solve(S, nu)))
-            self.associations.append((index, int(self.table[j]["id"]), obs))
+            self.associations.append((frame.index, int(self.table[j]["id"]), obs))
+            self.decisions.append((frame.index, i, int(self.table[j]["id"])))
         self.P = 0.5 * (self.P + self.P.T)
-        self.trajectory.append(PoseRecord(stamp_ns, self.x.copy(), self.P.copy()))
-        if truth is not None:
-            error = truth - self.x
-            error[2] = wrap_angle(error[2])
-            self.nees.append(float(error @ np.linalg.solve(self.P, error)) if np.linalg.det(self.P) > 0 else np.nan)
+        self.trajectory.append(PoseRecord(frame.stamp_ns, self.x.copy(), self.P.copy()))
 
     def _innovation(self, j: int, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         h, H_x, H_m = point_landmark.predict(self.x, self.map[j])
@@ -109,13 +106,10 @@ class EkfLocalizationBackend:
         self.P = A @ self.P @ A.T + K @ (S - H_x @ self.P @ H_x.T) @ K.T
         return nu, S
 
-    def landmark_table(self) -> list[dict]:
-        return self.table
-
-    def metrics(self) -> dict:
-        out: dict = {"mode": "localization", "map_landmarks": len(self.table), "rejected_observations": self.rejected,
-                     "association": "known" if self.known else "maximum_likelihood", "corrections": len(self.nis),
-                     "landmarks": len(self.table), "confirmed_landmarks": len(self.table)}
-        out.update(_consistency("nees", self.nees, 3))
-        out.update(_consistency("nis", self.nis, 2))
-        return out
+    def result(self) -> Estimate:
+        """The path on the fixed map; the map itself comes back unchanged."""
+        metrics = {"mode": "localization", "map_landmarks": len(self.table), "rejected_observations": self.rejected,
+                   "association": "known" if self.known else "maximum_likelihood", "corrections": len(self.nis),
+                   "landmarks": len(self.table), "confirmed_landmarks": len(self.table)}
+        return Estimate(list(self.trajectory), self.table, list(self.associations), list(self.decisions), list(self.nis),
+                        metrics=metrics)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from backends import bearing, point_landmark
-from backends.motion_models import wrap_angle
+from pipeline.geometry import wrap_angle
 
 _SYMMETRIZE_EVERY = 64  # updates between two symmetrizing passes
 

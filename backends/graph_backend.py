@@ -17,13 +17,12 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.config import BackendConfig
-from backends.ekf_backend import PoseRecord
 from backends.bearing import bearing_range_covariance
-from backends.motion_models import compose_motion
+from backends.config import EkfConfig, GraphConfig, with_sensor_defaults
+from pipeline.motion_models import compose_motion
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_covariance, planar_from_pose
-from pipeline.types import LandmarkObservation, OdometryStep
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
 
 _PRIOR_SIGMA = 1e-6
 X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
@@ -32,26 +31,26 @@ X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
 class GraphSlamBackend:
     """iSAM2 over the frames of a landmark log; the same outputs as the EKF backend."""
 
-    def __init__(self, config: BackendConfig, known_correspondence: bool) -> None:
+    def __init__(self, config: GraphConfig | EkfConfig, known_correspondence: bool) -> None:
         if not known_correspondence:
             raise BadConfigError("--backend graph needs the log's landmark ids (backend.association=known); "
                                  "with hidden ids use --backend ekf")
-        self.config = config
+        self.config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
         self.isam = gtsam.ISAM2()
         self.graph = gtsam.NonlinearFactorGraph()  # everything added, for the final marginals and cost
         self.stamps: list[int] = []
         self.landmark_ids: list[int] = []
         self.associations: list[tuple[int, int, LandmarkObservation]] = []
-        self.nees: list[float] = []
-        self.nis: list[float] = []
+        self.decisions: list[tuple[int, int, int | None]] = []
         self.initial = gtsam.Values()  # every variable's first value
         self._last_pose = np.zeros(3)
         self.incremental_cost = float("nan")
         self.batch_seconds = 0.0
         self.update_seconds: list[float] = []
 
-    def process(self, index: int, stamp_ns: int, control: OdometryStep, observations: tuple[LandmarkObservation, ...],
-                scanned: bool = True, truth: np.ndarray | None = None) -> None:
+    def step(self, frame: EstimatorInput) -> None:
+        """Add the frame's pose, its odometry factor and a factor per observation; let iSAM2 update."""
+        index, stamp_ns, control = frame.index, frame.stamp_ns, frame.control
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         k = len(self.stamps)
         if k == 0:
@@ -64,7 +63,8 @@ class GraphSlamBackend:
             pose = compose_motion(self._last_pose, u)
         values.insert(X(k), gtsam.Pose2(*pose))
         known = set(self.landmark_ids)
-        for obs in observations:
+        for i, obs in enumerate(frame.observations):
+            self.decisions.append((index, i, obs.landmark_id))
             if obs.landmark_id is None:
                 continue
             bearing, rng, cov = bearing_range_covariance(obs.z, obs.R * self.config.observation_covariance_scale)
@@ -121,6 +121,11 @@ class GraphSlamBackend:
                           "sightings": sum(1 for a in self.associations if a[1] == landmark), "existence": 1.0,
                           "confirmed": True, "signature": None})
         return table
+
+    def result(self) -> Estimate:
+        """The batch solution's path and map with their marginals."""
+        return Estimate(self.trajectory, self.landmark_table(), list(self.associations), list(self.decisions),
+                        metrics=self.metrics())
 
     def metrics(self) -> dict:
         seconds = np.array(self.update_seconds)

@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from backends.bearing import bearing_range_covariance
-from backends.motion_models import compose_motion
+from pipeline.motion_models import compose_motion
 from pipeline.geometry import planar_covariance, planar_from_pose
 from pipeline.types import LandmarkFrame
 

@@ -19,10 +19,10 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.ekf_backend import PoseRecord
-from backends.loop_closure import LoopClosure, LoopClosureConfig, LoopDetector
+from backends.config import GraphConfig
+from backends.loop_closure import LoopClosure, LoopDetector
 from pipeline.geometry import planar_from_pose
-from pipeline.types import LandmarkObservation, OdometryStep
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
 
 X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
 _TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
@@ -63,10 +63,10 @@ def _noise(covariance: np.ndarray) -> gtsam.noiseModel.Base:
 class LidarGraphBackend:
     """iSAM2 over the sweeps of a LiDAR log with loop closures; the outputs of the other backends."""
 
-    def __init__(self, loop: LoopClosureConfig, control_covariance_scale: float = 1.0,
-                 observation_covariance_scale: float = 1.0) -> None:
+    def __init__(self, config: GraphConfig) -> None:
+        loop = config.loop
         self.loop_config = loop
-        self.control_scale = control_covariance_scale
+        self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
         self.detector = LoopDetector(loop)
         self.isam = gtsam.ISAM2()
         self.graph = gtsam.NonlinearFactorGraph()
@@ -76,21 +76,19 @@ class LidarGraphBackend:
         self.detect_seconds = 0.0
         self.batch_seconds = 0.0
         self.incremental_cost = float("nan")
-        self.observation_scale = observation_covariance_scale
+        self.observation_scale = config.observation_covariance_scale
         self.landmarks: list[_Landmark] = []  # confirmed ones and candidates on probation
         self._confirmed = 0
         self.associations: list[tuple[int, int, LandmarkObservation]] = []  # (frame, landmark, observation)
-        self.nees: list[float] = []
-        self.nis: list[float] = []
         self._last = gtsam.Pose3()
         self._keyframe_odometry: np.ndarray | None = None
         self._odometry = np.eye(4)
         self._travelled = 0.0
 
-    def process_sweep(self, stamp_ns: int, step: OdometryStep, points_base: np.ndarray | None,
-                      observations: tuple[LandmarkObservation, ...] = ()) -> None:
+    def step(self, frame: EstimatorInput) -> None:
         """Add one frame's pose, odometry factor and landmark factors; make it a keyframe and search
         for closures when it has travelled far enough."""
+        stamp_ns, step, points_base, observations = frame.stamp_ns, frame.control, frame.points_base, frame.observations
         k = len(self.stamps)
         factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if k == 0:
@@ -146,7 +144,8 @@ class LidarGraphBackend:
                 for candidate in np.argsort(gaps)[:3]:
                     lm = self.landmarks[candidate]
                     similar = (lm.radius is None or obs.signature is None
-                               or abs(lm.radius - obs.signature) <= 0.15 + 3.0 * np.sqrt(obs.signature_variance))
+                               or abs(lm.radius - obs.signature) <= cfg.landmark_radius_tolerance_m
+                               + cfg.landmark_radius_sigmas * np.sqrt(obs.signature_variance))
                     gate = cfg.landmark_gate_m + 3.0 * np.sqrt(np.linalg.eigvalsh(obs.R)[-1])  # far poles are vaguer
                     if gaps[candidate] <= gate and similar and candidate not in taken:
                         j = int(candidate)
@@ -170,7 +169,7 @@ class LidarGraphBackend:
             covariance[:2, :2] = obs.R * self.observation_scale
             covariance[2, 2] = cfg.landmark_height_sigma_m ** 2  # a trunk's foot: the height is barely known
             bearing, distance, noise = bearing_range_3d(body, covariance)
-            model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(1.345),
+            model = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.landmark_huber_width),
                                                    gtsam.noiseModel.Gaussian.Covariance(noise))
             lm.waiting.append((k, bearing, distance, model, obs))
             if lm.key is None and lm.sightings >= cfg.landmark_min_sightings:
@@ -256,6 +255,12 @@ class LidarGraphBackend:
                           "cov_xx": float(cov[0, 0]), "cov_xy": float(cov[0, 1]), "cov_yy": float(cov[1, 1]),
                           "sightings": lm.sightings, "existence": 1.0, "confirmed": True, "signature": lm.radius})
         return table
+
+    def result(self) -> Estimate:
+        """The batch solution's path and poles with their marginals, and the loop closures."""
+        closures = [(c.old, c.new, c.T_old_new, c.covariance) for c in self.closures]
+        return Estimate(self.trajectory, self.landmark_table(), list(self.associations), loop_closures=closures,
+                        metrics=self.metrics())
 
     def metrics(self) -> dict:
         seconds = np.array(self.update_seconds)

@@ -19,11 +19,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backends import point_landmark  # noqa: E402
-from backends.config import BackendConfig  # noqa: E402
+from backends.config import EkfConfig  # noqa: E402
 from backends.ekf_backend import EkfSlamBackend  # noqa: E402
 from backends.ekf_slam import EkfSlam  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
+from pipeline.evaluation import hide_ids  # noqa: E402
 from pipeline.sources.landmark_log import LandmarkLogSource  # noqa: E402
+from pipeline.types import EstimatorInput  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 VICTORIA = Path(__file__).resolve().parents[2] / "shared" / "data" / "victoria-park" / "victoria_park.txt"
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "victoria_park.yaml"
@@ -31,11 +34,12 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "victoria_park.yaml"
 
 def victoria_park_seconds(path: Path, association: str) -> tuple[float, dict]:
     """Read + filter wall time; hidden ids use configs/victoria_park.yaml, as a user would."""
-    config = BackendConfig() if association == "known" else load_config(CONFIG).backend
+    config = EkfConfig() if association == "known" else load_config(CONFIG).backend
     started = time.perf_counter()
     backend = EkfSlamBackend(config, known_correspondence=association == "known")
     for f in LandmarkLogSource(path):
-        backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
+        backend.step(EstimatorInput(f.index, f.stamp_ns, f.control, f.observations if association == "known"
+                                    else hide_ids(f.observations), scanned=f.scanned))
     return time.perf_counter() - started, backend.metrics()
 
 
@@ -105,4 +109,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("ekf"):
+        main()

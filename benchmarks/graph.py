@@ -19,10 +19,12 @@ import gtsam
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from backends.config import BackendConfig  # noqa: E402
+from backends.config import GraphConfig  # noqa: E402
 from backends.graph_backend import GraphSlamBackend  # noqa: E402
 from backends.pose_graph import load_graph, optimize  # noqa: E402
 from pipeline.sources.landmark_log import LandmarkLogSource  # noqa: E402
+from pipeline.types import EstimatorInput  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 DEFAULT = Path(__file__).resolve().parents[2] / "shared" / "data" / "posegraphs" / "intel.g2o"
 VICTORIA = Path(__file__).resolve().parents[2] / "shared" / "data" / "victoria-park" / "victoria_park.txt"
@@ -64,10 +66,10 @@ def main() -> None:
     print(f"iSAM2: {solution.seconds:.2f} s for {poses} poses, {solution.seconds / poses * 1e3:.2f} ms per pose "
           f"(final cost {solution.final_error:.4f})")
     if VICTORIA.is_file():
-        backend = GraphSlamBackend(BackendConfig(), known_correspondence=True)
+        backend = GraphSlamBackend(GraphConfig(), known_correspondence=True)
         started = time.perf_counter()
         for f in LandmarkLogSource(VICTORIA):
-            backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
+            backend.step(EstimatorInput(f.index, f.stamp_ns, f.control, f.observations, scanned=f.scanned))
         incremental = time.perf_counter() - started
         m = backend.metrics()
         print(f"Victoria Park, graph backend: iSAM2 {m['isam2_ms_per_step_mean']:.2f} ms per frame (max "
@@ -76,4 +78,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("graph"):
+        main()

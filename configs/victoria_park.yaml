@@ -1,5 +1,5 @@
 # Victoria Park (GTSAM's victoria_park.txt) with the landmark ids hidden from the filter:
-#   slamkit run ../shared/data/victoria-park/victoria_park.txt --backend ekf --config configs/victoria_park.yaml
+#   slamkit run ../shared/data/victoria-park/victoria_park.txt --config configs/victoria_park.yaml
 # The file's noise is fixed for every line (odometry 1e-4/4e-6/4e-6, landmarks 0.4 m^2). Against GTSAM's
 # batch solution of the same file the landmark residuals are 0.26/0.35 m (R = 0.4 overstates them).
 # The odometry's heading drifts one way: the batch solution turns 0.10 degrees per metre more than the
@@ -11,6 +11,7 @@
 # Control scales 5-7 with observation scales 0.15-0.35, and 10 with 0.15-0.25, give the same association
 # within 0.005 (10 with 0.35, and 14 with 0.25, fall apart: a second map again).
 backend:
+  kind: ekf
   association: unknown
   observation_covariance_scale: 0.25
   control_covariance_scale: 7

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from features.base import register
+from features.base import ExtractorDefaults
 from pipeline.errors import BadDataError
 from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
 
@@ -86,8 +86,7 @@ def segment_planes(points: np.ndarray, config: PlaneConfig) -> list[Plane]:
     return planes
 
 
-@register("planes")
-class PlaneExtractor:
+class PlaneExtractor(ExtractorDefaults):
     """Planes of 3D clouds; observations are the walls' traces on the ground plane (foot points)."""
 
     name = "planes"

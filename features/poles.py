@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from features.base import register
+from features.base import ExtractorDefaults
 from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
 
 
@@ -120,8 +120,7 @@ def ground_height(points: np.ndarray) -> np.ndarray:
     return lowest[inverse]
 
 
-@register("poles")
-class PoleExtractor:
+class PoleExtractor(ExtractorDefaults):
     """Vertical clusters fitted with circles: their centres as landmarks, radii as signatures."""
 
     name = "poles"
@@ -188,7 +187,11 @@ class PoleExtractor:
             observations.append(observation)
         return observations
 
-    def visible(self, points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    def visible(self, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray, kinds: np.ndarray) -> np.ndarray:
+        """Which true poles and trunks of the (deskewed) frame it could have found."""
+        return self.visible_in(base_points(frame), centres, radii) & np.isin(kinds, ["pole", "trunk"])
+
+    def visible_in(self, points: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
         """Which true trunks (centres (N, 2) and radii in the base frame) this frame's points show well
         enough to be found: in range, with ``min_points`` band points on them spanning ``min_arc_width_m``."""
         cfg = self.config

@@ -24,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from features.base import register
+from features.base import ExtractorDefaults
+from features.poles import base_points
 from pipeline.types import LandmarkObservation, LaserScan, PointCloud, SensorFrame, SensorKind
 
 
@@ -172,8 +173,7 @@ def intersect(first: LineSegment, second: LineSegment) -> tuple[np.ndarray, np.n
     return point, J @ C @ J.T
 
 
-@register("lines")
-class LineExtractor:
+class LineExtractor(ExtractorDefaults):
     """Line segments; observations are the lines' foot points (not landmarks for the estimators)."""
 
     name = "lines"
@@ -197,8 +197,7 @@ class LineExtractor:
         return observations
 
 
-@register("corners")
-class CornerExtractor:
+class CornerExtractor(ExtractorDefaults):
     """Corners where consecutive segments meet at a large enough angle."""
 
     name = "corners"
@@ -227,9 +226,15 @@ class CornerExtractor:
         points, ranges = scan_points(frame, self.config.lines.max_range_m)
         return self.corners(extract_lines(points, ranges, self.config.lines))
 
-    def visible(self, points: np.ndarray, corners: np.ndarray) -> np.ndarray:
-        """Which true corners (N, 2) the scan points (base frame) show well enough to be found."""
-        return corner_visible(points, corners, self.config)
+    def visible(self, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray, kinds: np.ndarray) -> np.ndarray | None:
+        """Which true corners of a 2D scan it could have found (corners of 3D slices are not scored yet)."""
+        if frame.kind is not SensorKind.SCAN:
+            return None
+        points, _ = scan_points(frame, self.config.lines.max_range_m)
+        corner = np.isin(kinds, ["corner"])
+        visible = np.zeros(len(centres), dtype=bool)
+        visible[corner] = corner_visible(points, centres[corner], self.config)
+        return visible
 
 
 _LEG_WINDOW_M = 2.0  # how far along each leg the scan is looked at
@@ -283,8 +288,7 @@ def _straight_legs(offset: np.ndarray, distance: np.ndarray, tolerance: float) -
     return legs
 
 
-@register("minima")
-class MinimaExtractor:
+class MinimaExtractor(ExtractorDefaults):
     """Narrow objects standing in front of their surroundings, with a diameter as the signature."""
 
     name = "minima"
@@ -355,8 +359,7 @@ def slice_scan(points: np.ndarray, config: SliceConfig, stamp_ns: int) -> LaserS
     return LaserScan(stamp_ns, "base", -np.pi + increment / 2, increment, 0.0, 1e3, ranges)
 
 
-@register("slice")
-class SliceExtractor:
+class SliceExtractor(ExtractorDefaults):
     """Corners and local minima of a horizontal slice of a 3D cloud (the 2D extractors, reused)."""
 
     name = "slice"
@@ -369,8 +372,6 @@ class SliceExtractor:
         self.minima = MinimaExtractor(config.minima)
 
     def extract(self, frame: SensorFrame) -> list[LandmarkObservation]:
-        from features.poles import base_points
-
         scan = slice_scan(base_points(frame), self.config, frame.stamp_ns)
         planar = SensorFrame(frame.index, frame.stamp_ns, frame.topic, SensorKind.SCAN, scan)
         return self.corners.extract(planar) + self.minima.extract(planar)

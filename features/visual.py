@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from features.base import register
+from features.base import ExtractorDefaults
 from pipeline.errors import BadDataError
 from pipeline.types import CameraInfo, Image, LandmarkObservation, PixelFormat, SensorFrame, SensorKind
 
@@ -240,7 +240,7 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, pixels: np.ndarray, di
     return refined
 
 
-class ImageFeatureExtractor:
+class ImageFeatureExtractor(ExtractorDefaults):
     """ORB or SIFT keypoints of camera frames with depth (RGB-D or stereo); observations are the points on the ground
     plane of the base frame, each with its 2x2 covariance and its descriptor."""
 
@@ -287,11 +287,15 @@ def camera_info_from_k(K: np.ndarray, width: int, height: int, baseline_m: float
     return CameraInfo(stamp_ns, frame_id, width, height, K, np.zeros(5), "plumb_bob", P)
 
 
-@register("orb")
-def _orb(config: VisualConfig) -> ImageFeatureExtractor:
-    return ImageFeatureExtractor("orb", config)
+class OrbExtractor(ImageFeatureExtractor):
+    """ORB keypoints (the ``orb`` row of the extractor table)."""
+
+    def __init__(self, config: VisualConfig) -> None:
+        super().__init__("orb", config)
 
 
-@register("sift")
-def _sift(config: VisualConfig) -> ImageFeatureExtractor:
-    return ImageFeatureExtractor("sift", config)
+class SiftExtractor(ImageFeatureExtractor):
+    """SIFT keypoints (the ``sift`` row of the extractor table)."""
+
+    def __init__(self, config: VisualConfig) -> None:
+        super().__init__("sift", config)

@@ -7,18 +7,19 @@ one-line description, which ``slamkit config`` prints as comments.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from backends.config import BackendConfig
+from backends.config import BackendConfig, EkfConfig, GraphConfig, NoBackendConfig, with_sensor_defaults
 from features.config import FeaturesConfig
 from pipeline.errors import BadConfigError
 from pipeline.mapping.config import MappingConfig
 from pipeline.odometry.config import OdometryConfig
 from pipeline.output_config import OutputConfig
 from pipeline.sources.config import SourceConfig
+from pipeline.types import SensorKind
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -31,19 +32,39 @@ class SlamkitConfig(BaseModel):
     source: SourceConfig = Field(default_factory=SourceConfig, description="Reading the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
     features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="Landmark extraction")
-    backend: BackendConfig = Field(default_factory=BackendConfig, description="The estimator (EKF-SLAM)")
+    backend: BackendConfig = Field(default_factory=NoBackendConfig,
+                                   description="The estimator, by kind: none, ekf or graph (--backend KIND)")
     mapping: MappingConfig = Field(default_factory=MappingConfig, description="Point-cloud map and occupancy grid")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Which files the run folder gets")
 
 
+def _section(model: Any, part: str) -> Any:
+    """The model one step down ``part``: a field's model, or the member of a union of models
+    (``backend``) whose ``kind`` is ``part``, as pydantic names it in an error's location."""
+    if part in getattr(model, "model_fields", {}):
+        annotation = model.model_fields[part].annotation
+        members = [m for m in get_args(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
+        return annotation if not members else members
+    for member in model if isinstance(model, list) else []:
+        if member.model_fields["kind"].default == part:
+            return member
+    return model
+
+
 def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
-    key = ".".join(str(p) for p in error["loc"])
-    if error["type"] == "extra_forbidden":
-        section: Any = model
-        for part in error["loc"][:-1]:
-            section = section.model_fields[part].annotation
-        valid = ", ".join(section.model_fields)
-        return f"unknown key '{key}' (valid keys here: {valid})"
+    loc = [str(p) for p in error["loc"]]
+    section: Any = model
+    for part in loc[:-1]:
+        section = _section(section, part)
+    key = ".".join(p for p in loc if not (isinstance(section, type) and p == section.model_fields.get("kind", Field()).default))
+    if error["type"] == "extra_forbidden" and isinstance(section, type):
+        kind = section.model_fields.get("kind")
+        where = "" if kind is None else f" of backend {kind.default}" + (
+            " (choose a backend first: --backend ekf or graph)" if kind.default == "none" else "")
+        return f"unknown key '{key}'{where} (valid keys here: {', '.join(section.model_fields)})"
+    if error["type"] == "union_tag_invalid":
+        tag = error.get("ctx", {}).get("tag", "?")
+        return f"'{key}.kind' is {tag!r}: available backends: none, ekf, graph (--backend)"
     return f"'{key}': {error['msg']}"
 
 
@@ -68,10 +89,11 @@ def _parse_override(item: str) -> tuple[list[str], Any]:
 
 
 def load_config(
-    path: str | Path | None = None, overrides: list[str] | None = None, model: type[M] = SlamkitConfig  # type: ignore[assignment]
+    path: str | Path | None = None, overrides: list[str] | None = None, model: type[M] = SlamkitConfig,  # type: ignore[assignment]
+    backend: str | None = None,
 ) -> M:
     """A config of ``model`` (the run's root by default): defaults, then the YAML file, then each
-    ``key=value`` override."""
+    ``key=value`` override; ``backend`` (``--backend``) sets ``backend.kind`` last."""
     data: dict[str, Any] = {}
     origin = "defaults"
     if path is not None:
@@ -96,7 +118,30 @@ def load_config(
             node = child
         node[keys[-1]] = value
         origin = f"{origin} with --set overrides" if "--set" not in origin else origin
+    if backend is not None:
+        data.setdefault("backend", {})["kind"] = backend
+    if model is SlamkitConfig and isinstance(data.get("backend"), dict):
+        data["backend"].setdefault("kind", "none")  # keys of another backend are then named as such
     return build_config(data, origin, model)
+
+
+def resolve(config: SlamkitConfig, kind: SensorKind) -> SlamkitConfig:
+    """The config with every default that depends on the log's sensor made explicit, once, before
+    the run: what the run folder's config.yaml then holds is exactly what ran (and re-runs the same).
+
+    The estimator's correspondence (auto: the log's ids for a landmark log, else unknown), its view
+    and control scale for a spinning LiDAR (``backends.config.with_sensor_defaults``), and KISS-ICP's
+    voxel size (max_range / 100 unless given).
+    """
+    backend = config.backend
+    if isinstance(backend, EkfConfig | GraphConfig):
+        if backend.association == "auto":
+            backend = backend.model_copy(update={"association": "known" if kind is SensorKind.LANDMARKS else "unknown"})
+        backend = with_sensor_defaults(backend, kind is SensorKind.LIDAR, config.features.poles.max_range_m)
+    odometry = config.odometry
+    if odometry.voxel_size_m is None:
+        odometry = odometry.model_copy(update={"voxel_size_m": odometry.max_range_m / 100.0})
+    return config.model_copy(update={"backend": backend, "odometry": odometry})
 
 
 def config_as_yaml(config: BaseModel, with_descriptions: bool = True) -> str:

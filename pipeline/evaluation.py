@@ -1,16 +1,24 @@
-"""Trajectory accuracy against a reference: association, aligned ATE, the KITTI devkit metric,
-and ``evaluate`` (``slamkit eval``), whose APE and RPE are computed by evo's library.
+"""Every accuracy figure of slamkit, in one place: a run's odometry and estimate against ground
+truth, the estimator's consistency (NEES from its covariances, NIS statistics), its association
+against labels it never saw, its map against the true landmarks, and ``evaluate`` (``slamkit eval``),
+whose APE and RPE are computed by evo's library.
+
+The estimators never see ground truth: ``RunTruth`` is fed beside them, frame by frame, and
+``accuracy`` compares their ``Estimate`` with it afterwards.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline.errors import BadDataError
+from pipeline.errors import BadDataError, SlamkitError
+from pipeline.geometry import invert_pose, planar_from_pose, planar_pose, wrap_angle
+from pipeline.types import Estimate, LandmarkFrame, LandmarkObservation, OdometryStep, PoseRecord, SensorFrame
 
 
 def associate(stamps: np.ndarray, reference_stamps: np.ndarray, max_difference_ns: int) -> tuple[np.ndarray, np.ndarray]:
@@ -230,3 +238,190 @@ def evaluate(estimate: str | Path, reference: str | Path, options: EvaluationOpt
         "rpe_m": {"delta": options.rpe_delta, "unit": options.rpe_unit, **rpe_stats},
         "kitti": {"drift_percent": kitti_t, "rotation_deg_per_m": kitti_r, "segments": segments},
     }
+
+
+# -- a run's figures against its truth ---------------------------------------------------------------
+
+LABEL_DISTANCE_M = 0.3  # an observation is of the true landmark within this (simulated logs)
+
+
+@dataclass
+class RunTruth:
+    """What a run's log says is true, gathered beside the estimator: the base's pose by stamp, and
+    the true id of each observation (the landmark log's own ids, or the nearest true landmark of a
+    simulated log), keyed by (frame, index in the frame's observations)."""
+
+    true_landmarks: Any = None  # pipeline.sources.truth_landmarks.TrueLandmarks, when the log has them
+    poses: list[tuple[int, np.ndarray]] = field(default_factory=list)  # (stamp_ns, T_world_base)
+    labels: dict[tuple[int, int], int] = field(default_factory=dict)
+    T_start_world: np.ndarray | None = None  # maps the truth's world frame into the frame estimators start in
+
+    def add(self, frame: SensorFrame | LandmarkFrame, step: OdometryStep,
+            observations: tuple[LandmarkObservation, ...] = ()) -> None:
+        """The frame's true pose (at the odometry step's stamp) and its observations' labels."""
+        if isinstance(frame, LandmarkFrame):  # its controls start from its own origin: the estimators' too
+            if frame.ground_truth is not None:
+                self.poses.append((step.stamp_ns, planar_pose(*frame.ground_truth)))
+                self.T_start_world = np.eye(4)
+            self.labels.update({(frame.index, i): o.landmark_id for i, o in enumerate(observations)
+                                if o.landmark_id is not None})
+            return
+        if frame.ground_truth is None or frame.T_base_sensor is None:
+            return
+        self.poses.append((step.stamp_ns, frame.ground_truth.T))
+        if self.T_start_world is None:  # odometry starts at identity at the first frame: the base there
+            self.T_start_world = invert_pose(frame.ground_truth.T)
+        if self.true_landmarks is not None and observations:
+            true_xy = self.true_landmarks.in_base(frame.ground_truth.T)[:, :2]
+            for i, obs in enumerate(observations):
+                distance = np.linalg.norm(true_xy - obs.z, axis=1)
+                j = int(distance.argmin())
+                if distance[j] <= LABEL_DISTANCE_M:
+                    self.labels[(frame.index, i)] = int(self.true_landmarks.ids[j])
+
+    def in_start_frame(self) -> list[tuple[int, np.ndarray]]:
+        """The true poses in the frame an estimator starts in: the base at the first true pose of a
+        sensor log, the log's own origin for a landmark log (its first control starts there)."""
+        if self.T_start_world is None:
+            return []
+        return [(stamp, self.T_start_world @ T) for stamp, T in self.poses]
+
+
+def hide_ids(observations: tuple[LandmarkObservation, ...]) -> tuple[LandmarkObservation, ...]:
+    """The observations without the log's ids: what an unknown-correspondence estimator is given."""
+    return tuple(replace(o, landmark_id=None) if o.landmark_id is not None else o for o in observations)
+
+
+def position_errors(estimate: list[tuple[int, np.ndarray]], truth: list[tuple[int, np.ndarray]], dims: int,
+                    align_start: bool) -> dict:
+    """Position errors of an estimate against truth at the same stamps, in ``dims`` (2: x, y; 3:
+    x, y, z): RMSE, mean, final. With ``align_start`` both are expressed from their first matched
+    pose (odometry starts where the robot stood); without, the estimate is taken as already in the
+    truth's frame (an estimator's map frame: the base at the first truth, see ``RunTruth.in_start_frame``)."""
+    truth_at = dict(truth)
+    paired = [(T, truth_at[stamp]) for stamp, T in estimate if stamp in truth_at]
+    if len(paired) < 2:
+        return {}
+    est, ref = np.stack([e for e, _ in paired]), np.stack([g for _, g in paired])
+    if align_start:
+        est, ref = invert_pose(est[0]) @ est, invert_pose(ref[0]) @ ref
+    errors = np.linalg.norm(est[:, :dims, 3] - ref[:, :dims, 3], axis=1)
+    distance = float(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1).sum())
+    return {"rmse_m": float(np.sqrt(np.mean(errors ** 2))), "mean_error_m": float(errors.mean()),
+            "final_error_m": float(errors[-1]), "truth_distance_m": distance,
+            "drift_percent": 100 * float(errors[-1]) / max(distance, 1e-9), "_matched": (est, ref)}
+
+
+def odometry_accuracy(steps: list[OdometryStep], truth: RunTruth) -> dict:
+    """The odometry against truth, both from their first matched pose, in 3D; with the KITTI
+    devkit's drift over 100-800 m segments when the drive is long enough."""
+    out = position_errors([(s.stamp_ns, s.T_odom_base) for s in steps], truth.poses, 3, align_start=True)
+    if not out:
+        return {}
+    est, ref = out.pop("_matched")
+    kitti_t, kitti_r, segments = kitti_drift(est, ref)
+    if segments:
+        out.update({"kitti_drift_percent": kitti_t, "kitti_rotation_deg_per_m": kitti_r, "kitti_segments": segments})
+    return out
+
+
+def estimate_accuracy(steps: list[OdometryStep], estimate: Estimate, truth: RunTruth, planar: bool) -> dict:
+    """The estimator's path against truth in its start frame (x, y for a planar estimator or log),
+    beside the odometry's in the same terms."""
+    truth_here = truth.in_start_frame()
+    dims = 2 if planar or any(p.T is None for p in estimate.trajectory[:1]) else 3  # a planar estimator: x, y
+    poses = [(p.stamp_ns, p.T if p.T is not None else planar_pose(*p.pose)) for p in estimate.trajectory]
+    out = position_errors(poses, truth_here, dims, align_start=False)
+    if not out:
+        return {}
+    out.pop("_matched")
+    odometry = position_errors([(s.stamp_ns, s.T_odom_base) for s in steps], truth_here, dims, align_start=False)
+    if odometry:
+        out.update({"odometry_rmse_m": odometry["rmse_m"],
+                    "ratio_to_odometry": out["rmse_m"] / max(odometry["rmse_m"], 1e-9)})
+    return out
+
+
+def pose_nees(trajectory: list[PoseRecord], truth: list[tuple[int, np.ndarray]]) -> list[float]:
+    """NEES of each planar pose (x, y, yaw) against the truth at its stamp (NaN where the
+    covariance is singular): e^T P^-1 e with e = truth - estimate, yaw wrapped."""
+    truth_at = dict(truth)
+    nees = []
+    for record in trajectory:
+        if record.stamp_ns not in truth_at:
+            continue
+        error = planar_from_pose(truth_at[record.stamp_ns]) - record.pose
+        error[2] = wrap_angle(error[2])
+        cov = record.covariance
+        nees.append(float(error @ np.linalg.solve(cov, error)) if np.linalg.det(cov) > 0 else np.nan)
+    return nees
+
+
+def chi2_consistency(name: str, values: list[float], dof: int) -> dict:
+    """Mean of a chi-square statistic and the share of values inside its two-sided 95% band."""
+    from scipy.stats import chi2  # scipy.stats costs a quarter second of start-up: loaded when a run is scored
+
+    data = np.asarray([v for v in values if np.isfinite(v)])
+    if data.size == 0:
+        return {}
+    low, high = chi2.ppf(0.025, dof), chi2.ppf(0.975, dof)
+    return {f"{name}_mean": float(data.mean()), f"{name}_dof": dof,
+            f"{name}_in_95_band": float(np.mean((data >= low) & (data <= high))), f"{name}_count": int(data.size)}
+
+
+def association_scores(decisions: list[tuple[int, int, int | None]], labels: dict[tuple[int, int], int],
+                       mapped: set[int]) -> dict:
+    """Precision and recall of an association against labels the estimator did not see.
+
+    Each landmark of the final map (``mapped``) stands for the label most of its observations had;
+    an observation is right when it went to a landmark standing for its own label. Precision: right
+    over labelled observations given to a landmark; recall: right over all labelled observations.
+    """
+    labelled = [(labels[(f, i)], key) for f, i, key in decisions if (f, i) in labels]
+    if not labelled:
+        return {}
+    votes: dict[int, Counter] = {}
+    for true, key in labelled:
+        if key is not None and key in mapped:
+            votes.setdefault(key, Counter())[true] += 1
+    majority = {key: counter.most_common(1)[0][0] for key, counter in votes.items()}
+    assigned = [(true, key) for true, key in labelled if key is not None]
+    right = sum(1 for true, key in assigned if majority.get(key) == true)
+    return {"precision": right / max(len(assigned), 1), "recall": right / len(labelled),
+            "true_landmarks": len({true for true, _ in labelled})}
+
+
+def accuracy(steps: list[OdometryStep], estimate: Estimate | None, truth: RunTruth, planar: bool) -> tuple[dict, list[float]]:
+    """Every figure of a run against its truth (the ``accuracy`` section of metrics.json), and the
+    NEES of each pose the estimator gave (for consistency.csv)."""
+    out: dict = {}
+    if odometry := odometry_accuracy(steps, truth):
+        out["odometry"] = odometry
+    if estimate is None:
+        return out, []
+    if est := estimate_accuracy(steps, estimate, truth, planar):
+        out["estimate"] = est
+    if estimate.metrics.get("association") not in (None, "known"):
+        mapped = {int(lm["id"]) for lm in estimate.landmarks}
+        if scores := association_scores(estimate.decisions, truth.labels, mapped):
+            out["association"] = scores
+    if truth.true_landmarks is not None and truth.T_start_world is not None and estimate.landmarks:
+        origin = truth.T_start_world
+        mapped_xy = np.array([[lm["x"], lm["y"]] for lm in estimate.landmarks]).reshape(-1, 2)
+        true_xy = (truth.true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
+        out["map"] = landmark_map_errors(mapped_xy, true_xy)
+    nees = pose_nees(estimate.trajectory, truth.in_start_frame())
+    consistency = {**chi2_consistency("nees", nees, 3), **chi2_consistency("nis", estimate.nis, estimate.nis_dof)}
+    if consistency:
+        out["consistency"] = consistency
+    return out, nees
+
+
+def folder_ape(folder: Path) -> dict:
+    """evo's APE (SE(3)-aligned) and the KITTI drift of a run folder's estimate against its truth."""
+    try:
+        report = evaluate(folder / "trajectory.tum", folder / "ground_truth.tum")
+    except SlamkitError as exc:
+        return {"error": str(exc)}
+    return {"rmse_m": report["ape_m"]["rmse"], "max_m": report["ape_m"]["max"], "matched_poses": report["matched_poses"],
+            "kitti_drift_percent": report["kitti"]["drift_percent"], "kitti_segments": report["kitti"]["segments"]}

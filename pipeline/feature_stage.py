@@ -8,59 +8,45 @@ from dataclasses import replace
 
 import numpy as np
 
-from features.base import Extractor, build_extractors
 from features.config import FeaturesConfig
-from features.poles import PoleExtractor
-from features.scan2d import CornerExtractor, scan_points
-from pipeline.odometry.kiss import KissOdometry
-from pipeline.odometry.laser import LaserOdometry
-from pipeline.types import LandmarkObservation, LaserScan, PointCloud, SensorFrame, SensorKind
+from features.registry import build_extractors
+from pipeline.stages import FeatureExtractor, Odometry
+from pipeline.types import LandmarkObservation, LaserScan, PointCloud, SensorFrame
 
 
 class FeatureStage:
     """Runs every configured extractor that can read the frame's sensor."""
 
     def __init__(self, config: FeaturesConfig) -> None:
-        self.extractors: list[Extractor] = build_extractors(config.extractors, config)
+        self.extractors: list[FeatureExtractor] = build_extractors(config.extractors, config)
 
-    def observe(self, frame: SensorFrame, odometry: object | None = None,
+    def observe(self, frame: SensorFrame, odometry: Odometry | None = None,
                 landmarks_only: bool = False) -> dict[str, list[LandmarkObservation]]:
         """Observations per extractor name; ``odometry`` (after its step on this frame) gives deskewed
         points; ``landmarks_only`` skips extractors whose observations are not point landmarks."""
         deskewed = self.deskewed(frame, odometry)
-        return {e.name: e.extract(deskewed if getattr(e, "reads_deskewed", True) else frame) for e in self.extractors
+        return {e.name: e.extract(deskewed if e.reads_deskewed else frame) for e in self.extractors
                 if frame.kind in e.kinds and (e.point_landmarks or not landmarks_only)}
 
+    def landmarks(self, frame: SensorFrame, odometry: Odometry) -> tuple[LandmarkObservation, ...]:
+        """Every point-landmark observation of the frame, in extractor order: what an estimator maps."""
+        return tuple(o for found in self.observe(frame, odometry, landmarks_only=True).values() for o in found)
+
     @staticmethod
-    def deskewed(frame: SensorFrame, odometry: object | None) -> SensorFrame:
+    def deskewed(frame: SensorFrame, odometry: Odometry | None) -> SensorFrame:
         """The frame with the odometry's deskewed points, already in the base frame (T_base_sensor =
         I): a 3D sweep stays a cloud; a 2D scan becomes the cloud of its valid beams in beam order,
         which the line and corner extractors read as they read the scan."""
-        if isinstance(odometry, KissOdometry) and isinstance(frame.data, PointCloud):
-            points = odometry.deskewed_points_base()
-            return replace(frame, data=PointCloud(frame.data.stamp_ns, "base", points), T_base_sensor=np.eye(4))
-        if (isinstance(odometry, LaserOdometry) and isinstance(frame.data, LaserScan)
-                and odometry.last_points_base is not None):
-            cloud = PointCloud(frame.data.stamp_ns, "base", odometry.last_points_base)
-            return replace(frame, data=cloud, T_base_sensor=np.eye(4))
-        return frame
+        points = None if odometry is None else odometry.deskewed_points_base()
+        if points is None or not isinstance(frame.data, PointCloud | LaserScan):
+            return frame
+        return replace(frame, data=PointCloud(frame.data.stamp_ns, "base", points), T_base_sensor=np.eye(4))
 
     def visible(self, name: str, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray,
-                kinds: list[str]) -> np.ndarray | None:
-        """Which true landmarks (of the kinds the extractor finds) it could have found in this
-        (deskewed) frame; None where that is not known (lines are no landmarks; corners of 3D
-        slices are not scored yet)."""
+                kinds: np.ndarray) -> np.ndarray | None:
+        """Which true landmarks the extractor ``name`` could have found in this (deskewed) frame;
+        None where that is not known."""
         for extractor in self.extractors:
-            if extractor.name != name:
-                continue
-            if isinstance(extractor, PoleExtractor) and isinstance(frame.data, PointCloud):
-                T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
-                points = frame.data.points_xyz @ T[:3, :3].T + T[:3, 3]
-                return extractor.visible(points, centres, radii) & np.isin(kinds, ["pole", "trunk"])
-            if isinstance(extractor, CornerExtractor) and frame.kind is SensorKind.SCAN:
-                points, _ = scan_points(frame, extractor.config.lines.max_range_m)
-                corner = np.isin(kinds, ["corner"])
-                visible = np.zeros(len(centres), dtype=bool)
-                visible[corner] = extractor.visible(points, centres[corner])
-                return visible
+            if extractor.name == name:
+                return extractor.visible(frame, centres, radii, kinds)
         return None

@@ -13,8 +13,7 @@ from features.scoring import Score
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError, BadLogError
 from pipeline.feature_stage import FeatureStage
-from pipeline.odometry.kiss import KissOdometry
-from pipeline.odometry.laser import LaserOdometry
+from pipeline.registry import ODOMETRY
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
 from pipeline.types import SensorKind
@@ -42,8 +41,8 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     truth = read_true_landmarks(log_path) if score else None
     if score and truth is None:
         raise BadLogError(f"{log_path}: --score needs the true landmarks of a simulated log (attachment landmarks.json)")
-    odometry = (KissOdometry(config.odometry) if source.kind is SensorKind.LIDAR
-                else LaserOdometry(config.odometry.laser) if source.kind is SensorKind.SCAN else None)
+    odometry_class, _, section = ODOMETRY.get(source.kind, (None, None, None))
+    odometry = None if odometry_class is None else odometry_class(section(config))
     counts: dict[str, list[int]] = {name: [] for name in usable}
     scores = {name: Score() for name in usable}
     seconds = 0.0

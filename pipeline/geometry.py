@@ -6,6 +6,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
+
+
 def pose_from_translation_quat(translation_xyz: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
     """A 4x4 pose from a translation and a (possibly unnormalised) w, x, y, z quaternion."""
     q = np.asarray(quat_wxyz, dtype=np.float64)

@@ -118,7 +118,19 @@ def write_landmarks(folder: Path, landmarks: list[dict[str, Any]], stem: str = "
 
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
-    return atomic_write(path, lambda f: json.dump(data, f, indent=2, default=_jsonable))
+    """Strict JSON (NaN and infinities written as null, which every parser reads)."""
+    return atomic_write(path, lambda f: json.dump(_finite(data), f, indent=2, default=_jsonable, allow_nan=False))
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, Inf) replaced by None, through dicts and lists."""
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [_finite(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    return value
 
 
 def write_text(path: Path, text: str) -> Path:

@@ -7,38 +7,42 @@ from typing import Any
 
 from pipeline.outputs import write_text
 
-# (metric key, label, format) in the order the report shows them; missing keys are left out.
-_ROWS = [
+# The one schema of a run's figures: (key in metrics.json, label, format), in the order report.md and
+# the CLI's table show them; missing keys are left out. Accuracy figures are evaluation's: "from the
+# start" means both trajectories expressed from their first matched pose (odometry starts where the
+# robot stood), "in the start frame" the estimate against truth in the frame of the first true pose.
+FIGURES = [
     ("frames", "frames", "{:d}"),
-    ("distance_m", "distance travelled (odometry) [m]", "{:.1f}"),
+    ("odometry.distance_m", "distance travelled (odometry) [m]", "{:.1f}"),
     ("runtime_s", "runtime [s]", "{:.2f}"),
     ("frames_per_second", "frames per second", "{:.1f}"),
-    ("final_error_m", "odometry: final error against ground truth [m]", "{:.3f}"),
-    ("drift_percent", "odometry: final error / distance [%]", "{:.2f}"),
-    ("kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),
-    ("robustness.lost_frames", "odometry: frames judged lost (not recovered)", "{:d}"),
-    ("robustness.recovered_frames", "odometry: lost frames recovered by global registration", "{:d}"),
-    ("robustness.searched_frames", "odometry: predictions replaced by the heading search", "{:d}"),
-    ("continuous_time_frames", "odometry: sweeps deskewed by their fitted begin and end poses", "{:d}"),
-    ("robustness.degenerate_frames", "odometry: frames with an unconstrained direction", "{:d}"),
+    ("accuracy.odometry.final_error_m", "odometry: final position error, from the start [m]", "{:.3f}"),
+    ("accuracy.odometry.drift_percent", "odometry: final position error / distance [%]", "{:.2f}"),
+    ("accuracy.odometry.kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),
+    ("odometry.robustness.lost_frames", "odometry: frames judged lost (not recovered)", "{:d}"),
+    ("odometry.robustness.recovered_frames", "odometry: lost frames recovered by global registration", "{:d}"),
+    ("odometry.robustness.searched_frames", "odometry: predictions replaced by the heading search", "{:d}"),
+    ("odometry.continuous_time_frames", "odometry: sweeps deskewed by their fitted begin and end poses", "{:d}"),
+    ("odometry.robustness.degenerate_frames", "odometry: frames with an unconstrained direction", "{:d}"),
     ("estimator.landmarks", "map: landmarks", "{:d}"),
     ("estimator.confirmed_landmarks", "map: confirmed landmarks", "{:d}"),
     ("estimator.loop_closures", "graph: loop closures", "{:d}"),
-    ("estimator.association_precision", "association precision (against the log's ids)", "{:.3f}"),
-    ("estimator.association_recall", "association recall (against the log's ids)", "{:.3f}"),
-    ("estimator.position_rmse_m", "estimator: position RMSE against ground truth [m]", "{:.3f}"),
-    ("estimator.odometry_position_rmse_m", "odometry only: position RMSE against ground truth [m]", "{:.3f}"),
-    ("estimator.error_ratio_to_odometry", "estimator error / odometry-only error", "{:.3f}"),
-    ("estimator.mapped_true_landmarks", "map: true landmarks mapped (simulated log)", "{:d}"),
-    ("estimator.duplicates", "map: duplicate landmarks", "{:d}"),
-    ("estimator.landmark_rms_m", "map: landmark RMS error [m]", "{:.3f}"),
-    ("estimator.nees_mean", "estimator: NEES mean (dof 3)", "{:.2f}"),
-    ("estimator.nees_in_95_band", "estimator: frames with NEES in the 95% band", "{:.1%}"),
-    ("estimator.nis_mean", "estimator: NIS mean", "{:.2f}"),
-    ("estimator.nis_dof", "estimator: NIS degrees of freedom", "{:d}"),
+    ("estimator.final_cost", "graph: final cost (GTSAM's 0.5 sum of squared whitened residuals)", "{:.2f}"),
+    ("accuracy.association.precision", "association precision (against the log's ids)", "{:.3f}"),
+    ("accuracy.association.recall", "association recall (against the log's ids)", "{:.3f}"),
+    ("accuracy.estimate.rmse_m", "estimate: position RMSE in the start frame [m]", "{:.3f}"),
+    ("accuracy.estimate.odometry_rmse_m", "odometry only: position RMSE in the start frame [m]", "{:.3f}"),
+    ("accuracy.estimate.ratio_to_odometry", "estimate RMSE / odometry-only RMSE", "{:.3f}"),
+    ("accuracy.map.mapped_true_landmarks", "map: true landmarks mapped (simulated log)", "{:d}"),
+    ("accuracy.map.duplicates", "map: duplicate landmarks", "{:d}"),
+    ("accuracy.map.landmark_rms_m", "map: landmark RMS error [m]", "{:.3f}"),
+    ("accuracy.consistency.nees_mean", "estimator: NEES mean (dof 3)", "{:.2f}"),
+    ("accuracy.consistency.nees_in_95_band", "estimator: poses with NEES in the 95% band", "{:.1%}"),
+    ("accuracy.consistency.nis_mean", "estimator: NIS mean", "{:.2f}"),
+    ("accuracy.consistency.nis_dof", "estimator: NIS degrees of freedom", "{:d}"),
     ("estimator.odometry_bias_rad_per_m", "estimator: odometry heading bias [rad/m]", "{:.5f}"),
     ("estimator.odometry_turn_scale", "estimator: odometry turn scale error", "{:.4f}"),
-    ("evaluation.ape_rmse_m", "estimate: ATE RMSE (SE(3)-aligned, evo) [m]", "{:.3f}"),
+    ("accuracy.ape.rmse_m", "estimate: ATE RMSE, SE(3)-aligned (evo) [m]", "{:.3f}"),
     ("map_points_kept", "points kept for the maps", "{:d}"),
 ]
 
@@ -55,7 +59,7 @@ def _lookup(metrics: dict[str, Any], dotted: str) -> Any:
 def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     """(label, formatted value) for every figure the run has."""
     rows = []
-    for key, label, fmt in _ROWS:
+    for key, label, fmt in FIGURES:
         value = _lookup(metrics, key)
         if value is not None:
             rows.append((label, fmt.format(int(value) if fmt == "{:d}" else value)))

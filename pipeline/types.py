@@ -445,3 +445,50 @@ class LandmarkFrame:
     observations: tuple[LandmarkObservation, ...] = ()
     scanned: bool = True
     ground_truth: np.ndarray | None = None
+
+
+@dataclass
+class PoseRecord:
+    """One pose of an estimate: planar (x, y, yaw) with its 3x3 covariance, and the full pose ``T``
+    where the estimator has one (the 3D graph)."""
+
+    stamp_ns: int
+    pose: np.ndarray
+    covariance: np.ndarray
+    T: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class EstimatorInput:
+    """What an estimator is given for one frame, whatever the backend: the control, the landmark
+    observations (in the base frame), and the frame's points in the base frame where it has them.
+
+    ``scanned`` is False when the sensor did not fire at this pose (no landmark was expected).
+    """
+
+    index: int
+    stamp_ns: int
+    control: OdometryStep
+    observations: tuple[LandmarkObservation, ...] = ()
+    points_base: np.ndarray | None = None
+    scanned: bool = True
+
+
+@dataclass
+class Estimate:
+    """What an estimator produced: the path with its covariances, the map, and what it decided.
+
+    ``associations`` are the (frame, landmark id, observation) pairs the map was built from;
+    ``decisions`` say what became of every observation given, by (frame, index in the frame's
+    observations, landmark id or None), so evaluation can score the association against labels the
+    estimator never saw; ``nis`` holds the normalized innovation squared of each correction.
+    """
+
+    trajectory: list[PoseRecord]
+    landmarks: list[dict] = field(default_factory=list)
+    associations: list[tuple[int, int, LandmarkObservation]] = field(default_factory=list)
+    decisions: list[tuple[int, int, int | None]] = field(default_factory=list)
+    nis: list[float] = field(default_factory=list)
+    nis_dof: int = 2
+    loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (old, new, T, 6x6 cov)
+    metrics: dict = field(default_factory=dict)

@@ -132,8 +132,8 @@ def test_run_writes_a_folder_and_says_where(tmp_path: Path) -> None:
     assert "30 frames" in result.stdout and "run folder:" in result.stdout
     assert (tmp_path / "runs" / "latest" / "odometry.tum").exists()
     assert_clean_error(run_cli("run", str(log), "--backend", "slam"), 2, "available backends: none, ekf, graph")
-    assert_clean_error(run_cli("run", str(log), "--backend", "graph"), 2, "--backend graph runs landmark logs")
-    assert_clean_error(run_cli("run", str(log), "--backend", "ekf"), 2, "--backend ekf needs landmark observations")
+    assert_clean_error(run_cli("run", str(log), "--backend", "graph"), 2, "the graph runs landmark logs")
+    assert_clean_error(run_cli("run", str(log), "--backend", "ekf"), 2, "the EKF needs landmark observations")
 
 
 @pytest.mark.realdata

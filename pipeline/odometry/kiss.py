@@ -235,6 +235,12 @@ class KissOdometry:
         robust = config.robustness
         self._detector = FailureDetector(robust, self.voxel_size, config.max_range_m) if robust.detect_failures else None
 
+    def metrics(self) -> dict:
+        """How the sweeps were deskewed, and which frames were judged lost, recovered or degenerate."""
+        return {"deskewed_frames": self.times.deskewed, "imu_deskewed_frames": self.times.imu_deskewed,
+                "continuous_time_frames": self.times.continuous, "deskew_skipped": self.times.skipped,
+                "robustness": self.robustness.metrics()}
+
     def deskewed_points_base(self) -> np.ndarray:
         """The last frame's points at full resolution, deskewed and range-limited, in its reported base frame."""
         return _transform(self._T_base_scan, self._deskewed)

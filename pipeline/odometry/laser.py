@@ -15,7 +15,7 @@ from collections import deque
 import numpy as np
 from scipy.spatial import cKDTree
 
-from backends.motion_models import wrap_angle
+from pipeline.geometry import wrap_angle
 from pipeline.errors import BadDataError
 from pipeline.geometry import planar_from_pose, planar_pose
 from pipeline.odometry.config import LaserMatcherConfig
@@ -80,6 +80,14 @@ class LaserOdometry:
         self._index = 0
         self.last_points_base: np.ndarray | None = None  # the last scan, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
+
+    def deskewed_points_base(self) -> np.ndarray | None:
+        """The last scan's valid returns, deskewed, in its base frame (z = 0), in beam order."""
+        return self.last_points_base
+
+    def metrics(self) -> dict:
+        """The 2D matcher reports no figures of its own."""
+        return {}
 
     def _prediction(self, frame: SensorFrame) -> tuple[np.ndarray, str]:
         if frame.wheel_odometry:

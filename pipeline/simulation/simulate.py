@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from backends.motion_models import VelocityNoise, velocity_motion
+from pipeline.motion_models import VelocityNoise, velocity_motion
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_pose
 from pipeline.ros2.writer import Ros2LogWriter

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from backends.motion_models import VelocityNoise, sample_executed_controls, velocity_motion, wrap_angle
+from pipeline.geometry import wrap_angle
+from pipeline.motion_models import VelocityNoise, sample_executed_controls, velocity_motion
 from pipeline.errors import BadConfigError
 from pipeline.simulation.world import GroundHeight
 

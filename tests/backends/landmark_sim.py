@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from backends.motion_models import compose_motion
+from pipeline.motion_models import compose_motion
 from pipeline.geometry import planar_pose
 from pipeline.sources.landmark_log import planar_control_covariance
-from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep
+from pipeline.evaluation import RunTruth, accuracy, hide_ids
+from pipeline.types import Estimate, EstimatorInput, LandmarkFrame, LandmarkObservation, OdometryStep
 
 CONTROL_VARIANCES = np.array([1e-4, 4e-6, 2e-5])  # dx, dy, dtheta per step
 
@@ -56,3 +57,19 @@ def circle_world(steps: int, seed: int = 1, landmarks: int = 60, obs_variance: f
             observations.append(LandmarkObservation(clutter_at[k], np.eye(2) * obs_variance, landmark_id=-1))
         frames.append(LandmarkFrame(k, k * 10**8, control, tuple(observations), ground_truth=x.copy()))
     return frames, world
+
+
+def feed(estimator, frames: list[LandmarkFrame], hide: bool = False) -> Estimate:
+    """Every frame into an estimator as the runner gives it (the ids hidden when ``hide``); its estimate."""
+    for f in frames:
+        estimator.step(EstimatorInput(f.index, f.stamp_ns, f.control, hide_ids(f.observations) if hide else f.observations,
+                                      scanned=f.scanned))
+    return estimator.result()
+
+
+def scored(frames: list[LandmarkFrame], estimate: Estimate) -> dict:
+    """The estimate's accuracy against the frames' truth and ids (consistency, association)."""
+    truth = RunTruth()
+    for f in frames:
+        truth.add(f, f.control, f.observations)
+    return accuracy([f.control for f in frames], estimate, truth, planar=True)[0]

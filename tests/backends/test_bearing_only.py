@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from backends import bearing
-from backends.config import BackendConfig
+from backends.config import EkfConfig
 from backends.ekf_backend import EkfSlamBackend
-from backends.motion_models import compose_motion, wrap_angle
 from pipeline.errors import BadConfigError
-from pipeline.geometry import planar_pose
-from pipeline.types import LandmarkObservation, OdometryStep
+from pipeline.evaluation import chi2_consistency, pose_nees
+from pipeline.geometry import planar_pose, wrap_angle
+from pipeline.motion_models import compose_motion
+from pipeline.types import EstimatorInput, LandmarkObservation, OdometryStep
 
 
 def _numeric(f, x: np.ndarray, step: float = 1e-6) -> np.ndarray:
@@ -46,15 +47,16 @@ def test_triangulation_finds_the_landmark_and_its_jacobians_match_finite_differe
                                atol=1e-6)
 
 
-def _bearing_only_loop(seed: int) -> tuple[EkfSlamBackend, np.ndarray]:
+def _bearing_only_loop(seed: int) -> tuple[EkfSlamBackend, np.ndarray, list[float]]:
     """600 steps round a 16 m circle among 40 landmarks, seen within 25 m at a bearing with 1 degree
     of noise (the range is in z but its R makes it worthless); odometry with 2 cm and 0.5 degree noise."""
     rng = np.random.default_rng(seed)
     landmarks = rng.uniform(-30, 30, size=(40, 2))
-    backend = EkfSlamBackend(BackendConfig(bearing_only=True, association="known"), known_correspondence=True)
+    backend = EkfSlamBackend(EkfConfig(bearing_only=True, association="known"), known_correspondence=True)
     sigma_bearing, sigma_step, sigma_turn = np.radians(1.0), 0.02, np.radians(0.5)
     covariance = np.diag([sigma_step**2, sigma_step**2, 1e-12, 1e-12, 1e-12, sigma_turn**2])
     pose = np.zeros(3)
+    truth = []
     for k in range(600):
         motion = np.array([0.5, 0.0, 2 * np.pi / 200]) if k else np.zeros(3)
         pose = compose_motion(pose, motion)
@@ -68,17 +70,19 @@ def _bearing_only_loop(seed: int) -> tuple[EkfSlamBackend, np.ndarray]:
                 observations.append(LandmarkObservation(r * np.array([np.cos(b), np.sin(b)]),
                                                         np.eye(2) * (r * sigma_bearing) ** 2, landmark_id=i))
         step = OdometryStep(k, k, np.eye(4), planar_pose(*measured), covariance)
-        backend.process(k, k, step, tuple(observations), True, pose.copy())
-    return backend, landmarks
+        backend.step(EstimatorInput(k, k, step, tuple(observations)))
+        truth.append((k, planar_pose(*pose)))
+    return backend, landmarks, pose_nees(backend.result().trajectory, truth)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_delayed_initialization_maps_a_loop_consistently(seed: int) -> None:
     """Every landmark seen from two places 30 degrees apart is mapped near where it is, and the
     filter's pose error stays inside its covariance (NEES, dof 3)."""
-    backend, landmarks = _bearing_only_loop(seed)
-    metrics = backend.metrics()
-    assert metrics["landmarks"] >= 30 and metrics["nis_dof"] == 1, metrics
+    backend, landmarks, nees = _bearing_only_loop(seed)
+    estimate = backend.result()
+    metrics = {**estimate.metrics, **chi2_consistency("nees", nees, 3)}
+    assert metrics["landmarks"] >= 30 and estimate.nis_dof == 1, metrics
     assert metrics["nees_in_95_band"] >= 0.85 and metrics["nees_mean"] < 4.0, metrics
     ids = [r.log_id for r in backend.records]
     errors = backend.filter.landmarks() - landmarks[ids]
@@ -91,4 +95,4 @@ def test_delayed_initialization_maps_a_loop_consistently(seed: int) -> None:
 
 def test_bearing_only_needs_known_ids() -> None:
     with pytest.raises(BadConfigError, match="known correspondence"):
-        EkfSlamBackend(BackendConfig(bearing_only=True), known_correspondence=False)
+        EkfSlamBackend(EkfConfig(bearing_only=True), known_correspondence=False)

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backends.config import BackendConfig
+from backends.config import EkfConfig
 from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 from pipeline.errors import BadConfigError
-from tests.backends.landmark_sim import circle_world
+from tests.backends.landmark_sim import circle_world, feed, scored
 
 
 def true_map(world: np.ndarray, variance: float = 1e-6) -> list[dict]:
@@ -22,15 +22,14 @@ def true_map(world: np.ndarray, variance: float = 1e-6) -> list[dict]:
 @pytest.mark.parametrize("known", [True, False])
 def test_localization_on_the_true_map_is_consistent(known: bool) -> None:
     frames, world = circle_world(600, seed=3)
-    backend = EkfLocalizationBackend(BackendConfig(), true_map(world), known_correspondence=known)
-    for f in frames:
-        backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned, f.ground_truth)
-    m = backend.metrics()
+    backend = EkfLocalizationBackend(EkfConfig(), true_map(world), known_correspondence=known)
+    estimate = feed(backend, frames, hide=not known)
+    m = {**estimate.metrics, **scored(frames, estimate)["consistency"]}
     assert m["association"] == ("known" if known else "maximum_likelihood")
     assert m["rejected_observations"] <= 0.01 * m["corrections"]
     assert m["nees_in_95_band"] >= 0.9 and 2.0 < m["nees_mean"] < 4.0, m
     assert abs(m["nis_mean"] - 2.0) < 0.2
-    errors = np.array([np.linalg.norm(r.pose[:2] - f.ground_truth[:2]) for r, f in zip(backend.trajectory, frames)])
+    errors = np.array([np.linalg.norm(r.pose[:2] - f.ground_truth[:2]) for r, f in zip(estimate.trajectory, frames)])
     assert errors.max() < 0.3
 
 

@@ -7,12 +7,13 @@ import pytest
 from scipy.stats import chi2
 
 from backends import point_landmark
-from backends.config import BackendConfig
+from backends.config import EkfConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.ekf_slam import EkfSlam, joint_innovation
-from backends.motion_models import compose_jacobians, compose_motion
-from tests.backends.landmark_sim import circle_world
-from tests.backends.test_motion_models import numeric_jacobian
+from pipeline.motion_models import compose_jacobians, compose_motion
+from pipeline.types import EstimatorInput
+from tests.backends.landmark_sim import circle_world, feed, scored
+from tests.pipeline.test_motion_models import numeric_jacobian
 
 POSE = np.array([1.0, -2.0, 0.7])
 LANDMARK = np.array([6.0, 3.5])
@@ -152,18 +153,25 @@ def test_gate_all_equals_each_landmarks_innovation(first_estimates: bool) -> Non
         np.testing.assert_allclose(log_det[j], np.log(np.linalg.det(S)), rtol=1e-10, atol=1e-12)
 
 
-def run_backend(frames, config: BackendConfig, known: bool) -> EkfSlamBackend:
+def run_backend(frames, config: EkfConfig, known: bool) -> EkfSlamBackend:
     backend = EkfSlamBackend(config, known)
-    for f in frames:
-        backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned, f.ground_truth)
+    feed(backend, frames, hide=not known)
     return backend
+
+
+def figures(frames, config: EkfConfig, known: bool) -> dict:
+    """The filter's own metrics with its consistency and association against the frames' truth."""
+    estimate = run_backend(frames, config, known).result()
+    score = scored(frames, estimate)
+    return {**estimate.metrics, **score.get("consistency", {}),
+            **{f"association_{k}": v for k, v in score.get("association", {}).items()}}
 
 
 def test_nees_is_consistent_on_a_simulated_loop() -> None:
     """Three loops among 60 landmarks: with first-estimate Jacobians the NEES stays in its chi-square
     band; plain EKF-SLAM grows overconfident over many loops (its known inconsistency)."""
     frames, _ = circle_world(900)
-    fej = run_backend(frames, BackendConfig(), known=True).metrics()
+    fej = figures(frames, EkfConfig(), known=True)
     assert fej["nees_in_95_band"] >= 0.9, fej
     assert 2.0 < fej["nees_mean"] < 4.5
     assert abs(fej["nis_mean"] - 2.0) < 0.2
@@ -171,23 +179,22 @@ def test_nees_is_consistent_on_a_simulated_loop() -> None:
     fej_nees, plain_nees = [], []
     for seed in (1, 2, 3):
         frames, _ = circle_world(2400, seed=seed, heading_variance=4e-4, around_loop=False)
-        fej_nees.append(run_backend(frames, BackendConfig(), known=True).metrics()["nees_mean"])
-        plain_nees.append(run_backend(frames, BackendConfig(first_estimate_jacobians=False), known=True).metrics()["nees_mean"])
+        fej_nees.append(figures(frames, EkfConfig(), known=True)["nees_mean"])
+        plain_nees.append(figures(frames, EkfConfig(first_estimate_jacobians=False), known=True)["nees_mean"])
     assert np.mean(fej_nees) < 4.5, fej_nees
     assert np.mean(plain_nees) > 1.5 * np.mean(fej_nees), (plain_nees, fej_nees)
 
 
 def test_unknown_correspondence_matches_the_hidden_ids() -> None:
     frames, world = circle_world(600)
-    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
-    m = backend.metrics()
+    m = figures(frames, EkfConfig(association="unknown"), known=False)
     assert m["association_precision"] >= 0.99 and m["association_recall"] >= 0.97, m
-    assert m["confirmed_landmarks"] == m["true_landmarks"]
+    assert m["confirmed_landmarks"] == m["association_true_landmarks"]
 
 
 def test_jcbb_agrees_with_the_hidden_ids() -> None:
     frames, _ = circle_world(300, seed=4)
-    m = run_backend(frames, BackendConfig(association="unknown", joint_compatibility=True), known=False).metrics()
+    m = figures(frames, EkfConfig(association="unknown", joint_compatibility=True), known=False)
     assert m["association"] == "joint_compatibility"
     assert m["association_precision"] >= 0.99 and m["association_recall"] >= 0.97, m
 
@@ -196,18 +203,21 @@ def test_spurious_observation_is_removed_by_probation() -> None:
     """One clutter point seen once, then expected in view for many scans: it is removed, and the
     real landmarks stay."""
     frames, _ = circle_world(200, clutter=[(20, np.array([6.0, 0.5]))])
-    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
-    m = backend.metrics()
+    backend = run_backend(frames, EkfConfig(association="unknown"), known=False)
+    estimate = backend.result()
+    m = {**estimate.metrics, **scored(frames, estimate)["association"]}
     assert m["removed_landmarks"] >= 1
-    assert all(-1 not in r.true_ids for r in backend.records)
-    assert m["association_precision"] >= 0.99
+    mapped = {lm["id"] for lm in estimate.landmarks}
+    clutter = {(f.index, i) for f in frames for i, o in enumerate(f.observations) if o.landmark_id == -1}
+    assert clutter and not any(key in mapped for f, i, key in estimate.decisions if (f, i) in clutter)
+    assert m["precision"] >= 0.99
 
 
 def test_wrong_association_is_rejected_by_the_gate() -> None:
     """An observation 3 m from the landmark it is closest to, with 0.1 m noise: the gate refuses the
     pairing (it becomes a candidate landmark), and the pose is not pulled."""
     frames, world = circle_world(50)
-    backend = run_backend(frames, BackendConfig(association="unknown"), known=False)
+    backend = run_backend(frames, EkfConfig(association="unknown"), known=False)
     pose = backend.filter.pose
     j = 0
     z = point_landmark.predict(pose, backend.filter.landmarks()[j])[0] + np.array([3.0, 0.0])
@@ -215,7 +225,7 @@ def test_wrong_association_is_rejected_by_the_gate() -> None:
     assert d2.min() > chi2.ppf(0.999, 2)
     from pipeline.types import LandmarkObservation
     count = backend.filter.n_landmarks
-    backend.process(50, 0, frames[0].control, (LandmarkObservation(z, np.eye(2) * 0.1),))
+    backend.step(EstimatorInput(50, 0, frames[0].control, (LandmarkObservation(z, np.eye(2) * 0.1),)))
     assert backend.filter.n_landmarks == count + 1
     np.testing.assert_allclose(backend.filter.pose, pose, atol=1e-12)
 
@@ -223,7 +233,7 @@ def test_wrong_association_is_rejected_by_the_gate() -> None:
 @pytest.mark.parametrize("known", [True, False])
 def test_landmark_table_has_covariance_and_existence(known: bool) -> None:
     frames, world = circle_world(120)
-    table = run_backend(frames, BackendConfig(), known=known).landmark_table()
+    table = run_backend(frames, EkfConfig(), known=known).landmark_table()
     assert table and all(row["cov_xx"] > 0 and row["cov_yy"] > 0 and 0 < row["existence"] < 1 for row in table)
 
 
@@ -236,9 +246,9 @@ def test_odometry_alphas_add_the_motion_models_noise() -> None:
     cov = planar_control_covariance(1e-4, 0, 0, 1e-4, 0, 1e-6)
     turn, straight = (OdometryStep(1, 1, np.eye(4), planar_pose(*u), cov) for u in ((0.5, 0.0, 0.5), (0.5, 0.0, 0.0)))
     for control, widened in ((turn, True), (straight, False)):
-        plain, noisy = EkfSlamBackend(BackendConfig(), True), EkfSlamBackend(BackendConfig(odometry_alphas=(0.01, 0, 0, 0)), True)
-        plain.process(1, 1, control, ())
-        noisy.process(1, 1, control, ())
+        plain, noisy = EkfSlamBackend(EkfConfig(), True), EkfSlamBackend(EkfConfig(odometry_alphas=(0.01, 0, 0, 0)), True)
+        plain.step(EstimatorInput(1, 1, control))
+        noisy.step(EstimatorInput(1, 1, control))
         ratio = noisy.filter.pose_covariance[2, 2] / plain.filter.pose_covariance[2, 2]
         assert (ratio > 2) == widened
 
@@ -247,11 +257,11 @@ def test_a_wrong_id_is_rejected_by_the_known_gate() -> None:
     from pipeline.types import LandmarkObservation
 
     frames, world = circle_world(60)
-    backend = run_backend(frames, BackendConfig(known_gate_probability=0.9999), known=True)
+    backend = run_backend(frames, EkfConfig(known_gate_probability=0.9999), known=True)
     j = backend.by_log_id[frames[-1].observations[0].landmark_id]
     z = point_landmark.predict(backend.filter.pose, backend.filter.landmarks()[j])[0] + np.array([2.0, 0.0])
     wrong = LandmarkObservation(z, np.eye(2) * 0.1, landmark_id=frames[-1].observations[0].landmark_id)
     pose = backend.filter.pose
-    backend.process(60, 0, frames[0].control, (wrong,))
+    backend.step(EstimatorInput(60, 0, frames[0].control, (wrong,)))
     assert backend.rejected == 1 and backend.metrics()["rejected_by_gate"] == 1
     np.testing.assert_allclose(backend.filter.pose, pose, atol=1e-12)

@@ -93,14 +93,14 @@ def city_run(tmp_path_factory: pytest.TempPathFactory):
     simulation.lidar.beams = 32
     simulation.motion.speed_mps = 12.0
     simulate(simulation, log)
-    config = load_config(None, ["mapping.enabled=false"])
-    return run(log, config, backend="graph", out_root=folder / "runs")
+    config = load_config(None, ["mapping.enabled=false"], backend="graph")
+    return run(log, config, out_root=folder / "runs")
 
 
 def test_loop_closure_halves_the_odometry_error(city_run) -> None:
     metrics = city_run.metrics["estimator"]
     assert metrics["loop_closures"] >= 10
-    assert metrics["error_ratio_to_odometry"] <= 0.5, metrics
+    assert city_run.metrics["accuracy"]["estimate"]["ratio_to_odometry"] <= 0.5, city_run.metrics["accuracy"]
     truth = dict(city_run.truth)
     stamps = [step.stamp_ns for step in city_run.steps]
     for old, new in metrics["loop_closure_frames"]:  # every closure joins places within a few metres
@@ -144,7 +144,8 @@ def test_poles_as_graph_landmarks_on_a_simulated_park(tmp_path: Path) -> None:
     path held to the trunks as the EKF holds it."""
     log = tmp_path / "park.mcap"
     simulate(SimulationConfig(world="park", duration_s=10.0, seed=0), log)
-    config = load_config(None, ["mapping.enabled=false", "backend.loop.landmarks=true"])
-    metrics = run(log, config, backend="graph", out_root=tmp_path / "runs").metrics["estimator"]
-    assert metrics["landmarks"] >= 30 and metrics["duplicates"] == 0 and metrics["spurious"] == 0, metrics
-    assert metrics["landmark_rms_m"] < 0.3 and metrics["error_ratio_to_odometry"] < 0.3, metrics
+    config = load_config(None, ["mapping.enabled=false", "backend.loop.landmarks=true"], backend="graph")
+    metrics = run(log, config, out_root=tmp_path / "runs").metrics
+    mapped, accuracy = metrics["accuracy"]["map"], metrics["accuracy"]["estimate"]
+    assert metrics["estimator"]["landmarks"] >= 30 and mapped["duplicates"] == 0 and mapped["spurious"] == 0, mapped
+    assert mapped["landmark_rms_m"] < 0.3 and accuracy["ratio_to_odometry"] < 0.3, accuracy

@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import json
-from collections import Counter
 
 import numpy as np
 import open3d as o3d
 import pytest
 from evo.tools import file_interface
 
-from backends.config import BackendConfig
+from backends.config import EkfConfig, GraphConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.landmark_graph import solve_landmark_log
 from pipeline.config import load_config
 from pipeline.errors import BadConfigError
+from pipeline.evaluation import association_scores
 from pipeline.sources.landmark_log import LandmarkLogSource
+from tests.backends.landmark_sim import feed, scored
 from tests.conftest import ROOT, run_cli, shared_file
 
 VICTORIA = "victoria-park/victoria_park.txt"
@@ -26,10 +27,9 @@ def frames() -> list:
     return list(LandmarkLogSource(shared_file(VICTORIA)))
 
 
-def run_filter(frames: list, config: BackendConfig, known: bool) -> EkfSlamBackend:
+def run_filter(frames: list, config: EkfConfig, known: bool) -> EkfSlamBackend:
     backend = EkfSlamBackend(config, known)
-    for f in frames:
-        backend.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
+    feed(backend, frames, hide=not known)
     return backend
 
 
@@ -42,7 +42,7 @@ def test_source_reads_every_line(frames: list) -> None:
 def test_known_correspondence_map_is_within_a_metre_of_gtsam_batch(frames: list) -> None:
     """GTSAM's Levenberg-Marquardt on the same factors (started from the filter: from dead reckoning
     it stalls at 80x the optimum's error) is the reference; the filter's landmarks are 0.76 m RMS off."""
-    ekf = run_filter(frames, BackendConfig(), known=True)
+    ekf = run_filter(frames, EkfConfig(), known=True)
     assert ekf.metrics()["landmarks"] == 151
     ekf_landmarks = {r.log_id: m for r, m in zip(ekf.records, ekf.filter.landmarks())}
     batch = solve_landmark_log(frames, np.array([p.pose for p in ekf.trajectory]), ekf_landmarks)
@@ -69,28 +69,15 @@ def test_hidden_ids_are_recovered_by_mahalanobis_association(frames: list) -> No
     precision 0.970, recall 0.968, 147 landmarks. The precision target of 0.99 is missed by the three
     trees with two ids: scored with each pair as one id, the same run's precision is above 0.99."""
     config = load_config(ROOT / "configs" / "victoria_park.yaml").backend
-    backend = run_filter(frames, config, known=False)
-    m = backend.metrics()
-    assert m["association_precision"] >= 0.965 and m["association_recall"] >= 0.95, m
+    estimate = run_filter(frames, config, known=False).result()
+    m = {**estimate.metrics, **scored(frames, estimate)["association"]}
+    assert m["precision"] >= 0.965 and m["recall"] >= 0.95, m
     assert 146 <= m["landmarks"] <= 156, m
     # 0.0018 rad/m: a least-squares fit of the batch solution's turns against the odometry's, per metre driven
     assert abs(m["odometry_bias_rad_per_m"] - 0.0018) < 3 * m["odometry_bias_rad_per_m_sigma"], m
-    assert _precision_with_pairs_merged(backend) > 0.99
-
-
-def _precision_with_pairs_merged(backend: EkfSlamBackend) -> float:
-    """Association precision as EkfSlamBackend scores it, with ONE_TREE_TWO_IDS read as one id each."""
-    def label(true_id: int) -> int:
-        return ONE_TREE_TWO_IDS.get(true_id, true_id)
-    majority = {}
-    for record in backend.records:
-        votes = Counter()
-        for true_id, count in record.true_ids.items():
-            votes[label(true_id)] += count
-        if votes:
-            majority[record.key] = votes.most_common(1)[0][0]
-    assigned = [(label(t), key) for t, key in backend.observation_log if t is not None and key is not None]
-    return sum(1 for t, key in assigned if majority.get(key) == t) / len(assigned)
+    merged = {(f.index, i): ONE_TREE_TWO_IDS.get(o.landmark_id, o.landmark_id)
+              for f in frames for i, o in enumerate(f.observations)}
+    assert association_scores(estimate.decisions, merged, {lm["id"] for lm in estimate.landmarks})["precision"] > 0.99
 
 
 def test_cli_run_writes_a_complete_run_folder(tmp_path) -> None:
@@ -117,15 +104,13 @@ def test_graph_backend_reaches_the_batch_optimum_beside_the_ekf(frames: list) ->
     landmarks 0.76 m RMS from the EKF's (the filter never revisits its past)."""
     from backends.graph_backend import GraphSlamBackend
 
-    graph = GraphSlamBackend(BackendConfig(), known_correspondence=True)
-    for f in frames:
-        graph.process(f.index, f.stamp_ns, f.control, f.observations, f.scanned)
-    m = graph.metrics()
+    graph = GraphSlamBackend(GraphConfig(), known_correspondence=True)
+    m = feed(graph, frames).metrics
     assert m["final_cost"] == pytest.approx(3173.4869, rel=1e-5) and m["final_cost"] <= m["incremental_cost"]
-    ekf = run_filter(frames, BackendConfig(), known=True)
+    ekf = run_filter(frames, EkfConfig(), known=True)
     ekf_landmarks = {r.log_id: m for r, m in zip(ekf.records, ekf.filter.landmarks())}
     errors = [np.hypot(lm["x"] - ekf_landmarks[lm["log_id"]][0], lm["y"] - ekf_landmarks[lm["log_id"]][1])
               for lm in graph.landmark_table()]
     assert len(errors) == 151 and np.sqrt(np.mean(np.square(errors))) <= 1.0
     with pytest.raises(BadConfigError, match="needs the log's landmark ids"):
-        GraphSlamBackend(BackendConfig(), known_correspondence=False)
+        GraphSlamBackend(GraphConfig(), known_correspondence=False)

@@ -19,12 +19,13 @@ def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
     cfg = SimulationConfig(world="park", duration_s=8.0, seed=0)
     cfg.laser.enabled = False
     simulate(cfg, tmp_path / "park.mcap")
-    result = run(tmp_path / "park.mcap", load_config(), "ekf", tmp_path / "runs")
-    e = json.loads((result.folder / "metrics.json").read_text())["estimator"]
+    result = run(tmp_path / "park.mcap", load_config(backend="ekf"), tmp_path / "runs")
+    metrics = json.loads((result.folder / "metrics.json").read_text())
+    e, a = metrics["estimator"], metrics["accuracy"]
     assert e["association"] == "maximum_likelihood"
-    assert e["nees_in_95_band"] >= 0.9, e
-    assert e["error_ratio_to_odometry"] <= 0.5, e
-    assert e["association_precision"] >= 0.99 and e["association_recall"] >= 0.95, e
-    assert e["duplicates"] <= 1 and e["spurious"] == 0, e
+    assert a["consistency"]["nees_in_95_band"] >= 0.9, a
+    assert a["estimate"]["ratio_to_odometry"] <= 0.5, a
+    assert a["association"]["precision"] >= 0.99 and a["association"]["recall"] >= 0.95, a
+    assert a["map"]["duplicates"] <= 1 and a["map"]["spurious"] == 0, a
     landmarks = json.loads((result.folder / "landmarks.json").read_text())["landmarks"]
     assert len(landmarks) == e["landmarks"] and all(lm["signature"] > 0 for lm in landmarks)

@@ -49,9 +49,10 @@ def test_simulated_corridor_laser_drift(tmp_path: Path) -> None:
     cfg.laser.enabled = True
     log = tmp_path / "corridor.mcap"
     simulate(cfg, log)
-    metrics = run(log, SlamkitConfig(), "none", tmp_path / "runs").metrics
-    assert metrics["frames"] == 300 and metrics["truth_distance_m"] > 30
-    assert metrics["drift_percent"] < 1.0  # measured 0.29%
+    metrics = run(log, SlamkitConfig(), tmp_path / "runs").metrics
+    odometry = metrics["accuracy"]["odometry"]
+    assert metrics["frames"] == 300 and odometry["truth_distance_m"] > 30
+    assert odometry["drift_percent"] < 1.0  # measured 0.29%
 
 
 @pytest.mark.realdata

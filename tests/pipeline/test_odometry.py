@@ -12,7 +12,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import SlamkitConfig, load_config
+from pipeline.config import SlamkitConfig, load_config, resolve
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.kiss import KissOdometry, _GyroHistory, register_scans
 from pipeline.runner import run
@@ -20,7 +20,7 @@ from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_source import McapSource
-from pipeline.types import SensorFrame
+from pipeline.types import SensorFrame, SensorKind
 from tests.conftest import shared_file
 
 
@@ -34,7 +34,7 @@ def small_city(tmp_path: Path, duration: float = 3.0) -> Path:
 
 def test_run_writes_trajectories_config_and_metrics(tmp_path: Path) -> None:
     log = small_city(tmp_path)
-    result = run(log, SlamkitConfig(), "none", tmp_path / "runs")
+    result = run(log, SlamkitConfig(), tmp_path / "runs")
     folder = result.folder
     assert folder.parent == tmp_path / "runs" and folder.name.startswith("city-")
     assert (tmp_path / "runs" / "latest").resolve() == folder.resolve()
@@ -44,10 +44,10 @@ def test_run_writes_trajectories_config_and_metrics(tmp_path: Path) -> None:
     np.testing.assert_allclose(np.linalg.norm(tum[:, 4:8], axis=1), 1.0, atol=1e-9)
     np.testing.assert_allclose(tum[:, 1:4], kitti[:, [3, 7, 11]], atol=1e-8)
     assert np.all(np.diff(tum[:, 0]) > 0)
-    assert load_config(folder / "config.yaml") == SlamkitConfig()
+    assert load_config(folder / "config.yaml") == resolve(SlamkitConfig(), SensorKind.LIDAR)  # what ran
     metrics = yaml.safe_load((folder / "metrics.json").read_text())
-    assert metrics["frames"] == 30 and metrics["deskewed_frames"] >= 29 and metrics["distance_m"] > 10
-    assert metrics["drift_percent"] < 5.0
+    assert metrics["frames"] == 30 and metrics["odometry"]["deskewed_frames"] >= 29 and metrics["odometry"]["distance_m"] > 10
+    assert metrics["accuracy"]["odometry"]["drift_percent"] < 5.0
     for step in result.steps[1:]:  # the log has both: wheel odometry's translation, the gyroscope's rotation
         assert step.guess == "wheel_odometry+imu"
         assert np.all(np.linalg.eigvalsh(step.covariance) > 0)
@@ -59,10 +59,10 @@ def test_the_gyroscope_predicts_when_there_is_no_wheel_odometry(tmp_path: Path) 
     cfg.odometry.enabled = False
     log = tmp_path / "imu.mcap"
     result = simulate(cfg, log)
-    with_imu = run(log, SlamkitConfig(), "none", tmp_path / "runs").metrics
-    blind = run(log, load_config(None, ["odometry.initial_guess=constant_velocity"]), "none", tmp_path / "runs").metrics
-    assert with_imu["initial_guess"] == {"imu": 30}
-    assert blind["initial_guess"] == {"none": 2, "constant_velocity": 28}  # two sweeps before a velocity
+    with_imu = run(log, SlamkitConfig(), tmp_path / "runs").metrics
+    blind = run(log, load_config(None, ["odometry.initial_guess=constant_velocity"]), tmp_path / "runs").metrics
+    assert with_imu["odometry"]["initial_guess"] == {"imu": 30}
+    assert blind["odometry"]["initial_guess"] == {"none": 2, "constant_velocity": 28}  # two sweeps before a velocity
     # The integrated gyroscope gives each sweep's true rotation (the drive starts in a turn).
     gyro = _GyroHistory()
     frames = _frames(log)
@@ -87,7 +87,7 @@ def test_an_interrupted_run_keeps_the_frames_processed(tmp_path: Path) -> None:
                 raise KeyboardInterrupt
             yield frame
 
-    result = run(log, SlamkitConfig(), "none", tmp_path / "runs", progress=stop_after_ten)
+    result = run(log, SlamkitConfig(), tmp_path / "runs", progress=stop_after_ten)
     assert result.interrupted == "interrupted by the user"
     assert np.loadtxt(result.folder / "odometry.tum").shape == (10, 8)
     assert yaml.safe_load((result.folder / "metrics.json").read_text())["interrupted"] == "interrupted by the user"
@@ -122,9 +122,8 @@ def city_minute(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_city_drift_with_and_without_deskew(city_minute: Path, tmp_path: Path) -> None:
-    deskewed = run(city_minute, SlamkitConfig(), "none", tmp_path / "runs").metrics
-    plain = run(city_minute, load_config(None, ["odometry.deskew=false"]), "none", tmp_path / "runs").metrics
-    assert deskewed["frames"] == plain["frames"] == 600
+    deskewed = run(city_minute, SlamkitConfig(), tmp_path / "runs").metrics["accuracy"]["odometry"]
+    plain = run(city_minute, load_config(None, ["odometry.deskew=false"]), tmp_path / "runs").metrics["accuracy"]["odometry"]
     assert deskewed["truth_distance_m"] > 300
     # Measured: KITTI drift 0.43% with deskew, 0.78% without; final error 1.07% and 1.66% of the path.
     assert deskewed["kitti_drift_percent"] < 1.0

@@ -151,12 +151,12 @@ def handheld_minute(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_handheld_at_2_hz_with_an_imu(handheld_minute: Path, tmp_path: Path) -> None:
-    result = run(handheld_minute, load_config(None, []), "none", tmp_path / "runs")
+    result = run(handheld_minute, load_config(None, []), tmp_path / "runs")
     m = result.metrics
-    assert m["frames"] == 120 and m["initial_guess"] == {"imu": 120} and m["imu_deskewed_frames"] == 120
+    assert m["frames"] == 120 and m["odometry"]["initial_guess"] == {"imu": 120} and m["odometry"]["imu_deskewed_frames"] == 120
     # Measured: ATE 0.21 m over 83 m (0.25%); KISS-ICP alone 24% after ten frames (28.6% over the minute).
-    assert m["evaluation"]["ape_rmse_m"] < 0.005 * m["truth_distance_m"]
-    assert m["robustness"]["lost_frames"] == 0
+    assert m["accuracy"]["ape"]["rmse_m"] < 0.005 * m["accuracy"]["odometry"]["truth_distance_m"]
+    assert m["odometry"]["robustness"]["lost_frames"] == 0
     frames = _frames(handheld_minute)[:20]
     assert _ate_percent(plain_kiss_icp(frames), frames) > 10.0
 
@@ -193,17 +193,18 @@ def test_a_bare_hallway_keeps_the_wheels_along_it(tmp_path: Path) -> None:
     cfg = SimulationConfig(world="hallway", duration_s=30.0, seed=0)
     cfg.lidar.beams, cfg.lidar.columns = 32, 512
     simulate(cfg, path)
-    result = run(path, load_config(None, ["odometry.voxel_size_m=0.3"]), "none", tmp_path / "runs")
+    result = run(path, load_config(None, ["odometry.voxel_size_m=0.3"]), tmp_path / "runs")
     m = result.metrics
     # Measured: ATE 0.018 m over 36 m (0.05%); KISS-ICP alone stands still (final error 99.99% of the path).
-    assert m["evaluation"]["ape_rmse_m"] < 0.005 * m["truth_distance_m"]
-    assert m["robustness"]["degenerate_frames"] >= 0.9 * m["frames"]
-    assert max(m["robustness"]["degenerate_axes"], key=m["robustness"]["degenerate_axes"].get) == "x"
+    assert m["accuracy"]["ape"]["rmse_m"] < 0.005 * m["accuracy"]["odometry"]["truth_distance_m"]
+    robustness = m["odometry"]["robustness"]
+    assert robustness["degenerate_frames"] >= 0.9 * m["frames"]
+    assert max(robustness["degenerate_axes"], key=robustness["degenerate_axes"].get) == "x"
     along = np.array([step.covariance[0, 0] for step in result.steps[1:]])
     assert np.median(np.sqrt(along)) > 0.3  # the step's x is the wheels', and says so
     frames = _frames(path)
     kiss = plain_kiss_icp(frames, voxel_size_m=0.3)
-    assert np.linalg.norm(kiss[-1, :3, 3]) < 0.2 * m["truth_distance_m"]
+    assert np.linalg.norm(kiss[-1, :3, 3]) < 0.2 * m["accuracy"]["odometry"]["truth_distance_m"]
 
 
 @pytest.mark.realdata

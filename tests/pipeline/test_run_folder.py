@@ -28,7 +28,7 @@ def city_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = SimulationConfig(world="city", duration_s=3.0, seed=2)
     cfg.lidar.beams, cfg.lidar.columns = 32, 512
     simulate(cfg, tmp / "city.mcap")
-    return run(tmp / "city.mcap", SlamkitConfig(), "none", tmp / "runs").folder
+    return run(tmp / "city.mcap", SlamkitConfig(), tmp / "runs").folder
 
 
 def read_pgm(path: Path) -> np.ndarray:
@@ -48,7 +48,8 @@ def test_trajectories_read_back_with_evo(city_run: Path) -> None:
     rows = np.genfromtxt(city_run / "trajectory.csv", delimiter=",", names=True)
     np.testing.assert_allclose(rows["x"], tum.positions_xyz[:, 0], atol=1e-6)
     metrics = json.loads((city_run / "metrics.json").read_text())
-    assert metrics["evaluation"]["matched_poses"] == 30 and metrics["evaluation"]["ape_rmse_m"] < 0.5
+    ape = metrics["accuracy"]["ape"]
+    assert ape["matched_poses"] == 30 and ape["rmse_m"] < 0.5
 
 
 def test_point_cloud_map_reads_back_with_open3d(city_run: Path) -> None:
@@ -138,7 +139,7 @@ def test_an_interrupted_run_writes_complete_maps(tmp_path: Path) -> None:
                 raise KeyboardInterrupt
             yield frame
 
-    folder = run(tmp_path / "city.mcap", SlamkitConfig(), "none", tmp_path / "runs", progress=stop_after_eight).folder
+    folder = run(tmp_path / "city.mcap", SlamkitConfig(), tmp_path / "runs", progress=stop_after_eight).folder
     assert len(o3d.io.read_point_cloud(str(folder / "map.ply")).points) > 1000
     assert read_pgm(folder / "occupancy.pgm").size > 0
     assert "**Incomplete:** interrupted by the user" in (folder / "report.md").read_text()
@@ -151,10 +152,10 @@ def test_output_formats_choose_the_files_and_export_writes_the_rest(tmp_path: Pa
     simulate(cfg, tmp_path / "city.mcap")
     config = SlamkitConfig()
     config.output.formats = ["kitti"]
-    folder = run(tmp_path / "city.mcap", config, "none", tmp_path / "runs").folder
+    folder = run(tmp_path / "city.mcap", config, tmp_path / "runs").folder
     written = {p.name for p in folder.iterdir()}
     assert {"trajectory.kitti", "trajectory.tum", "ground_truth.tum", "record.npz", "metrics.json"} <= written
     assert not written & {"trajectory.png", "map.ply", "occupancy.pgm", "pose_graph.g2o", "results.mcap", "trajectory.csv"}
-    assert json.loads((folder / "metrics.json").read_text())["evaluation"]["matched_poses"] > 5
+    assert json.loads((folder / "metrics.json").read_text())["accuracy"]["ape"]["matched_poses"] > 5
     assert run_cli("export", str(folder), "--format", "ply", "--out", str(tmp_path)).returncode == 0
     assert len(o3d.io.read_point_cloud(str(tmp_path / "map.ply")).points) > 1000

@@ -20,12 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry import wrap_angle
+
 _STRAIGHT = 1e-9  # |omega| below this moves along a straight line (the arc's limit)
-
-
-def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)

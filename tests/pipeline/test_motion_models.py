@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from backends.motion_models import (
+from pipeline.geometry import wrap_angle
+from pipeline.motion_models import (
     OdometryNoise,
     VelocityNoise,
     dead_reckon,
@@ -19,7 +20,6 @@ from backends.motion_models import (
     sample_velocity_motion,
     velocity_jacobians,
     velocity_motion,
-    wrap_angle,
 )
 
 POSE = np.array([1.0, -2.0, 0.7])

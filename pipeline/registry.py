@@ -1,0 +1,106 @@
+"""The tables the runner builds its stages from: odometry by the log's sensor, estimators by
+``backend.kind``. Each row names its class (or builder) and config model; ``build_stages``
+checks the whole combination before a run folder exists.
+
+The backends are imported when chosen: gtsam and scipy.stats cost seconds of start-up.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from backends.config import EkfConfig, GraphConfig, NoBackendConfig
+from pipeline.config import SlamkitConfig
+from pipeline.errors import BadConfigError
+from pipeline.feature_stage import FeatureStage
+from pipeline.odometry.config import LaserMatcherConfig, OdometryConfig
+from pipeline.odometry.controls import ControlIntegrator
+from pipeline.odometry.kiss import KissOdometry
+from pipeline.odometry.laser import LaserOdometry
+from pipeline.stages import Estimator, Odometry, Source
+from pipeline.types import SensorKind
+
+# sensor -> (odometry class, config model, the section of the run config it reads)
+ODOMETRY: dict[SensorKind, tuple[type, type[BaseModel] | None, Callable[[SlamkitConfig], object]]] = {
+    SensorKind.LIDAR: (KissOdometry, OdometryConfig, lambda c: c.odometry),
+    SensorKind.SCAN: (LaserOdometry, LaserMatcherConfig, lambda c: c.odometry.laser),
+    SensorKind.LANDMARKS: (ControlIntegrator, None, lambda c: None),
+}
+
+
+def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
+    backend = config.backend
+    assert isinstance(backend, EkfConfig)
+    known = backend.association == "known"
+    if backend.map is not None:
+        from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
+
+        return EkfLocalizationBackend(backend, read_landmark_map(Path(backend.map)), known)
+    from backends.ekf_backend import EkfSlamBackend
+
+    return EkfSlamBackend(backend, known_correspondence=known)
+
+
+def _graph(config: SlamkitConfig, kind: SensorKind) -> Estimator:
+    backend = config.backend
+    assert isinstance(backend, GraphConfig)
+    if kind is SensorKind.LIDAR:
+        from backends.lidar_graph import LidarGraphBackend
+
+        return LidarGraphBackend(backend)
+    from backends.graph_backend import GraphSlamBackend
+
+    return GraphSlamBackend(backend, known_correspondence=backend.association == "known")
+
+
+@dataclass(frozen=True)
+class BackendRow:
+    """One estimator: how to build it, its config model, the logs it runs on and why not others."""
+
+    build: Callable[[SlamkitConfig, SensorKind], Estimator] | None
+    model: type[BaseModel]
+    kinds: tuple[SensorKind, ...]
+    elsewhere: str = ""  # what to do on a log it does not run
+
+
+BACKENDS: dict[str, BackendRow] = {
+    "none": BackendRow(None, NoBackendConfig, tuple(SensorKind)),
+    "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.LANDMARKS),
+                      "the EKF needs landmark observations and landmark extraction from it is not built yet (run a "
+                      "LiDAR log, a landmark log such as victoria_park.txt, or --backend none)"),
+    "graph": BackendRow(_graph, GraphConfig, (SensorKind.LIDAR, SensorKind.LANDMARKS),
+                        "the graph runs landmark logs (victoria_park.txt) and LiDAR logs: use --backend none"),
+}
+
+
+@dataclass
+class Stages:
+    """A run's stages, built and checked: the source, odometry, features (when the estimator maps
+    landmarks of the sensor's frames) and the estimator (None: the odometry is the estimate)."""
+
+    source: Source
+    odometry: Odometry
+    features: FeatureStage | None
+    estimator: Estimator | None
+
+
+def build_stages(config: SlamkitConfig, source: Source) -> Stages:
+    """Every stage for ``source`` under a resolved ``config``; a combination that cannot run is a
+    BadConfigError here, before anything is written."""
+    kind, backend = source.kind, config.backend.kind
+    if kind not in ODOMETRY:
+        raise BadConfigError(f"primary topic {source.primary_topic} is a camera; visual odometry is not built yet: "
+                             "pick a PointCloud2 or LaserScan topic with --topic")
+    row = BACKENDS[backend]
+    if kind not in row.kinds:
+        raise BadConfigError(f"--backend {backend}: {source.primary_topic} is a {kind.value} topic; {row.elsewhere}")
+    odometry_class, _, section = ODOMETRY[kind]
+    odometry = odometry_class(section(config))
+    estimator = None if row.build is None else row.build(config, kind)
+    observes = kind is SensorKind.LIDAR and (
+        isinstance(config.backend, EkfConfig) or (isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks))
+    return Stages(source, odometry, FeatureStage(config.features) if observes else None, estimator)
