@@ -153,8 +153,11 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
 
 def save_record(folder: Path, record: RunRecord) -> list[Path]:
     """``record.npz`` (steps, estimate, truth, observations, consistency), ``landmarks.json`` and
-    ``scans.npz`` (the kept points per frame): what ``load_record`` reads back."""
+    ``scans.npz`` (the kept points per frame): what ``load_record`` reads back; nothing for a run
+    that stopped before its first frame."""
     steps = record.steps
+    if not steps:
+        return []
     arrays = {
         "stamps": record.stamps, "T_odom_base": np.stack([s.T_odom_base for s in steps]),
         "T_delta": np.stack([s.T_delta for s in steps]), "covariance": np.stack([s.covariance for s in steps]),
