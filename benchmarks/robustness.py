@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline.evaluation import aligned_ate_rmse  # noqa: E402
-from pipeline.odometry import health, kiss  # noqa: E402
+from pipeline.odometry import covariance, health, kiss, tracking  # noqa: E402
 from pipeline.odometry.config import OdometryConfig  # noqa: E402
 from pipeline.odometry.kiss import KissOdometry  # noqa: E402
 from pipeline.odometry.peer import plain_kiss_icp  # noqa: E402
@@ -38,6 +38,7 @@ from pipeline.simulation.trajectory import PoseTrack  # noqa: E402
 from pipeline.sources.config import SourceConfig  # noqa: E402
 from pipeline.sources.mcap_source import McapSource  # noqa: E402
 from pipeline.types import PointCloud, SensorFrame, SensorKind  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 SCAN_PAIR = ROOT.parent / "shared" / "data" / "scan-pair-3d"
 
@@ -59,15 +60,16 @@ def detection_cost(duration: float) -> float:
         simulate(SimulationConfig(world="city", duration_s=duration), log)
         frames = list(McapSource(log, SourceConfig()))
     odometry = KissOdometry(OdometryConfig())
-    odometry._registration.align_points_to_map = _timed(totals, "registration", odometry._registration.align_points_to_map)
-    detector = odometry._detector
+    registration = odometry.tracker.registration
+    registration.align_points_to_map = _timed(totals, "registration", registration.align_points_to_map)
+    detector = odometry.tracker.detector
     detector.check = _timed(totals, "failure checks", detector.check)
     detector.remember = _timed(totals, "failure checks", detector.remember)
     health.Degeneracy.of = _timed(totals, "degeneracy", health.Degeneracy.of)
-    kiss.cKDTree = _timed(totals, "k-d trees", kiss.cKDTree)  # the sweep's, shared by both checks (and the covariance's)
-    # Its own k-d tree is counted in both rows.
-    kiss.point_to_plane_information = _timed(totals, "step covariance", kiss.point_to_plane_information)
-    odometry._searched_prediction = _timed(totals, "heading search", odometry._searched_prediction)
+    kiss.cKDTree = covariance.cKDTree = _timed(totals, "k-d trees", kiss.cKDTree)  # the sweep's and the covariance's
+    # The covariance's own k-d tree is counted in both rows.
+    covariance.point_to_plane_information = _timed(totals, "step covariance", covariance.point_to_plane_information)
+    odometry.tracker.searched_prediction = _timed(totals, "heading search", odometry.tracker.searched_prediction)
     odometry._report = _timed(totals, "step report", odometry._report)
     start = time.perf_counter()
     for frame in frames:
@@ -97,8 +99,8 @@ def recovery_cost(step_s: float) -> None:
     for label, search in (("heading search", True), ("FPFH + RANSAC and ICP", False)):
         odometry = KissOdometry(OdometryConfig(robustness={"heading_search": search}))
         totals: dict[str, float] = defaultdict(float)
-        odometry._searched_prediction = _timed(totals, "recovery", odometry._searched_prediction)
-        odometry._recover = _timed(totals, "recovery", odometry._recover)
+        odometry.tracker.searched_prediction = _timed(totals, "recovery", odometry.tracker.searched_prediction)
+        odometry.tracker.recover = _timed(totals, "recovery", odometry.tracker.recover)
         for index, points in enumerate((clouds[0], clouds[1] @ turn.T)):
             cloud = PointCloud(index * 100_000_000 + 1, "lidar", points)
             odometry.step(SensorFrame(index, cloud.stamp_ns, "/points", SensorKind.LIDAR, cloud))
@@ -118,13 +120,13 @@ def continuous_time_cost(step_s: float) -> None:
         frames = list(McapSource(log, SourceConfig()))
     odometry = KissOdometry(OdometryConfig())
     totals: dict[str, float] = defaultdict(float)
-    timed_fit = _timed(totals, "fit", kiss.register_sweep)
+    timed_fit = _timed(totals, "fit", tracking.register_sweep)
 
     def counted_fit(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         totals["fits"] += 1
         return timed_fit(*args, **kwargs)
 
-    kiss.register_sweep = counted_fit
+    tracking.register_sweep = counted_fit
     for frame in frames:
         odometry.step(frame)
     per_fit = totals["fit"] / max(totals["fits"], 1)
@@ -194,4 +196,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("robustness"):
+        main()

@@ -70,8 +70,15 @@ class OdometryConfig(BaseModel):
         "auto", description="Prediction of each motion: wheel odometry, else the gyroscope's rotation (auto), or constant velocity"
     )
     residual_sigma_m: float | None = Field(
-        None, gt=0, description="Point residual standard deviation for the covariance; None takes 1.2 voxel sizes (0.36 for a sweep the gyroscope deskewed)"
-    )
+        None, gt=0, description="Point residual standard deviation for the covariance; None takes residual_sigma_voxels "
+        "(gyro_residual_sigma_voxels for a sweep the gyroscope deskewed) voxel sizes")
+    residual_sigma_voxels: float = Field(
+        1.2, gt=0, description="Residual standard deviation of a sweep, in voxel sizes: the information counts every "
+        "point as independent, which they are not; 1.2 makes the yaw standard deviation match the steps' real errors "
+        "on the simulated park (docs/odometry.md)")
+    gyro_residual_sigma_voxels: float = Field(
+        0.36, gt=0, description="The same for a sweep the gyroscope predicted and deskewed, which registers far better: "
+        "0.36 puts the park's EKF NEES in its 95% band for 94% of frames (docs/odometry.md)")
     max_iterations: int = Field(500, ge=1, description="ICP iterations at most")
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")
     robustness: RobustnessConfig = Field(default_factory=RobustnessConfig, description="Lost frames, recovery, degeneracy")

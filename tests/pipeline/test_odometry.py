@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import SlamkitConfig, load_config, resolve
 from pipeline.odometry.config import OdometryConfig
-from pipeline.odometry.kiss import KissOdometry, _GyroHistory, register_scans
+from pipeline.odometry.kiss import KissOdometry, register_scans
+from pipeline.odometry.prediction import GyroHistory
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
@@ -64,7 +65,7 @@ def test_the_gyroscope_predicts_when_there_is_no_wheel_odometry(tmp_path: Path) 
     assert with_imu["odometry"]["initial_guess"] == {"imu": 30}
     assert blind["odometry"]["initial_guess"] == {"none": 2, "constant_velocity": 28}  # two sweeps before a velocity
     # The integrated gyroscope gives each sweep's true rotation (the drive starts in a turn).
-    gyro = _GyroHistory()
+    gyro = GyroHistory()
     frames = _frames(log)
     errors, turns = [], []
     for previous, frame in zip(frames, frames[1:]):

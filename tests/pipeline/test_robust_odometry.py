@@ -16,7 +16,9 @@ from pipeline.config import load_config
 from pipeline.evaluation import aligned_ate_rmse
 from pipeline.odometry.config import OdometryConfig, RobustnessConfig
 from pipeline.odometry.health import Degeneracy, FailureDetector
-from pipeline.odometry.kiss import KissOdometry, _deskew_by_rotations, _GyroHistory
+from pipeline.odometry.deskew import deskew_by_rotations
+from pipeline.odometry.kiss import KissOdometry
+from pipeline.odometry.prediction import GyroHistory
 from pipeline.odometry.peer import plain_kiss_icp
 from pipeline.odometry.recovery import heading_search
 from pipeline.runner import run
@@ -68,8 +70,8 @@ def test_the_prediction_stands_along_the_unconstrained_direction_and_its_covaria
     assert np.sqrt(inflated[0, 0]) > 0.45 and np.allclose(np.diag(inflated)[1:], np.diag(covariance)[1:], atol=1e-6)
 
 
-def _gyro(rates: np.ndarray, stamps: np.ndarray) -> _GyroHistory:
-    gyro = _GyroHistory()
+def _gyro(rates: np.ndarray, stamps: np.ndarray) -> GyroHistory:
+    gyro = GyroHistory()
     gyro.add([ImuSample(int(t), "imu", w, np.zeros(3)) for t, w in zip(stamps, rates)], None)
     return gyro
 
@@ -97,7 +99,7 @@ def test_the_gyroscope_deskews_a_sweep_whose_rate_changes_within_it() -> None:
     stamps = T0 + np.arange(0, 30) * 5_000_000
     gyro = _gyro(np.column_stack((np.zeros(30), np.zeros(30), 1.0 + 30.0 * (np.arange(30) * 0.005 + 0.0025))), stamps)
     rotations = gyro.rotations(T0, T0 + np.linspace(0, 100_000_000, 256).astype(np.int64))
-    deskewed = _deskew_by_rotations(seen, times, rotations, np.zeros(3), np.eye(3))
+    deskewed = deskew_by_rotations(seen, times, rotations, np.zeros(3), np.eye(3))
     truth = scene @ Rotation.from_euler("z", yaw(0.1)).as_matrix()  # R(end)^T q, row-wise
     constant_rate = np.einsum("nij,nj->ni", turn(yaw(0.1) * (times / 0.1 - 1)), seen)  # KISS-ICP's constant rate
     assert np.sqrt(np.mean(np.sum((deskewed - truth) ** 2, axis=1))) < 0.01
