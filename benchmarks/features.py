@@ -31,6 +31,7 @@ from pipeline.simulation.config import SimulationConfig  # noqa: E402
 from pipeline.simulation.simulate import simulate  # noqa: E402
 from pipeline.sources import open_source  # noqa: E402
 from pipeline.types import Image, PixelFormat, SensorFrame, SensorKind  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 CH5 = Path(__file__).resolve().parents[2] / "shared" / "data" / "rgbd-stereo" / "ch5" / "rgbd"
 K_CH5 = np.array([[518.0, 0.0, 325.5], [0.0, 519.0, 253.5], [0.0, 0.0, 1.0]])
@@ -121,4 +122,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("features"):
+        main()

@@ -31,6 +31,7 @@ from mcap.reader import make_reader  # noqa: E402
 from pipeline.ros2.writer import Ros2LogWriter  # noqa: E402
 from pipeline.sources.config import SourceConfig  # noqa: E402
 from pipeline.sources.mcap_source import McapSource  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 BEAMS, COLUMNS = 64, 2048
 T0 = 1_700_000_000_000_000_000
@@ -144,4 +145,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("ingest"):
+        main()

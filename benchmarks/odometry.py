@@ -33,6 +33,7 @@ from pipeline.simulation.config import SimulationConfig  # noqa: E402
 from pipeline.simulation.simulate import simulate  # noqa: E402
 from pipeline.sources.config import SourceConfig  # noqa: E402
 from pipeline.sources.mcap_source import McapSource  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 
 def timed(command: list[str], cwd: Path) -> float:
@@ -103,4 +104,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("odometry"):
+        main()

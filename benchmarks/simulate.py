@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.simulation.config import SimulationConfig  # noqa: E402
 from pipeline.simulation.sensors import LidarPattern, Scene, mount  # noqa: E402
 from pipeline.simulation.simulate import build_world_and_track, simulate  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 
 def main() -> None:
@@ -53,4 +54,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("simulate"):
+        main()

@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from backends.landmark_graph import solve_landmark_log  # noqa: E402
 from pipeline.sources.landmark_log import LandmarkLogSource  # noqa: E402
+from benchmarks.results import recorded  # noqa: E402
 
 VICTORIA = Path(__file__).resolve().parents[2] / "shared" / "data" / "victoria-park" / "victoria_park.txt"
 
@@ -59,4 +60,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with recorded("victoria_park_labels"):
+        main()
