@@ -3,14 +3,14 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup system-deps demo test bench clean
+.PHONY: setup system-deps demo test lint bench clean
 
 setup: system-deps $(STAMP)
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[test]"
+	$(PY) -m pip install --quiet -e ".[test,lint]"
 	touch $(STAMP)
 
 # open3d loads libusb-1.0 at import; install it when we may, name it when we may not.
@@ -34,6 +34,11 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest
+
+# ruff (pycodestyle with the line length, pyflakes, bugbear, complexity) and mypy, as CI runs them.
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 bench: setup
 	$(PY) benchmarks/ingest.py

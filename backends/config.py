@@ -53,7 +53,8 @@ class LoopClosureConfig(BaseModel):
     min_fitness: float = Field(0.6, gt=0, le=1, description="Fewest of the sweep's points with a match in the old one")
     max_rmse_m: float = Field(0.45, gt=0, description="Largest RMS residual of the matched points")
     point_sigma_m: float = Field(0.1, gt=0, description="Residual sigma that scales ICP's information matrix")
-    kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="Robust kernel on loop factors, so a false closure does not wreck the map")
+    kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="Robust kernel on loop factors, so a false closure "
+        "does not wreck the map")
     kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
 
 
@@ -63,7 +64,8 @@ class EkfConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf or graph (--backend)")
-    map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping (EKF localization)")
+    map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping "
+        "(EKF localization)")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
     observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
     odometry_alphas: tuple[float, float, float, float] = Field(
@@ -76,23 +78,31 @@ class EkfConfig(BaseModel):
         (0.005, 0.05), description="Prior standard deviations of the heading bias: rad per metre driven, and the turn scale")
     odometry_bias_walk: tuple[float, float] = Field(
         (1e-5, 1e-4), description="Random walk of the heading bias per square-root metre driven (the same two units)")
-    first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays consistent")
+    first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays "
+        "consistent")
     association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
     known_gate_probability: float | None = Field(
         None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "
         "landmark as a wrong id (off by default: after a long loop true revisits reach D^2 of 80)")
-    joint_compatibility: bool = Field(False, description="Unknown correspondence by JCBB instead of one-by-one maximum likelihood")
-    gate_probability: float = Field(0.999, gt=0, lt=1, description="Chi-square gate: an observation may pair with a landmark inside this quantile")
+    joint_compatibility: bool = Field(
+        False, description="Unknown correspondence by JCBB instead of one-by-one maximum likelihood")
+    gate_probability: float = Field(0.999, gt=0, lt=1, description="Chi-square gate: an observation may pair with a landmark "
+        "inside this quantile")
     new_landmark_probability: float = Field(
-        0.999999, gt=0, lt=1, description="alpha: beyond this chi-square quantile of every landmark an observation starts a new one")
-    joint_probability: float = Field(0.99, gt=0, lt=1, description="JCBB: chi-square quantile a joint hypothesis must stay inside")
+        0.999999, gt=0, lt=1,
+        description="alpha: beyond this chi-square quantile of every landmark an observation starts a new one")
+    joint_probability: float = Field(
+        0.99, gt=0, lt=1, description="JCBB: chi-square quantile a joint hypothesis must stay inside")
     min_sightings: int = Field(2, ge=1, description="Probation: sightings before a candidate landmark counts as confirmed")
     candidate_sightings: int = Field(
         3, ge=1, description="Ambiguous observations (between the gate and alpha) wait outside the map until this many agree")
-    candidate_max_age: int = Field(30, ge=1, description="Frames an ambiguous candidate waits for its next sighting before it expires")
+    candidate_max_age: int = Field(30, ge=1, description="Frames an ambiguous candidate waits for its next sighting before it "
+        "expires")
     existence_hit: float = Field(1.0, gt=0, description="Existence log-odds added per sighting")
-    existence_miss: float = Field(0.35, ge=0, description="Existence log-odds taken per scan where the landmark was expected in view but not seen")
-    existence_max: float = Field(4.0, gt=0, description="Cap on the existence log-odds (so a landmark that vanishes is removed in time)")
+    existence_miss: float = Field(0.35, ge=0, description="Existence log-odds taken per scan where the landmark was expected in "
+        "view but not seen")
+    existence_max: float = Field(4.0, gt=0, description="Cap on the existence log-odds (so a landmark that vanishes is removed "
+        "in time)")
     existence_remove: float = Field(-1.0, description="A landmark whose existence log-odds falls below this is removed")
     view_range_m: float | None = Field(
         None, gt=0, description="Landmarks nearer than this (and inside the field of view) are expected to be seen; None: "
@@ -100,14 +110,17 @@ class EkfConfig(BaseModel):
     view_fov_deg: float | None = Field(
         None, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected to be seen; None: 160 "
         "degrees, or 360 for a spinning LiDAR")
-    use_signature: bool = Field(True, description="Use observation signatures (e.g. trunk radius) in association when they are given")
+    use_signature: bool = Field(True, description="Use observation signatures (e.g. trunk radius) in association when they are "
+        "given")
     bearing_only: bool = Field(
         False, description="EKF: use only each observation's bearing (its range dropped, as a camera or a direction finder "
         "sees); landmarks get delayed initialization; needs known correspondence")
     bearing_min_parallax_deg: float = Field(
-        30.0, gt=0, lt=90, description="Bearing-only: the angle between a landmark's first ray and a later one that initializes it")
+        30.0, gt=0, lt=90, description="Bearing-only: the angle between a landmark's first ray and a later one that initializes "
+            "it")
     bearing_anchor_max_frames: int = Field(
-        300, ge=1, description="Bearing-only: frames a first sighting waits for enough parallax before it is taken again from the pose then")
+        300, ge=1, description="Bearing-only: frames a first sighting waits for enough parallax before it is taken again from "
+            "the pose then")
 
 
 class GraphConfig(BaseModel):

@@ -6,8 +6,9 @@ keeps the highest point per bin; its ring means do not change with heading (a fa
 and the best column shift between two descriptors gives the heading between the places. Neither
 Open3D nor KISS-ICP has a place descriptor, so it is written here (vectorized: every shift at once).
 Candidates also come from landmarks seen again (the keyframe that first saw them) and from the
-current estimate (an old keyframe near where the robot now thinks it is). Each candidate is verified by Open3D's point-to-plane ICP from the candidate's guess and kept
-only when enough of the sweep overlaps the old one and the residual is small.
+current estimate (an old keyframe near where the robot now thinks it is). Each candidate is verified
+by Open3D's point-to-plane ICP from the candidate's guess and kept only when enough of the sweep
+overlaps the old one and the residual is small.
 """
 
 from __future__ import annotations

@@ -45,5 +45,6 @@ def recorded(name: str) -> Iterator[None]:
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     options = "".join(ch if ch.isalnum() else "-" for ch in "-".join(sys.argv[1:])).strip("-")
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{name}{'-' + options if options else ''}.md").write_text(f"# {name}\n\nWritten by `{command}` on {when} ({machine}).\n\n"
+    (RESULTS / f"{name}{'-' + options if options else ''}.md").write_text(f"# {name}\n\nWritten by `{command}` on {when} "
+        f"({machine}).\n\n"
                                          f"```\n{tee.copy.getvalue().rstrip()}\n```\n")

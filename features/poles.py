@@ -5,8 +5,8 @@ point below 1 m, else the base plane), a band of heights above it where trunks s
 crowns, clusters of that band on a 0.1 m grid (connected cells), then per cluster a test of shape
 (tall enough, narrow enough, enough points) and a least-squares circle fit to its points seen from
 above. The circle's centre is the landmark (its covariance from the fit's Jacobian, plus a small floor
-for what a fit does not see), the radius is the signature. Written by hand: Open3D and PCL-style libraries segment planes and clusters but
-have no trunk detector; the circle fit is a few lines of Gauss-Newton.
+for what a fit does not see), the radius is the signature. Written by hand: Open3D and PCL-style
+libraries segment planes and clusters but have no trunk detector; the circle fit is a few lines of Gauss-Newton.
 """
 
 from __future__ import annotations

@@ -38,8 +38,10 @@ class LineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     max_range_m: float = Field(30.0, gt=0, description="Beams beyond this are ignored")
-    break_distance_m: float = Field(0.2, gt=0, description="Consecutive points farther apart than this (plus 2% of range) start a new run")
-    split_distance_m: float = Field(0.04, gt=0, description="A run splits where a point is farther than this (plus 1% of range) from its chord")
+    break_distance_m: float = Field(0.2, gt=0, description="Consecutive points farther apart than this (plus 2% of range) start "
+        "a new run")
+    split_distance_m: float = Field(0.04, gt=0, description="A run splits where a point is farther than this (plus 1% of range) "
+        "from its chord")
     min_points: int = Field(8, ge=3, description="Fewest points of a segment")
     min_length_m: float = Field(0.5, gt=0, description="Shortest segment kept")
 
@@ -331,7 +333,8 @@ class MinimaExtractor(ExtractorDefaults):
             if T is not None:
                 z = T[:2, :2] @ z + T[:2, 3]
                 R = T[:2, :2] @ R @ T[:2, :2].T
-            observations.append(LandmarkObservation(z, R, signature=diameter / 2, signature_variance=(r_min * scan.angle_increment) ** 2))
+            observations.append(LandmarkObservation(z, R, signature=diameter / 2,
+                                                    signature_variance=(r_min * scan.angle_increment) ** 2))
         return observations
 
 

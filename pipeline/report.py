@@ -69,9 +69,11 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
 def write_report(folder: Path, metrics: dict[str, Any]) -> Path:
     """``report.md``: the log, the figures, the plots found in the folder."""
     lines = [f"# slamkit run: {Path(str(metrics.get('log', ''))).name}", "",
-             f"Log `{metrics.get('log')}`, primary topic `{metrics.get('primary_topic')}`, backend `{metrics.get('backend')}`.", ""]
+             f"Log `{metrics.get('log')}`, primary topic `{metrics.get('primary_topic')}`, "
+             f"backend `{metrics.get('backend')}`.", ""]
     if metrics.get("interrupted"):
-        lines += [f"**Incomplete:** {metrics['interrupted']}; the outputs hold the {metrics.get('frames', 0)} frames processed.", ""]
+        lines += [f"**Incomplete:** {metrics['interrupted']}; the outputs hold the {metrics.get('frames', 0)} frames "
+                  "processed.", ""]
     lines += ["| figure | value |", "|---|---:|"] + [f"| {label} | {value} |" for label, value in metric_rows(metrics)] + [""]
     for image, caption in (("trajectory.png", "Trajectory and map"), ("errors.png", "Position error over time")):
         if (folder / image).is_file():

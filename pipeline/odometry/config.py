@@ -67,7 +67,8 @@ class OdometryConfig(BaseModel):
         "stamp", description="Time each pose refers to: the message stamp, the sweep's first point, or its last point"
     )
     initial_guess: Literal["auto", "wheel_odometry", "imu", "constant_velocity"] = Field(
-        "auto", description="Prediction of each motion: wheel odometry, else the gyroscope's rotation (auto), or constant velocity"
+        "auto", description="Prediction of each motion: wheel odometry, else the gyroscope's rotation (auto), or constant "
+            "velocity"
     )
     residual_sigma_m: float | None = Field(
         None, gt=0, description="Point residual standard deviation for the covariance; None takes residual_sigma_voxels "

@@ -133,8 +133,9 @@ def surface_observability(points: np.ndarray, dense: cKDTree, radius: float,
     ``points`` (in the sensor frame) whose 12 nearest neighbours in the ``dense`` cloud's tree lie
     within ``radius`` and on a surface: smallest spread below ``planarity`` of the middle one, the
     middle at least a tenth of the largest (not a line), the normals of the 6 and of the 12 nearest
-    within 5 degrees (a trunk's curve passes, a corner does not), and from more than one scan ring (their elevations differ: one ring bending from a floor
-    up a wall is flat across the ring and its "normal" points along the hallway). Sparse far
+    within 5 degrees (a trunk's curve passes, a corner does not), and from more than one scan ring
+    (their elevations differ: one ring bending from a floor up a wall is flat across the ring and its
+    "normal" points along the hallway). Sparse far
     neighbourhoods and such arcs give normals that see motions no surface constrains: in a bare
     hallway 1% of such points make sliding along it look observed."""
     distances, neighbours = dense.query(points, k=min(12, dense.n))

@@ -129,24 +129,12 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
     for axis in "xyz":
         if axis not in fields:
             raise BadDataError(f"{where}: no '{axis}' field (fields: {sorted(fields)})")
-    order = ">" if msg.is_bigendian else "<"
-    wanted = ["x", "y", "z"]
     intensity_name = _first_present(INTENSITY_FIELD_NAMES, fields)
     ring_name = _first_present(RING_FIELD_NAMES, fields)
     time_name = _first_present(TIME_FIELD_NAMES, fields)
-    wanted += [n for n in (intensity_name, ring_name, time_name) if n is not None]
-    names, formats, offsets = [], [], []
-    for name in wanted:
-        f = fields[name]
-        if f.datatype not in _DATATYPES:
-            raise BadDataError(f"{where}: field '{name}' has unknown datatype {f.datatype}")
-        names.append(name)
-        formats.append(order + _DATATYPES[f.datatype])
-        offsets.append(f.offset)
+    wanted = ["x", "y", "z"] + [n for n in (intensity_name, ring_name, time_name) if n is not None]
     height, width, point_step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
-    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    if point_step <= 0 or max(o + dtype.fields[n][0].itemsize for n, o in zip(names, offsets)) > point_step:
-        raise BadDataError(f"{where}: fields do not fit in point_step {point_step}")
+    dtype = _point_dtype(wanted, fields, ">" if msg.is_bigendian else "<", point_step, where)
     data = msg.data
     if height * width == 0:
         return PointCloud(stamp_ns, msg.header.frame_id, np.zeros((0, 3)))
@@ -158,7 +146,7 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
             f"with row_step {row_step} need {needed}"
         )
     points = np.ndarray(shape=(height, width), dtype=dtype, buffer=data, strides=(row_step, point_step)).reshape(-1)
-    raw_xyz = _raw_xyz(points, fields, formats[0], data, row_step == width * point_step or height == 1)
+    raw_xyz = _raw_xyz(points, fields, dtype.fields["x"][0].str, data, row_step == width * point_step or height == 1)
     # NaN and Inf survive the sum (in float64: no finite float32 overflows it), cheaper than isfinite().all(1).
     finite = np.isfinite(raw_xyz @ np.ones(3))
     dropped = int(len(finite) - np.count_nonzero(finite))
@@ -167,21 +155,8 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
     # selecting in the log's float32 moves half the bytes (0.9 against 1.9 ms for 64 x 1024 points).
     xyz = (raw_xyz[keep] if dropped else raw_xyz).astype(np.float64)
 
-    times = None
-    start_ns = stamp_ns
-    if time_name is not None:
-        raw = points[time_name][keep]
-        if len(raw):
-            unit = infer_time_unit(time_name, raw, np.issubdtype(raw.dtype, np.integer))
-            if unit is None:
-                log.warning("%s: time field '%s' is constant or of no plausible unit; ignoring it", where, time_name)
-            else:
-                # Subtract in the raw integer type first so absolute nanoseconds keep their precision.
-                first = raw.min()
-                times = (raw - first).astype(np.float64) * unit.scale_to_s
-                start_ns = int(round(float(first) * unit.scale_to_s * 1e9)) if unit.absolute else (
-                    stamp_ns + int(round(float(first) * unit.scale_to_s * 1e9))
-                )
+    times, start_ns = (None, stamp_ns) if time_name is None else \
+        _point_times(points[time_name][keep], time_name, stamp_ns, where)
     # Copies, so that the cloud does not hold the log's decompressed chunk alive.
     intensity = np.ascontiguousarray(points[intensity_name][keep]) if intensity_name else None
     ring = np.ascontiguousarray(points[ring_name][keep]) if ring_name else None
@@ -195,6 +170,36 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
         dropped_invalid=dropped,
         start_ns=start_ns,
     )
+
+
+def _point_dtype(names: list[str], fields: dict[str, Any], order: str, point_step: int, where: str) -> np.dtype:
+    """The structured dtype of one point's wanted fields, checked to fit in ``point_step``."""
+    formats, offsets = [], []
+    for name in names:
+        f = fields[name]
+        if f.datatype not in _DATATYPES:
+            raise BadDataError(f"{where}: field '{name}' has unknown datatype {f.datatype}")
+        formats.append(order + _DATATYPES[f.datatype])
+        offsets.append(f.offset)
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    if point_step <= 0 or max(o + dtype.fields[n][0].itemsize for n, o in zip(names, offsets)) > point_step:
+        raise BadDataError(f"{where}: fields do not fit in point_step {point_step}")
+    return dtype
+
+
+def _point_times(raw: np.ndarray, name: str, stamp_ns: int, where: str) -> tuple[np.ndarray | None, int]:
+    """Seconds of each point from the sweep's first, and that first point's absolute time (ns);
+    (None, the stamp) when the field is empty, constant or of no plausible unit."""
+    if not len(raw):
+        return None, stamp_ns
+    unit = infer_time_unit(name, raw, np.issubdtype(raw.dtype, np.integer))
+    if unit is None:
+        log.warning("%s: time field '%s' is constant or of no plausible unit; ignoring it", where, name)
+        return None, stamp_ns
+    # Subtract in the raw integer type first so absolute nanoseconds keep their precision.
+    first = raw.min()
+    offset_ns = int(round(float(first) * unit.scale_to_s * 1e9))
+    return (raw - first).astype(np.float64) * unit.scale_to_s, offset_ns if unit.absolute else stamp_ns + offset_ns
 
 
 def _raw_xyz(points: np.ndarray, fields: dict[str, Any], x_format: str, data: Any, unpadded: bool) -> np.ndarray:

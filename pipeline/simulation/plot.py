@@ -29,7 +29,7 @@ def plot_world(world: World, track: PoseTrack, out: str | Path) -> Path:
         if len(chosen):
             ax.add_collection(PolyCollection(chosen[:, :, :2], facecolors=colour, edgecolors="none", alpha=0.6))
     for kind, (marker, colour) in _MARKERS.items():
-        xy = np.array([l.position_xyz[:2] for l in world.landmarks if l.kind == kind]).reshape(-1, 2)
+        xy = np.array([lm.position_xyz[:2] for lm in world.landmarks if lm.kind == kind]).reshape(-1, 2)
         if len(xy):
             ax.scatter(xy[:, 0], xy[:, 1], s=12, marker=marker, c=colour, label=f"{kind}s ({len(xy)})", zorder=3)
     ax.plot(world.route_xy[:, 0], world.route_xy[:, 1], "--", color="#bbbbbb", lw=1, label="route")

@@ -95,7 +95,8 @@ def lidar_sweep(scene: Scene, track: PoseTrack, t0: float, config: LidarConfig, 
     points = np.zeros(len(ranges), LIDAR_DTYPE)
     points["x"], points["y"], points["z"] = local.T
     points["intensity"] = np.round(255 * _REFLECTIVITY[material] * cosine)
-    points["t"] = np.broadcast_to(np.round(pattern.column_offsets_s * 1e9).astype(np.uint32), (config.beams, config.columns)).ravel()
+    column_ns = np.round(pattern.column_offsets_s * 1e9).astype(np.uint32)
+    points["t"] = np.broadcast_to(column_ns, (config.beams, config.columns)).ravel()
     points["ring"] = np.repeat(np.arange(config.beams, dtype=np.uint16), config.columns)
     return points
 
@@ -131,7 +132,8 @@ def _texture(points: np.ndarray, material: np.ndarray) -> np.ndarray:
     value = np.zeros(len(points))
     for scale, weight in ((2.0, 0.6), (7.0, 0.4)):
         cells = np.floor(points * scale).astype(np.int64)
-        hashed = (cells[:, 0] * 73856093) ^ (cells[:, 1] * 19349663) ^ (cells[:, 2] * 83492791) ^ (material.astype(np.int64) * 2654435761)
+        hashed = ((cells[:, 0] * 73856093) ^ (cells[:, 1] * 19349663) ^ (cells[:, 2] * 83492791)
+                  ^ (material.astype(np.int64) * 2654435761))
         value += weight * ((hashed & 0xFFFF) / 65535.0)
     return value
 

@@ -26,7 +26,8 @@ from pipeline.motion_models import VelocityNoise, velocity_motion
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_pose
 from pipeline.ros2.writer import Ros2LogWriter
-from pipeline.simulation.config import CameraConfig, SimulationConfig
+from pipeline.simulation.config import (CameraConfig, GroundTruthConfig, ImuConfig, LaserConfig, LidarConfig,
+                                       SimulationConfig)
 from pipeline.simulation.sensors import (
     R_BASE_OPTICAL,
     LidarPattern,
@@ -122,118 +123,137 @@ def _times(rate_hz: float, duration_s: float, span_s: float = 0.0) -> np.ndarray
 Events = Iterator[tuple[float, Callable[[], None]]]  # one sensor's (log time in s, write it) in time order
 
 
+@dataclass
+class _Log:
+    """What every sensor's events write with: the writer, the scene and track, the log's clock, the
+    extrinsics, and the count of messages per topic."""
+
+    w: Ros2LogWriter
+    scene: Scene
+    track: PoseTrack
+    duration: float
+    t0_ns: int
+    T_base: dict[str, np.ndarray]
+    result: SimulationResult
+
+    def ns(self, t: float) -> int:
+        return self.t0_ns + int(round(t * 1e9))
+
+    def count(self, topic: str) -> None:
+        self.result.messages[topic] = self.result.messages.get(topic, 0) + 1
+
+
 def simulate(config: SimulationConfig, out: str | Path, progress: Callable[[float], None] | None = None) -> SimulationResult:
     """Simulate ``config`` into the MCAP file ``out``; ``progress`` gets the simulated seconds."""
     out = Path(out)
     if out.exists() and out.is_dir():
         raise BadConfigError(f"--out {out} is a directory; give a file name such as {out / 'log.mcap'}")
     world, track = build_world_and_track(config)
-    scene = Scene(world)
-    duration = min(config.duration_s, track.duration_s)
-    t0_ns = config.start_time_ns
-    ns = lambda t: t0_ns + int(round(t * 1e9))  # noqa: E731
     result = SimulationResult(out, world, track)
-    rng = lambda k: np.random.default_rng([config.seed, 100 + k])  # noqa: E731  one stream per sensor
-
     with Ros2LogWriter(out) as w:
-        def count(topic: str) -> None:
-            result.messages[topic] = result.messages.get(topic, 0) + 1
-
-        statics = _static_transforms(config, t0_ns)
+        statics = _static_transforms(config, config.start_time_ns)
         w.write_tf(statics, static=True)
-        count("/tf_static")
-        T_base = {t.child_frame: t.T_parent_child for t in statics}
-        emitters: list[Events] = []
-
-        lidar = config.lidar
-        if lidar.enabled:
-            pattern, lidar_rng = LidarPattern.of(lidar), rng(1)
-
-            def lidar_events() -> Events:
-                for t in _times(lidar.frame_rate_hz or lidar.rate_hz, duration, 1.0 / lidar.rate_hz):
-                    def emit(t: float = t) -> None:
-                        points = lidar_sweep(scene, track, t, lidar, pattern, T_base[lidar.frame], lidar_rng)
-                        w.write_pointcloud(lidar.topic, points, ns(t), lidar.frame, log_time_ns=ns(t + 1.0 / lidar.rate_hz),
-                                           height=lidar.beams)
-                        count(lidar.topic)
-                    yield t + 1.0 / lidar.rate_hz, emit
-            emitters.append(lidar_events())
-
-        laser = config.laser
-        if laser.enabled:
-            laser_rng = rng(2)
-
-            def laser_events() -> Events:
-                for t in _times(laser.rate_hz, duration, 1.0 / laser.rate_hz):
-                    def emit(t: float = t) -> None:
-                        ranges = laser_scan_ranges(scene, track, t, laser, T_base[laser.frame], laser_rng)
-                        scan = LaserScan(ns(t), laser.frame, -np.pi, 2 * np.pi / laser.beams, 0.1, laser.max_range_m,
-                                         ranges, time_increment=1.0 / laser.beams / laser.rate_hz, scan_time=1.0 / laser.rate_hz)
-                        w.write_scan(laser.topic, scan)
-                        count(laser.topic)
-                    yield t + 1.0 / laser.rate_hz, emit
-            emitters.append(laser_events())
-
-        for camera, stereo, k in ((config.rgbd, False, 3), (config.stereo, True, 4)):
-            if camera.enabled:
-                emitters.append(_camera_events(w, scene, track, camera, stereo, T_base, duration, ns, count, rng(k)))
-
-        imu = config.imu
-        if imu.enabled:
-            imu_rng = rng(5)
-            gyro_bias, accel_bias = imu.gyro_bias * imu_rng.standard_normal(3), imu.accel_bias * imu_rng.standard_normal(3)
-            imu_times = _times(imu.rate_hz, duration)
-            gyro, accel = imu_samples(track, imu_times, imu, T_base[imu.frame], gyro_bias, accel_bias, imu_rng)
-
-            def imu_events() -> Events:
-                for i, t in enumerate(imu_times):
-                    def emit(i: int = i, t: float = t) -> None:
-                        w.write_imu(imu.topic, ImuSample(ns(t), imu.frame, gyro[i], accel[i]))
-                        count(imu.topic)
-                    yield t, emit
-            emitters.append(imu_events())
-
-        odometry = config.odometry
-        if config.wheel_odometry:
-            planar = wheel_odometry(track, config, rng(6))
-            commanded = track.commanded
-
-            def odometry_events() -> Events:
-                for t in _times(odometry.rate_hz, duration):
-                    def emit(t: float = t) -> None:
-                        i = int(round(t * TRACK_RATE_HZ))
-                        T = planar_pose(*planar[min(i, len(planar) - 1)])
-                        v, omega = (0.0, 0.0) if commanded is None else commanded[min(i, len(commanded) - 1)]
-                        cov = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.01])  # planar: z, roll, pitch unknown
-                        w.write_odometry(odometry.topic, WheelOdometry(ns(t), "odom", "base_link", T, np.array([v, 0, 0]),
-                                                                       np.array([0, 0, omega]), cov, cov))
-                        w.write_tf([TransformStamped(ns(t), "odom", "base_link", T)])
-                        count(odometry.topic)
-                        count("/tf")
-                    yield t, emit
-            emitters.append(odometry_events())
-
-        truth = config.ground_truth
-
-        def truth_events() -> Events:
-            for t in _times(truth.rate_hz, duration):
-                def emit(t: float = t) -> None:
-                    w.write_pose(truth.topic, PoseStamped(ns(t), "map", track.matrices(np.array([t]))[0]))
-                    count(truth.topic)
-                yield t, emit
-        emitters.append(truth_events())
-
+        log = _Log(w, Scene(world), track, min(config.duration_s, track.duration_s), config.start_time_ns,
+                   {t.child_frame: t.T_parent_child for t in statics}, result)
+        log.count("/tf_static")
         # Merge every sensor's events by log time; ties keep the order of the emitters.
+        emitters = _emitters(config, log)
         merged = heapq.merge(*[((t, order, emit) for t, emit in events) for order, events in enumerate(emitters)],
                              key=lambda item: (item[0], item[1]))
         for t, _, emit in merged:
             emit()
             if progress is not None:
                 progress(t)
-        w.add_attachment("landmarks.json", "application/json", landmarks_json(world).encode(), t0_ns)
+        w.add_attachment("landmarks.json", "application/json", landmarks_json(world).encode(), config.start_time_ns)
         w.add_metadata("slamkit.simulation", {"config": config.model_dump_json(), "world": world.name,
                                               "landmarks": str(len(world.landmarks))})
     return result
+
+
+def _emitters(config: SimulationConfig, log: _Log) -> list[Events]:
+    """Each enabled sensor's events, in a fixed order (it breaks ties of log time); one random stream
+    per sensor, so enabling one does not change another's noise."""
+    def rng(k: int) -> np.random.Generator:
+        return np.random.default_rng([config.seed, 100 + k])
+
+    emitters: list[Events] = []
+    if config.lidar.enabled:
+        emitters.append(_lidar_events(log, config.lidar, rng(1)))
+    if config.laser.enabled:
+        emitters.append(_laser_events(log, config.laser, rng(2)))
+    for camera, stereo, k in ((config.rgbd, False, 3), (config.stereo, True, 4)):
+        if camera.enabled:
+            emitters.append(_camera_events(log, camera, stereo, rng(k)))
+    if config.imu.enabled:
+        emitters.append(_imu_events(log, config.imu, rng(5)))
+    if config.wheel_odometry:
+        emitters.append(_odometry_events(log, config, rng(6)))
+    emitters.append(_truth_events(log, config.ground_truth))
+    return emitters
+
+
+def _lidar_events(log: _Log, lidar: LidarConfig, rng: np.random.Generator) -> Events:
+    """A sweep per turn (or per ``frame_rate_hz``), logged when its last point is."""
+    pattern = LidarPattern.of(lidar)
+    for t in _times(lidar.frame_rate_hz or lidar.rate_hz, log.duration, 1.0 / lidar.rate_hz):
+        def emit(t: float = t) -> None:
+            points = lidar_sweep(log.scene, log.track, t, lidar, pattern, log.T_base[lidar.frame], rng)
+            log.w.write_pointcloud(lidar.topic, points, log.ns(t), lidar.frame, log_time_ns=log.ns(t + 1.0 / lidar.rate_hz),
+                                   height=lidar.beams)
+            log.count(lidar.topic)
+        yield t + 1.0 / lidar.rate_hz, emit
+
+
+def _laser_events(log: _Log, laser: LaserConfig, rng: np.random.Generator) -> Events:
+    """A planar scan per turn, with its beams' time increment."""
+    for t in _times(laser.rate_hz, log.duration, 1.0 / laser.rate_hz):
+        def emit(t: float = t) -> None:
+            ranges = laser_scan_ranges(log.scene, log.track, t, laser, log.T_base[laser.frame], rng)
+            scan = LaserScan(log.ns(t), laser.frame, -np.pi, 2 * np.pi / laser.beams, 0.1, laser.max_range_m,
+                             ranges, time_increment=1.0 / laser.beams / laser.rate_hz, scan_time=1.0 / laser.rate_hz)
+            log.w.write_scan(laser.topic, scan)
+            log.count(laser.topic)
+        yield t + 1.0 / laser.rate_hz, emit
+
+
+def _imu_events(log: _Log, imu: ImuConfig, rng: np.random.Generator) -> Events:
+    """Gyroscope and accelerometer samples with their constant biases (drawn first) and noise."""
+    gyro_bias, accel_bias = imu.gyro_bias * rng.standard_normal(3), imu.accel_bias * rng.standard_normal(3)
+    imu_times = _times(imu.rate_hz, log.duration)
+    gyro, accel = imu_samples(log.track, imu_times, imu, log.T_base[imu.frame], gyro_bias, accel_bias, rng)
+    for i, t in enumerate(imu_times):
+        def emit(i: int = i, t: float = t) -> None:
+            log.w.write_imu(imu.topic, ImuSample(log.ns(t), imu.frame, gyro[i], accel[i]))
+            log.count(imu.topic)
+        yield t, emit
+
+
+def _odometry_events(log: _Log, config: SimulationConfig, rng: np.random.Generator) -> Events:
+    """Wheel odometry (planar, with its twist) and the odom -> base_link transform."""
+    odometry = config.odometry
+    planar = wheel_odometry(log.track, config, rng)
+    commanded = log.track.commanded
+    for t in _times(odometry.rate_hz, log.duration):
+        def emit(t: float = t) -> None:
+            i = int(round(t * TRACK_RATE_HZ))
+            T = planar_pose(*planar[min(i, len(planar) - 1)])
+            v, omega = (0.0, 0.0) if commanded is None else commanded[min(i, len(commanded) - 1)]
+            cov = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.01])  # planar: z, roll, pitch unknown
+            log.w.write_odometry(odometry.topic, WheelOdometry(log.ns(t), "odom", "base_link", T, np.array([v, 0, 0]),
+                                                               np.array([0, 0, omega]), cov, cov))
+            log.w.write_tf([TransformStamped(log.ns(t), "odom", "base_link", T)])
+            log.count(odometry.topic)
+            log.count("/tf")
+        yield t, emit
+
+
+def _truth_events(log: _Log, truth: GroundTruthConfig) -> Events:
+    """The base's true pose in the map."""
+    for t in _times(truth.rate_hz, log.duration):
+        def emit(t: float = t) -> None:
+            log.w.write_pose(truth.topic, PoseStamped(log.ns(t), "map", log.track.matrices(np.array([t]))[0]))
+            log.count(truth.topic)
+        yield t, emit
 
 
 def landmarks_json(world: World) -> str:
@@ -242,8 +262,8 @@ def landmarks_json(world: World) -> str:
         "schema": LANDMARK_SCHEMA,
         "frame_id": "map",
         "world": world.name,
-        "landmarks": [{"id": l.id, "kind": l.kind, "position": list(l.position_xyz), "radius": l.radius_m}
-                      for l in world.landmarks],
+        "landmarks": [{"id": lm.id, "kind": lm.kind, "position": list(lm.position_xyz), "radius": lm.radius_m}
+                      for lm in world.landmarks],
     })
 
 
@@ -266,32 +286,30 @@ def _right_frame(camera: CameraConfig) -> str:
     return camera.frame.replace("left", "right") if "left" in camera.frame else camera.frame + "_right"
 
 
-def _camera_events(w: Ros2LogWriter, scene: Scene, track: PoseTrack, camera: CameraConfig, stereo: bool,
-                   T_base: dict[str, np.ndarray], duration: float, ns: Callable[[float], int],
-                   count: Callable[[str], None], rng: np.random.Generator) -> Events:
+def _camera_events(log: _Log, camera: CameraConfig, stereo: bool, rng: np.random.Generator) -> Events:
     """RGB-D (colour, 16UC1 depth, camera info) or stereo (left and right mono, camera infos)."""
     rays = pixel_rays(camera)
     K = camera_matrix(camera)
     views = [(camera.frame, "")]
     if stereo:
         views = [(camera.frame, "/left"), (_right_frame(camera), "/right")]
-    for t in _times(camera.rate_hz, duration):
+    for t in _times(camera.rate_hz, log.duration):
         def emit(t: float = t) -> None:
-            T_map_base = track.matrices(np.array([t]))[0]
+            T_map_base = log.track.matrices(np.array([t]))[0]
             for index, (frame, suffix) in enumerate(views):
-                colour, depth = render(scene, T_map_base @ T_base[frame], rays, camera.max_depth_m)
+                colour, depth = render(log.scene, T_map_base @ log.T_base[frame], rays, camera.max_depth_m)
                 P = np.hstack((K, np.array([[-camera.fx * camera.baseline_m * index], [0.0], [0.0]])))
-                info = CameraInfo(ns(t), frame, camera.width, camera.height, K, np.zeros(5), "plumb_bob", P)
+                info = CameraInfo(log.ns(t), frame, camera.width, camera.height, K, np.zeros(5), "plumb_bob", P)
                 prefix = f"{camera.topic}{suffix}"
-                w.write_camera_info(f"{prefix}/camera_info", info)
+                log.w.write_camera_info(f"{prefix}/camera_info", info)
                 if stereo:
                     mono = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
-                    w.write_image(f"{prefix}/image", Image(ns(t), frame, PixelFormat.MONO8, mono))
+                    log.w.write_image(f"{prefix}/image", Image(log.ns(t), frame, PixelFormat.MONO8, mono))
                 else:
-                    w.write_image(f"{prefix}/image", Image(ns(t), frame, PixelFormat.BGR8, colour))
+                    log.w.write_image(f"{prefix}/image", Image(log.ns(t), frame, PixelFormat.BGR8, colour))
                     noisy = depth + camera.depth_noise * depth**2 * rng.standard_normal(depth.shape)
                     millimetres = np.where(np.isfinite(noisy), np.round(noisy * 1000), 0).clip(0, 65535).astype(np.uint16)
-                    w.write_image(f"{prefix}/depth", Image(ns(t), frame, PixelFormat.DEPTH_16UC1, millimetres))
-                    count(f"{prefix}/depth")
-                count(f"{prefix}/image")
+                    log.w.write_image(f"{prefix}/depth", Image(log.ns(t), frame, PixelFormat.DEPTH_16UC1, millimetres))
+                    log.count(f"{prefix}/depth")
+                log.count(f"{prefix}/image")
         yield t, emit

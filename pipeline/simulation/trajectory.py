@@ -59,7 +59,8 @@ def _terrain_attitude(x: np.ndarray, y: np.ndarray, theta: np.ndarray, ground: G
     h = 0.5
     forward = np.column_stack((np.cos(theta), np.sin(theta)))
     left = np.column_stack((-np.sin(theta), np.cos(theta)))
-    slope_f = (ground(x + h * forward[:, 0], y + h * forward[:, 1]) - ground(x - h * forward[:, 0], y - h * forward[:, 1])) / (2 * h)
+    ahead, behind = ground(x + h * forward[:, 0], y + h * forward[:, 1]), ground(x - h * forward[:, 0], y - h * forward[:, 1])
+    slope_f = (ahead - behind) / (2 * h)
     slope_l = (ground(x + h * left[:, 0], y + h * left[:, 1]) - ground(x - h * left[:, 0], y - h * left[:, 1])) / (2 * h)
     return Rotation.from_euler("ZYX", np.column_stack((theta, -np.arctan(slope_f), np.arctan(slope_l))))
 

@@ -14,7 +14,8 @@ class SourceConfig(BaseModel):
         None, description="Topic of the primary sensor (PointCloud2, LaserScan or Image); chosen automatically when only one fits"
     )
     ground_truth_topic: str = Field(
-        "/ground_truth", description="Topic of the ground-truth pose of the base (PoseStamped, PoseWithCovarianceStamped or Odometry)"
+        "/ground_truth", description="Topic of the ground-truth pose of the base (PoseStamped, PoseWithCovarianceStamped or "
+            "Odometry)"
     )
     imu_topic: str | None = Field(None, description="IMU topic; chosen automatically when the log has exactly one")
     odometry_topic: str | None = Field(

@@ -121,7 +121,8 @@ def _pick(
             )
         if topics[chosen].role not in roles:
             raise BadConfigError(
-                f"topic '{chosen}' is a {topics[chosen].schema_name}, not a {what} topic; candidates: {', '.join(fitting) or 'none'}"
+                f"topic '{chosen}' is a {topics[chosen].schema_name}, not a {what} topic; "
+                f"candidates: {', '.join(fitting) or 'none'}"
             )
         return chosen
     if len(fitting) == 1:

@@ -86,7 +86,8 @@ def test_a_slice_of_a_3d_room_reads_as_a_2d_scan() -> None:
     cloud = PointCloud(0, "base", np.concatenate(rows))
     found = SliceExtractor(SliceConfig()).extract(SensorFrame(0, 0, "/points", SensorKind.LIDAR, cloud))
     corners = np.array([[ROOM[0], ROOM[2]], [ROOM[0], ROOM[3]], [ROOM[1], ROOM[2]], [ROOM[1], ROOM[3]]])
-    hits = {int(np.linalg.norm(corners - o.z, axis=1).argmin()) for o in found if np.linalg.norm(corners - o.z, axis=1).min() < 0.1}
+    distances = [np.linalg.norm(corners - o.z, axis=1) for o in found]
+    hits = {int(d.argmin()) for d in distances if d.min() < 0.1}
     assert hits == {0, 1, 2, 3}
     assert any(np.linalg.norm(o.z - POLE) < 0.15 for o in found)  # the pole, as a local minimum
 

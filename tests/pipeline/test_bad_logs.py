@@ -105,7 +105,8 @@ def test_log_cut_in_an_unchunked_message(tmp_path: Path) -> None:
         writer.start(profile="ros2", library="test")
         schema = writer.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", msgdef("sensor_msgs/PointCloud2").encode())
         channel = writer.register_channel("/points", "cdr", schema)
-        encode = serialize_dynamic("sensor_msgs/msg/PointCloud2", msgdef("sensor_msgs/PointCloud2"))["sensor_msgs/msg/PointCloud2"]
+        name = "sensor_msgs/msg/PointCloud2"
+        encode = serialize_dynamic(name, msgdef("sensor_msgs/PointCloud2"))[name]
         for k in range(5):
             stamp = T0 + k * 100_000_000
             message = encode_pointcloud2(cloud_points(500, seed=k), stamp, "lidar")

@@ -31,7 +31,8 @@ def test_unknown_key_names_key_and_valid_keys(tmp_path: Path) -> None:
         load_config(path)
     with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: min_range_m"):
         load_config(None, ["odometry.voxel_size=1"])
-    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' \(valid keys here: source, odometry, features, backend, mapping, output\)"):
+    valid = r"\(valid keys here: source, odometry, features, backend, mapping, output\)"
+    with pytest.raises(BadConfigError, match=r"unknown key 'mapper' " + valid):
         load_config(None, ["mapper.resolution=1"])
 
 

@@ -122,7 +122,8 @@ def test_the_heading_search_finds_a_swing_about_the_vertical_with_its_pitch_and_
     rng = np.random.default_rng(1)  # a courtyard: 20 pillars, a wall on one side, the ground
     centres, pillar, around = rng.uniform(-15, 15, (20, 2)), rng.integers(0, 20, 30_000), rng.uniform(0, 2 * np.pi, 30_000)
     scene = np.vstack((
-        np.column_stack((centres[pillar] + 0.3 * np.column_stack((np.cos(around), np.sin(around))), rng.uniform(-1.5, 3, 30_000))),
+        np.column_stack((centres[pillar] + 0.3 * np.column_stack((np.cos(around), np.sin(around))),
+                         rng.uniform(-1.5, 3, 30_000))),
         np.column_stack((rng.uniform(-15, 10, 8000), np.full(8000, 16.0), rng.uniform(-1.5, 4, 8000))),
         np.column_stack((rng.uniform(-15, 15, (10_000, 2)), np.full(10_000, -1.5)))))
     reference = cKDTree(scene)

@@ -174,7 +174,7 @@ def test_stereo_pair_is_rectified_with_its_baseline(tmp_path: Path) -> None:
 @pytest.mark.parametrize("name", sorted(BUILDERS))
 def test_worlds_have_structure_landmarks_and_a_clear_route(name: str) -> None:
     world = BUILDERS[name](0)
-    kinds = {l.kind for l in world.landmarks}
+    kinds = {lm.kind for lm in world.landmarks}
     if name == "hallway":  # bare by design: nothing along it fixes the position
         assert not world.landmarks and len(world.triangles) > 500
     else:
