@@ -30,7 +30,7 @@ from pipeline.sources.mcap_source import McapSource
 try:  # typer 0.2x vendors click; older releases raise the click package's exceptions
     from typer._click.exceptions import ClickException as _UsageError
 except ImportError:  # pragma: no cover - depends on the installed typer
-    from click.exceptions import ClickException as _UsageError
+    from click.exceptions import ClickException as _UsageError  # type: ignore[assignment]  # the same class, elsewhere
 _USAGE_ERRORS = (_UsageError,)
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="LiDAR scan matching and landmark SLAM over recorded logs.")
@@ -84,7 +84,7 @@ def _progress_seconds(total_s: float) -> Iterator[Callable[[float], None]]:
 def _config(config: Path | None, overrides: list[str] | None, topic: str | None = None,
             skip_corrupt: bool = False, backend: str | None = None) -> SlamkitConfig:
     """The run config from a file and overrides, then the shortcuts --backend, --topic and --skip-corrupt."""
-    cfg = load_config(config, overrides, backend=backend)
+    cfg: SlamkitConfig = load_config(config, overrides, backend=backend)
     if topic is not None:
         cfg.source.primary_topic = topic
     if skip_corrupt:

@@ -7,7 +7,7 @@ run folder's ``config.yaml`` holds the values that ran.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, TypeVar
+from typing import Annotated, Literal, TypeVar, cast
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -147,7 +147,7 @@ class NoBackendConfig(BaseModel):
 BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig, Field(discriminator="kind")]
 
 
-C = TypeVar("C", EkfConfig, GraphConfig)
+C = TypeVar("C", bound=EkfConfig | GraphConfig)
 _LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
 _LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
 
@@ -159,9 +159,9 @@ def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float) -
     changes: dict = {}
     if config.control_covariance_scale is None:
         changes["control_covariance_scale"] = _LIDAR_CONTROL_SCALE if spinning_lidar else 1.0
-    if isinstance(config, EkfConfig):
-        if config.view_fov_deg is None:
+    if isinstance(ekf := config, EkfConfig):
+        if ekf.view_fov_deg is None:
             changes["view_fov_deg"] = 360.0 if spinning_lidar else 160.0
-        if config.view_range_m is None:
+        if ekf.view_range_m is None:
             changes["view_range_m"] = _LIDAR_VIEW_SHARE * pole_range_m if spinning_lidar else 15.0
-    return config.model_copy(update=changes) if changes else config
+    return cast(C, config.model_copy(update=changes)) if changes else config

@@ -59,6 +59,8 @@ class EkfSlamBackend:
                                  "bearing cannot be gated against a landmark's position well enough to pick it")
         self.config = config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
         self.known = known_correspondence
+        assert config.view_range_m is not None and config.view_fov_deg is not None  # filled in just above
+        self._view_range_m, self._view_half_angle = config.view_range_m, np.radians(config.view_fov_deg) / 2
         self.filter = EkfSlam(first_estimates=config.first_estimate_jacobians, **_calibration(config))
         self._odometry_noise = OdometryNoise(*config.odometry_alphas) if any(config.odometry_alphas) else None
         self.records: list[LandmarkRecord] = []
@@ -310,8 +312,7 @@ class EkfSlamBackend:
             return
         means = self.filter.x[self.filter.base:self.filter.base + 2 * N]
         zx, zy = point_landmark.observe_many(self.filter.x[:3], means[0::2], means[1::2])
-        in_view = (np.hypot(zx, zy) < self.config.view_range_m) & (
-            np.abs(np.arctan2(zy, zx)) < np.radians(self.config.view_fov_deg) / 2)
+        in_view = (np.hypot(zx, zy) < self._view_range_m) & (np.abs(np.arctan2(zy, zx)) < self._view_half_angle)
         doomed = []
         for j in np.flatnonzero(in_view):
             if j in seen:
@@ -356,7 +357,7 @@ class EkfSlamBackend:
 
     def result(self) -> Estimate:
         """The path, the map, and every observation's fate (those still waiting as candidates: none)."""
-        pending = [(*ref, None) for c in self.candidates.items for ref in c.refs]
+        pending: list[tuple[int, int, int | None]] = [(*ref, None) for c in self.candidates.items for ref in c.refs]
         return Estimate(list(self.trajectory), self.landmark_table(), list(self.associations), self.decisions + pending,
                         list(self.nis), 1 if self.config.bearing_only else 2, metrics=self.metrics())
 

@@ -84,9 +84,9 @@ class EkfLocalizationBackend:
     def _pair(self, obs: LandmarkObservation, R: np.ndarray) -> int | None:
         """The landmark by id, or the most likely one inside the gate; None when nothing fits."""
         if self.known:
-            j = self.by_log_id.get(obs.landmark_id)
-            return j
-        best, best_cost = None, np.inf
+            return self.by_log_id.get(obs.landmark_id)
+        best: int | None = None
+        best_cost = np.inf
         for j in np.flatnonzero(np.linalg.norm(self.map - compose_motion(self.x, np.array([*obs.z, 0.0]))[:2], axis=1)
                                 < 5.0 + 3.0 * np.sqrt(np.trace(self.P[:2, :2]))):
             nu, S, _ = self._innovation(int(j), obs.z, R)

@@ -187,7 +187,9 @@ class EkfSlam:
         """Correct with landmark ``j`` observed as ``z``; returns the innovation and its S (for NIS)."""
         k = self.row(j)
         h, H_x, H_m = self._jacobians(k)
-        return self._correct(k, z - h, H_x, H_m, R)
+        corrected = self._correct(k, z - h, H_x, H_m, R)
+        assert corrected is not None  # no gate: always corrected
+        return corrected
 
     def update_bearing(self, j: int, bearing_rad: float, variance: float, gate: float = np.inf
                        ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -323,7 +325,10 @@ def joint_innovation(filter_: EkfSlam, pairs: list[tuple[int, np.ndarray, np.nda
     """The stacked innovation and its joint covariance for several (landmark, z, R) pairings at once:
     what joint compatibility tests. Only the pose and the paired landmarks' rows of P are read."""
     P = filter_._P
-    H_rows, nus, Rs, columns = [], [], [], []
+    H_rows: list[tuple[np.ndarray, np.ndarray, int]] = []
+    nus: list[np.ndarray] = []
+    Rs: list[np.ndarray] = []
+    columns: list[int] = []
     for j, z, R in pairs:
         k = filter_.row(j)
         h, H_x, H_m = filter_._jacobians(k)

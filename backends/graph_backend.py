@@ -18,7 +18,7 @@ import gtsam
 import numpy as np
 
 from backends.bearing import bearing_range_covariance
-from backends.config import EkfConfig, GraphConfig, with_sensor_defaults
+from backends.config import GraphConfig, with_sensor_defaults
 from pipeline.motion_models import compose_motion
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_covariance, planar_from_pose
@@ -31,7 +31,7 @@ X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
 class GraphSlamBackend:
     """iSAM2 over the frames of a landmark log; the same outputs as the EKF backend."""
 
-    def __init__(self, config: GraphConfig | EkfConfig, known_correspondence: bool) -> None:
+    def __init__(self, config: GraphConfig, known_correspondence: bool) -> None:
         if not known_correspondence:
             raise BadConfigError("--backend graph needs the log's landmark ids (backend.association=known); "
                                  "with hidden ids use --backend ekf")

@@ -13,6 +13,7 @@ overlaps the old one and the residual is small.
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,7 +101,8 @@ class LoopDetector:
         self.ring_keys.append(descriptor.mean(axis=1))
         self.clouds.append(_cloud(points_base, self.config.voxel_m))
 
-    def detect(self, positions: np.ndarray, T_world: list[np.ndarray], hints: set[int] = frozenset()) -> list[LoopClosure]:
+    def detect(self, positions: np.ndarray, T_world: list[np.ndarray], hints: AbstractSet[int] = frozenset()
+               ) -> list[LoopClosure]:
         """Closures between the newest keyframe and old ones; ``positions`` (K, 2) and ``T_world``
         are the keyframes' current estimates, ``hints`` old keyframes that saw a landmark the newest
         sees again."""

@@ -179,6 +179,7 @@ class PoleExtractor(ExtractorDefaults):
             if observation is None:
                 continue
             if cfg.isolation_m > 0:
+                assert observation.signature is not None  # a fitted pole has its radius
                 tree = tree if tree is not None else cKDTree(band[:, :2])
                 around = band[tree.query_ball_point(observation.z, observation.signature + cfg.isolation_m), :2]
                 beyond = np.hypot(*(around - observation.z).T) > observation.signature + _SURFACE_MARGIN_M

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Literal
 
 import cv2
@@ -91,7 +92,7 @@ def to_gray(image: Image) -> np.ndarray:
     raise BadDataError(f"image {image.frame_id}: keypoints need a mono or colour image, got {image.encoding.value}")
 
 
-def _level_scale(keypoints: tuple[cv2.KeyPoint, ...], kind: str) -> np.ndarray:
+def _level_scale(keypoints: Sequence[cv2.KeyPoint], kind: str) -> np.ndarray:
     """How much coarser than the finest level each keypoint was found (its position noise scales so)."""
     octave = np.array([k.octave for k in keypoints], dtype=np.int64)
     if kind == "orb":

@@ -7,6 +7,7 @@ one-line description, which ``slamkit config`` prints as comments.
 from __future__ import annotations
 
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, TypeVar, get_args
 
 import yaml
@@ -38,30 +39,35 @@ class SlamkitConfig(BaseModel):
     output: OutputConfig = Field(default_factory=OutputConfig, description="Which files the run folder gets")
 
 
-def _section(model: Any, part: str) -> Any:
-    """The model one step down ``part``: a field's model, or the member of a union of models
-    (``backend``) whose ``kind`` is ``part``, as pydantic names it in an error's location."""
-    if part in getattr(model, "model_fields", {}):
-        annotation = model.model_fields[part].annotation
-        members = [m for m in get_args(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
-        return annotation if not members else members
-    for member in model if isinstance(model, list) else []:
-        if member.model_fields["kind"].default == part:
-            return member
-    return model
+def _field_model(model: Any, name: str) -> Any:
+    """What field ``name`` of ``model`` holds: a model, the list of a union's models, or None (a value)."""
+    if not (isinstance(model, type) and issubclass(model, BaseModel)) or name not in model.model_fields:
+        return None
+    annotation = model.model_fields[name].annotation
+    members = [m for m in get_args(annotation) if isinstance(m, type) and issubclass(m, BaseModel)]
+    if members:
+        return members
+    return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
 
 
-def _describe(error: dict[str, Any], model: type[BaseModel]) -> str:
-    loc = [str(p) for p in error["loc"]]
+def _describe(error: Mapping[str, Any], model: type[BaseModel]) -> str:
+    """One line for one validation error: the dotted key, and for an unknown key the valid ones
+    (for ``backend``, those of the chosen kind: pydantic's location names the union member by it)."""
     section: Any = model
-    for part in loc[:-1]:
-        section = _section(section, part)
-    key = ".".join(p for p in loc if not (isinstance(section, type) and p == section.model_fields.get("kind", Field()).default))
-    if error["type"] == "extra_forbidden" and isinstance(section, type):
-        kind = section.model_fields.get("kind")
+    parent: Any = model
+    parts: list[str] = []
+    for part in (str(p) for p in error["loc"]):
+        if isinstance(section, list):  # the member of a union, named by its kind
+            section = next((m for m in section if m.model_fields["kind"].default == part), None)
+            continue
+        parts.append(part)
+        parent, section = section, _field_model(section, part)
+    key = ".".join(parts)
+    if error["type"] == "extra_forbidden" and isinstance(parent, type) and issubclass(parent, BaseModel):
+        kind = parent.model_fields.get("kind")
         where = "" if kind is None else f" of backend {kind.default}" + (
             " (choose a backend first: --backend ekf or graph)" if kind.default == "none" else "")
-        return f"unknown key '{key}'{where} (valid keys here: {', '.join(section.model_fields)})"
+        return f"unknown key '{key}'{where} (valid keys here: {', '.join(parent.model_fields)})"
     if error["type"] == "union_tag_invalid":
         tag = error.get("ctx", {}).get("tag", "?")
         return f"'{key}.kind' is {tag!r}: available backends: none, ekf, graph (--backend)"

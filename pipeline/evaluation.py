@@ -79,7 +79,7 @@ def kitti_drift(poses: np.ndarray, reference: np.ndarray, step: int = 10,
     return 100 * float(np.mean(t_errors)), float(np.mean(r_errors)), len(t_errors)
 
 
-def rpe_by_seconds(est: np.ndarray, ref: np.ndarray, stamps_s: np.ndarray, delta_s: float) -> dict[str, float]:
+def rpe_by_seconds(est: np.ndarray, ref: np.ndarray, stamps_s: np.ndarray, delta_s: float) -> dict[str, Any]:
     """RPE (translation) over pose pairs ``delta_s`` apart: evo's definition, |trans((Q_i^-1 Q_j)^-1 (P_i^-1 P_j))|,
     with j the first pose at least ``delta_s`` after i and the next pair starting at j (evo's
     consecutive pairs, ``all_pairs=False``). Written here because evo's RPE has no time unit (its
@@ -93,9 +93,9 @@ def rpe_by_seconds(est: np.ndarray, ref: np.ndarray, stamps_s: np.ndarray, delta
         i = j
     if not pairs:
         return {"error": f"no pose pairs {delta_s} s apart"}
-    i, j = (np.array(p) for p in zip(*pairs))
+    first, last = (np.array(p) for p in zip(*pairs))
     inv = np.linalg.inv
-    errors = np.linalg.norm((inv(inv(ref[i]) @ ref[j]) @ (inv(est[i]) @ est[j]))[:, :3, 3], axis=1)
+    errors = np.linalg.norm((inv(inv(ref[first]) @ ref[last]) @ (inv(est[first]) @ est[last]))[:, :3, 3], axis=1)
     return {"rmse": float(np.sqrt(np.mean(errors ** 2))), "mean": float(errors.mean()), "median": float(np.median(errors)),
             "std": float(errors.std()), "min": float(errors.min()), "max": float(errors.max()), "sse": float(errors @ errors)}
 
@@ -136,7 +136,9 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
     from pipeline.sources.mcap_records import McapMessageStream
 
     stream = McapMessageStream(path)
-    factory, stamps, poses, seen = DecoderFactory(), [], [], set()
+    factory, seen = DecoderFactory(), set()
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
     for message in stream:
         seen.add(message.channel.topic)
         if message.channel.topic != topic:
@@ -145,7 +147,10 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
         if name not in POSE_CONVERTERS:
             raise BadDataError(f"{path}:{topic} carries {name or 'schemaless messages'}, not poses "
                                f"({', '.join(POSE_CONVERTERS)})")
-        decoded = factory.decoder_for(message.channel.message_encoding, message.schema)(bytes(message.data))
+        decoder = factory.decoder_for(message.channel.message_encoding, message.schema)
+        if decoder is None:
+            raise BadDataError(f"{path}:{topic}: no decoder for {message.channel.message_encoding} messages")
+        decoded = decoder(bytes(message.data))
         pose = POSE_CONVERTERS[name](decoded, topic)
         if stamps and pose.stamp_ns <= stamps[-1]:
             continue  # repeated or out-of-order stamps cannot be associated
@@ -417,7 +422,7 @@ def accuracy(steps: list[OdometryStep], estimate: Estimate | None, truth: RunTru
     return out, nees
 
 
-def folder_ape(folder: Path) -> dict:
+def folder_ape(folder: Path) -> dict[str, Any]:
     """evo's APE (SE(3)-aligned) and the KITTI drift of a run folder's estimate against its truth."""
     try:
         report = evaluate(folder / "trajectory.tum", folder / "ground_truth.tum")

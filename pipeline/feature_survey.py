@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -15,8 +16,9 @@ from pipeline.errors import BadConfigError, BadLogError
 from pipeline.feature_stage import FeatureStage
 from pipeline.registry import ODOMETRY
 from pipeline.sources import open_source
-from pipeline.sources.truth_landmarks import read_true_landmarks
-from pipeline.types import SensorKind
+from pipeline.sources.truth_landmarks import TrueLandmarks, read_true_landmarks
+from pipeline.stages import Odometry
+from pipeline.types import LandmarkObservation, LaserScan, SensorFrame, SensorKind
 
 
 # The kinds of true landmark each scored extractor finds: a detection is right near any of them
@@ -41,32 +43,29 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     truth = read_true_landmarks(log_path) if score else None
     if score and truth is None:
         raise BadLogError(f"{log_path}: --score needs the true landmarks of a simulated log (attachment landmarks.json)")
-    odometry_class, _, section = ODOMETRY.get(source.kind, (None, None, None))
-    odometry = None if odometry_class is None else odometry_class(section(config))
+    row = ODOMETRY.get(source.kind)
+    odometry: Odometry | None = None if row is None else row[0](row[2](config))
     counts: dict[str, list[int]] = {name: [] for name in usable}
     scores = {name: Score() for name in usable}
     seconds = 0.0
-    frames = iter(source) if progress is None else progress(iter(source), source.frame_count)
+    frames = cast(Iterator[SensorFrame], iter(source))  # not a landmark log: refused above
+    if progress is not None:
+        frames = progress(frames, source.frame_count)
     for frame in frames:
         # A 2D scan without beam times (CARMEN logs) has nothing to deskew: no odometry needed.
-        skewed = odometry is not None and (source.kind is SensorKind.LIDAR or frame.data.time_increment > 0)
-        if skewed:
+        skewed = None
+        if odometry is not None and (not isinstance(frame.data, LaserScan) or frame.data.time_increment > 0):
             odometry.step(frame)
+            skewed = odometry
         started = time.perf_counter()
-        found = stage.observe(frame, odometry if skewed else None)
+        found = stage.observe(frame, skewed)
         seconds += time.perf_counter() - started
         for name, observations in found.items():
             counts[name].append(len(observations))
         if plot is not None and frame.index == plot_frame and source.kind is SensorKind.SCAN:
-            _plot_scan(plot, stage.deskewed(frame, odometry if skewed else None), stage, found, log_path)
+            _plot_scan(plot, stage.deskewed(frame, skewed), stage, found, log_path)
         if truth is not None and frame.ground_truth is not None:
-            in_base = truth.in_base(frame.ground_truth.T)
-            deskewed = stage.deskewed(frame, odometry if skewed else None)
-            for name, observations in found.items():
-                visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii, truth.kinds)
-                if visible is not None:
-                    wanted = np.isin(truth.kinds, _FINDS[name])
-                    scores[name].add(observations, in_base[wanted, :2], visible[wanted])
+            _score(scores, stage, stage.deskewed(frame, skewed), found, truth, truth.in_base(frame.ground_truth.T))
     frames_seen = max((len(c) for c in counts.values()), default=0)
     out: dict = {"log": str(log_path), "primary_topic": source.primary_topic, "frames": frames_seen,
                  "extract_ms_per_frame": 1000 * seconds / max(frames_seen, 1), "extractors": {}}
@@ -81,11 +80,24 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     return out
 
 
+def _score(scores: dict[str, Score], stage: FeatureStage, deskewed: SensorFrame,
+           found: dict[str, list[LandmarkObservation]], truth: TrueLandmarks, in_base: np.ndarray) -> None:
+    """One frame's detections scored against the true landmarks it could show (in its base frame)."""
+    kinds = np.asarray(truth.kinds)
+    for name, observations in found.items():
+        visible = stage.visible(name, deskewed, in_base[:, :2], truth.radii, kinds)
+        if visible is not None:
+            wanted = np.isin(kinds, _FINDS[name])
+            scores[name].add(observations, in_base[wanted, :2], visible[wanted])
+
+
 def _plot_scan(path: Path, frame, stage: FeatureStage, found: dict, log_path: Path) -> None:
     from features.scan2d import LineExtractor, scan_points
     from pipeline.plots import plot_scan_features
 
-    lines = next((e for e in stage.extractors if isinstance(e, LineExtractor)), None)
     points, _ = scan_points(frame, 80.0)
-    segments = lines.segments(frame) if lines is not None else []
+    segments: list = []
+    for extractor in stage.extractors:
+        if isinstance(extractor, LineExtractor):
+            segments = extractor.segments(frame)
     plot_scan_features(path, points, segments, found, f"{log_path.name}, scan {frame.index}")

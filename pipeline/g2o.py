@@ -10,6 +10,7 @@ q_vec ~ r / 2.
 from __future__ import annotations
 
 from pathlib import Path
+from collections.abc import Sequence
 from typing import IO
 
 import numpy as np
@@ -54,7 +55,7 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
 
 
 def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
-                    loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = ()) -> Path:
+                    loop_closures: Sequence[tuple[int, int, np.ndarray, np.ndarray]] = ()) -> Path:
     """Poses (F, 4, 4) as VERTEX_SE3:QUAT, consecutive steps and loop closures (old, new, T_old_new,
     6x6 covariance) as EDGE_SE3:QUAT."""
     quats = quat_wxyz_from_matrix(poses[:, :3, :3])

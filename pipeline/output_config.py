@@ -16,6 +16,6 @@ class OutputConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     formats: list[OutputFormat] = Field(
-        default_factory=lambda: list(FORMATS),
+        default_factory=lambda: list(get_args(OutputFormat)),
         description="Outputs a run writes (e.g. [tum, kitti] for poses only; `slamkit export` writes the others "
                     "later from record.npz). The TUM trajectories are always written: the run's evaluation reads them")

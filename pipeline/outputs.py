@@ -26,7 +26,7 @@ os.umask(_UMASK)
 _FILE_MODE = 0o666 & ~_UMASK  # what open() would give; mkstemp's own files are private (0600)
 
 
-def atomic_write(path: Path, write: Callable[[IO[str]], None]) -> Path:
+def atomic_write(path: Path, write: Callable[[IO[str]], object]) -> Path:
     """Write a text file through ``write`` into a temporary file beside it, then rename it."""
     return _atomic(path, "w", write)
 

@@ -127,7 +127,9 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
            truth: Trajectory | None) -> list[Path]:
     from pipeline.plots import plot_errors, plot_map  # matplotlib: imported when a run is written, not at start-up
 
-    xy = lambda t: None if t is None else t.poses[:, :2, 3]  # noqa: E731
+    def xy(trajectory: Trajectory | None) -> np.ndarray | None:
+        return None if trajectory is None else trajectory.poses[:, :2, 3]
+
     # The estimate starts at the origin of the first frame; the truth is drawn from there too.
     origin = invert_pose(record.truth[0][1]) if record.truth else np.eye(4)
     if truth is not None:
@@ -136,8 +138,8 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
     means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
     covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
     has_estimator = record.estimate_poses is not None
-    paths = [plot_map(folder / "trajectory.png", xy(estimate), xy(odometry) if has_estimator else None, xy(truth),
-                      means, covs)]
+    paths = [plot_map(folder / "trajectory.png", estimate.poses[:, :2, 3], xy(odometry) if has_estimator else None,
+                      xy(truth), means, covs)]
     if truth is not None:
         truth_at = dict(record.truth)
         keep = [i for i, s in enumerate(record.stamps) if int(s) in truth_at]
@@ -221,5 +223,5 @@ def load_record(folder: Path) -> RunRecord:
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
     buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
+    np.savez(buffer, **arrays)  # type: ignore[arg-type]  # numpy's stub reads **kwds as its allow_pickle
     return atomic_write_bytes(path, buffer.getvalue())

@@ -14,6 +14,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObs
 
 log = logging.getLogger(__name__)
 Progress = Callable[[Iterator, int | None], Iterator]
+T = TypeVar("T")
 
 
 @dataclass
@@ -117,7 +119,7 @@ def _stream(stages: Stages, config: SlamkitConfig, truth: RunTruth, progress: Pr
     return out
 
 
-def _timed(out: _Streamed, stage: str, call: Callable, *args: object) -> object:
+def _timed(out: _Streamed, stage: str, call: Callable[..., T], *args: Any) -> T:
     started = time.perf_counter()
     try:
         return call(*args)

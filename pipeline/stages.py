@@ -18,9 +18,16 @@ from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObs
 class Source(Protocol):
     """A log read as frames in time order: SensorFrames, or LandmarkFrames for a landmark log."""
 
-    primary_topic: str
-    kind: SensorKind
-    frame_count: int | None  # None when unknown without reading the whole log
+    @property
+    def primary_topic(self) -> str: ...
+
+    @property
+    def kind(self) -> SensorKind: ...
+
+    @property
+    def frame_count(self) -> int | None:
+        """None when unknown without reading the whole log."""
+        ...
 
     def __iter__(self) -> Iterator[SensorFrame] | Iterator[LandmarkFrame]: ...
 

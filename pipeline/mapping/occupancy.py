@@ -79,7 +79,8 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
     resolution = config.grid_resolution_m
     while np.prod(np.ceil((high - low) / resolution)) > config.grid_max_cells:
         resolution *= 2
-    shape = tuple(int(v) for v in np.ceil((high - low) / resolution)[::-1])  # rows (y), columns (x)
+    columns, rows = (int(v) for v in np.ceil((high - low) / resolution)[:2])
+    shape = (rows, columns)
     hits_count = np.zeros(shape[0] * shape[1], dtype=np.int32)
     free_count = np.zeros_like(hits_count)
     ended = np.zeros(hits_count.size, dtype=bool)  # kept across scans, reset where set: no work per cell of the grid

@@ -150,11 +150,12 @@ class KissOdometry:
         # the tree builds in 1.6 ms instead of 2.6 (10k points) and answers as fast.
         dense = cKDTree(sweep.frame_points, balanced_tree=False)
         degeneracy = self.tracker.degeneracy(sweep.source, dense)
-        bent = sweep.searched and times is not None and self.config.deskew and self.config.robustness.continuous_time
+        bent = sweep.searched and self.config.deskew and self.config.robustness.continuous_time
+        measured_sweep = (cloud.points_xyz, times) if bent and times is not None else None
         pose, state = sweep.initial, Track.FIRST
         if self._index > 0:
             pose, state = self.tracker.register(sweep.source, sweep.frame_points, sweep.initial, degeneracy,
-                                                guess.measured, (cloud.points_xyz, times) if bent else None, self._index)
+                                                guess.measured, measured_sweep, self._index)
         fitted = self.tracker.fitted
         if fitted is not None:  # deskewed by its fitted begin and end poses: the map takes it so
             sweep.points, sweep.frame_points, sweep.deskewed = fitted.points, fitted.frame_points, True

@@ -154,6 +154,7 @@ class LaserOdometry:
         """Gauss-Newton point-to-line ICP from ``guess``; the pose and its 3x3 covariance."""
         pose = guess.copy()
         tree, normals, targets = self._map.tree, self._map.normals, self._map.points
+        assert tree is not None  # registering needs a map: the first scan makes one
         distance = self.config.max_correspondence_m
         H = np.eye(3)
         residuals = np.zeros(1)

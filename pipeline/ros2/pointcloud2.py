@@ -146,7 +146,7 @@ def decode_pointcloud2(msg: Any, stamp_ns: int, topic: str = "") -> PointCloud:
             f"with row_step {row_step} need {needed}"
         )
     points = np.ndarray(shape=(height, width), dtype=dtype, buffer=data, strides=(row_step, point_step)).reshape(-1)
-    raw_xyz = _raw_xyz(points, fields, dtype.fields["x"][0].str, data, row_step == width * point_step or height == 1)
+    raw_xyz = _raw_xyz(points, fields, points.dtype["x"].str, data, row_step == width * point_step or height == 1)
     # NaN and Inf survive the sum (in float64: no finite float32 overflows it), cheaper than isfinite().all(1).
     finite = np.isfinite(raw_xyz @ np.ones(3))
     dropped = int(len(finite) - np.count_nonzero(finite))
@@ -182,7 +182,7 @@ def _point_dtype(names: list[str], fields: dict[str, Any], order: str, point_ste
         formats.append(order + _DATATYPES[f.datatype])
         offsets.append(f.offset)
     dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    if point_step <= 0 or max(o + dtype.fields[n][0].itemsize for n, o in zip(names, offsets)) > point_step:
+    if point_step <= 0 or max(o + dtype[n].itemsize for n, o in zip(names, offsets)) > point_step:
         raise BadDataError(f"{where}: fields do not fit in point_step {point_step}")
     return dtype
 
@@ -233,7 +233,7 @@ def encode_pointcloud2(
     dtype = points.dtype.newbyteorder(">" if big_endian else "<")
     fields = []
     for name in points.dtype.names:
-        field_dtype, offset = points.dtype.fields[name][:2]
+        field_dtype, offset = points.dtype[name], points.dtype.fields[name][1]  # type: ignore[index]  # names: fields
         code = field_dtype.base.str[1:]
         if code not in _DATATYPE_OF:
             raise BadDataError(f"encode_pointcloud2: field '{name}' of type {field_dtype} has no PointField datatype")

@@ -154,7 +154,7 @@ class Ros2LogWriter:
         no_orientation = imu.quat_wxyz is None
         message = {
             "header": _header(imu.stamp_ns, imu.frame_id),
-            "orientation": _quat(np.array((1.0, 0, 0, 0)) if no_orientation else imu.quat_wxyz),
+            "orientation": _quat(np.array((1.0, 0, 0, 0)) if imu.quat_wxyz is None else imu.quat_wxyz),
             "orientation_covariance": [-1.0 if no_orientation else 0.0] + [0.0] * 8,
             "angular_velocity": _xyz(imu.angular_velocity),
             "angular_velocity_covariance": [0.0] * 9,

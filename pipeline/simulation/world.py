@@ -232,7 +232,8 @@ class _Landmarks:
         self.items: list[Landmark] = []
 
     def add(self, kind: str, xyz: tuple[float, float, float], radius: float = 0.0) -> None:
-        self.items.append(Landmark(len(self.items), kind, tuple(float(v) for v in xyz), float(radius)))
+        x, y, z = (float(v) for v in xyz)
+        self.items.append(Landmark(len(self.items), kind, (x, y, z), float(radius)))
 
 
 def _tree(mesh: _MeshBuilder, landmarks: _Landmarks, xy: np.ndarray, ground: GroundHeight,
@@ -259,7 +260,7 @@ def _line_the_street(mesh: _MeshBuilder, landmarks: _Landmarks, route: np.ndarra
     """Buildings with gaps, poles, trees and parked cars on both sides of the route."""
     s, tangent, normal = _frames_along(route)
     clearance = _Clearance(route)
-    at = lambda arc: int(min(np.searchsorted(s, arc), len(s) - 1))  # noqa: E731
+    at = lambda arc: min(int(np.searchsorted(s, arc)), len(s) - 1)  # noqa: E731
     for side in (-1.0, 1.0):
         arc = rng.uniform(0, street.building_gap[1])
         while arc < s[-1] - street.building_length[0]:

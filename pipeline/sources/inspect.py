@@ -80,7 +80,6 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
             end = max(end, message.log_time)
             counts[message.channel.id] = counts.get(message.channel.id, 0) + 1
             total += 1
-        start = start or 0
         topic_infos = topics_from_records(stream.channels, stream.schemas, counts, config.ground_truth_topic)
         indexed = False
         report = stream.report
@@ -91,6 +90,7 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
             )
         for offset, why in report.skipped_chunks:
             warnings.append(f"skipped corrupt chunk at byte offset {offset}: {why}")
+    start = start or 0
     duration_s = max(end - start, 0) / 1e9
     topics = [
         TopicSummary(t.topic, t.schema_name, t.message_count, t.message_count / duration_s if duration_s > 0 else 0.0,

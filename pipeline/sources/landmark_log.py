@@ -88,7 +88,7 @@ class LandmarkLogSource:
                                           f"reached pose {pose_id}; observations must follow the motion to their pose")
                     c11, c12, c22 = values[4:7]
                     try:
-                        observations.append(LandmarkObservation(values[2:4], [[c11, c12], [c12, c22]],
+                        observations.append(LandmarkObservation(np.array(values[2:4]), np.array([[c11, c12], [c12, c22]]),
                                                                 landmark_id=landmark))
                     except BadDataError as exc:
                         raise BadLogError(f"{self.path}:{number}: {exc}") from exc

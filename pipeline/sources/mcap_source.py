@@ -79,8 +79,8 @@ def discover_topics(path: Path, config: SourceConfig) -> dict[str, TopicInfo]:
     """Every topic of the log, from its summary, or by one pass over a log without one."""
     summary = read_summary(path)
     if summary is not None and summary.channels:
-        counts = dict(summary.statistics.channel_message_counts) if summary.statistics is not None else {}
-        return topics_from_records(summary.channels, summary.schemas, counts, config.ground_truth_topic)
+        indexed = dict(summary.statistics.channel_message_counts) if summary.statistics is not None else {}
+        return topics_from_records(summary.channels, summary.schemas, indexed, config.ground_truth_topic)
     stream = McapMessageStream(path, skip_corrupt=True, validate_crcs=False, warn=False)
     counts: dict[int, int] = {}
     for message in stream:
