@@ -17,6 +17,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
+from backends.batch import BatchSolution, polish
 from backends.bearing import bearing_range_covariance
 from backends.config import GraphConfig, with_sensor_defaults
 from pipeline.motion_models import compose_motion
@@ -44,8 +45,6 @@ class GraphSlamBackend:
         self.decisions: list[tuple[int, int, int | None]] = []
         self.initial = gtsam.Values()  # every variable's first value
         self._last_pose = np.zeros(3)
-        self.incremental_cost = float("nan")
-        self.batch_seconds = 0.0
         self.update_seconds: list[float] = []
 
     def step(self, frame: EstimatorInput) -> None:
@@ -88,22 +87,15 @@ class GraphSlamBackend:
         self.__dict__.pop("_final", None)
 
     @cached_property
-    def _final(self) -> tuple[gtsam.Values, gtsam.Marginals, float]:
-        """iSAM2's estimate, polished by batch Levenberg-Marquardt on the whole graph (iSAM2
-        relinearizes lazily and stops short of the optimum), with the marginals at it."""
-        estimate = self.isam.calculateEstimate()
-        self.incremental_cost = float(self.graph.error(estimate))
-        started = time.perf_counter()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(50)
-        estimate = gtsam.LevenbergMarquardtOptimizer(self.graph, estimate, params).optimize()
-        self.batch_seconds = time.perf_counter() - started
-        return estimate, gtsam.Marginals(self.graph, estimate), float(self.graph.error(estimate))
+    def _final(self) -> BatchSolution:
+        """The graph's batch solution (until the next frame)."""
+        return polish(self.isam, self.graph, 50)
 
     @property
     def trajectory(self) -> list[PoseRecord]:
         """Every pose of the final estimate with its marginal covariance."""
-        estimate, marginals, _ = self._final
+        solution = self._final
+        estimate, marginals = solution.estimate, solution.marginals
         records = []
         for k, stamp in enumerate(self.stamps):
             p = estimate.atPose2(X(k))
@@ -111,7 +103,8 @@ class GraphSlamBackend:
         return records
 
     def landmark_table(self) -> list[dict]:
-        estimate, marginals, _ = self._final
+        solution = self._final
+        estimate, marginals = solution.estimate, solution.marginals
         table = []
         for landmark in self.landmark_ids:
             mean = np.asarray(estimate.atPoint2(L(landmark)))
@@ -129,9 +122,10 @@ class GraphSlamBackend:
 
     def metrics(self) -> dict:
         seconds = np.array(self.update_seconds)
-        _, _, cost = self._final
+        solution = self._final
         return {"mode": "graph", "association": "known", "landmarks": len(self.landmark_ids),
                 "confirmed_landmarks": len(self.landmark_ids), "factors": int(self.graph.size()),
-                "incremental_cost": self.incremental_cost, "final_cost": cost, "batch_seconds": self.batch_seconds,
+                "incremental_cost": solution.incremental_cost, "final_cost": solution.final_cost,
+                "batch_seconds": solution.seconds,
                 "isam2_ms_per_step_mean": float(1e3 * seconds.mean()) if seconds.size else None,
                 "isam2_ms_per_step_max": float(1e3 * seconds.max()) if seconds.size else None}

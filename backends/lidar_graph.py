@@ -19,6 +19,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
+from backends.batch import BatchSolution, polish
 from backends.config import GraphConfig
 from backends.loop_closure import LoopClosure, LoopDetector
 from pipeline.geometry import planar_from_pose
@@ -74,8 +75,6 @@ class LidarGraphBackend:
         self.closures: list[LoopClosure] = []
         self.update_seconds: list[float] = []
         self.detect_seconds = 0.0
-        self.batch_seconds = 0.0
-        self.incremental_cost = float("nan")
         self.observation_scale = config.observation_covariance_scale
         self.landmarks: list[_Landmark] = []  # confirmed ones and candidates on probation
         self._confirmed = 0
@@ -216,22 +215,16 @@ class LidarGraphBackend:
         self.__dict__.pop("_final", None)
 
     @cached_property
-    def _final(self) -> tuple[gtsam.Values, gtsam.Marginals, float]:
-        """iSAM2's estimate polished by batch Levenberg-Marquardt, with the marginals at it."""
-        estimate = self.isam.calculateEstimate()
-        self.incremental_cost = float(self.graph.error(estimate))
-        started = time.perf_counter()
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(100)
-        estimate = gtsam.LevenbergMarquardtOptimizer(self.graph, estimate, params).optimize()
-        self.batch_seconds = time.perf_counter() - started
-        return estimate, gtsam.Marginals(self.graph, estimate), float(self.graph.error(estimate))
+    def _final(self) -> BatchSolution:
+        """The graph's batch solution (until the next frame)."""
+        return polish(self.isam, self.graph, 100)
 
     @property
     def trajectory(self) -> list[PoseRecord]:
         """Every pose of the final estimate; the covariance is the planar part of its marginal, in
         the world frame (x, y, yaw)."""
-        estimate, marginals, _ = self._final
+        solution = self._final
+        estimate, marginals = solution.estimate, solution.marginals
         records = []
         for k, stamp in enumerate(self.stamps):
             T = estimate.atPose3(X(k)).matrix()
@@ -244,7 +237,8 @@ class LidarGraphBackend:
 
     def landmark_table(self) -> list[dict]:
         """Every confirmed pole with its marginal covariance (x, y) and sightings."""
-        estimate, marginals, _ = self._final
+        solution = self._final
+        estimate, marginals = solution.estimate, solution.marginals
         table = []
         for lm in self.landmarks:
             if lm.key is None:
@@ -264,7 +258,7 @@ class LidarGraphBackend:
 
     def metrics(self) -> dict:
         seconds = np.array(self.update_seconds)
-        _, _, cost = self._final
+        solution = self._final
         by_source = {s: sum(1 for c in self.closures if c.source == s) for s in ("descriptor", "proximity", "landmark")}
         return {"mode": "graph", "poses": len(self.stamps), "keyframes": len(self.detector.frames),
                 "landmarks": self._confirmed, "landmark_candidates": len(self.landmarks) - self._confirmed,
@@ -274,7 +268,8 @@ class LidarGraphBackend:
                 "loop_candidates_rejected": self.detector.rejected,
                 "loop_candidates_inconsistent": self.detector.inconsistent,
                 "loop_closure_frames": [[c.old, c.new] for c in self.closures],
-                "factors": int(self.graph.size()), "incremental_cost": self.incremental_cost, "final_cost": cost,
-                "batch_seconds": self.batch_seconds, "loop_detection_seconds": self.detect_seconds,
+                "factors": int(self.graph.size()), "incremental_cost": solution.incremental_cost,
+                "final_cost": solution.final_cost,
+                "batch_seconds": solution.seconds, "loop_detection_seconds": self.detect_seconds,
                 "isam2_ms_per_step_mean": float(1e3 * seconds.mean()) if seconds.size else None,
                 "isam2_ms_per_step_max": float(1e3 * seconds.max()) if seconds.size else None}
