@@ -355,6 +355,59 @@ def evaluate_trajectory(
                       f"rotation over {kitti['segments']} segments of 100-800 m", highlight=False)
 
 
+@app.command("batch")
+def batch(
+    plan: Annotated[Path | None, typer.Argument(help="Batch plan (YAML: logs, backends, configs, grid, set, truth)")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Batch folder: one run folder per run, batch.csv, batch.md")] = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="Runs at once (KISS-ICP uses two cores by itself)")] = 1,
+    ray: Annotated[bool, typer.Option("--ray", help="Run each run as a Ray task on a local Ray of --jobs CPUs")] = False,
+    ray_address: Annotated[str | None, typer.Option("--ray-address", help="A Ray cluster to run on (implies --ray)")] = None,
+    report: Annotated[Path | None, typer.Option("--report", help="Rebuild the table and plots of this batch folder")] = None,
+) -> None:
+    """Run many logs x many configs (skipping runs a previous batch completed) into one comparison table."""
+    from pipeline.batch.runner import report as rebuild, run_batch
+
+    if report is not None:
+        table = rebuild(report)
+        console.print(f"{len(table)} runs: {report / 'batch.csv'}, {report / 'batch.md'}", highlight=False)
+        return
+    if plan is None or out is None:
+        raise BadConfigError("slamkit batch PLAN.yaml --out BATCH_FOLDER (or slamkit batch --report BATCH_FOLDER)")
+    with _batch_progress() as advance:
+        result = run_batch(plan, out, jobs, ray or ray_address is not None, ray_address, advance)
+    console.print(f"{len(result.specs)} runs: {len(result.skipped)} complete already, {len(result.outcomes)} run, "
+                  f"{len(result.failed)} not ok; table {out / 'batch.md'}", highlight=False)
+    for outcome in result.failed:
+        err.print(f"[yellow]run {outcome.name}:[/] {escape(outcome.status)}", highlight=False)
+    if result.failed:
+        raise typer.Exit(1)
+
+
+@contextmanager
+def _batch_progress() -> Iterator[Callable]:
+    """One line per finished run; on a terminal also a bar with the runs done, failed and time left."""
+    failed = 0
+
+    def line(outcome, done: int, total: int) -> None:  # noqa: ANN001 - an Outcome; imported with the batch
+        nonlocal failed
+        failed += outcome.status != "ok"
+        err.print(f"batch: {done}/{total} done ({failed} not ok): {outcome.name} {outcome.status} in "
+                  f"{outcome.seconds:.1f} s", highlight=False, markup=False)
+
+    if not err.is_terminal:
+        yield line
+        return
+    with Progress(TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[failed]} not ok"),
+                  TimeRemainingColumn(), console=err, transient=True) as progress:
+        task = progress.add_task("batch", total=None, failed=0)
+
+        def bar(outcome, done: int, total: int) -> None:  # noqa: ANN001
+            line(outcome, done, total)
+            progress.update(task, completed=done, total=total, failed=failed)
+
+        yield bar
+
+
 _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 
 

@@ -69,14 +69,18 @@ class _Streamed:
 
 
 def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "runs",
-        progress: Progress | None = None) -> RunResult:
-    """Run the pipeline over one log and write its run folder."""
+        progress: Progress | None = None, folder: Path | None = None) -> RunResult:
+    """Run the pipeline over one log and write its run folder: ``out_root/<log>-<time>/`` (with
+    ``out_root/latest``), or exactly ``folder`` when given (a batch names its runs)."""
     log_path = Path(log_path)
     source = open_source(log_path, config.source)
     config = resolve(config, source.kind)
     stages = build_stages(config, source)
     truth = RunTruth(read_true_landmarks(log_path) if stages.features is not None else None)
-    folder = make_run_folder(Path(out_root), log_path)
+    if folder is None:
+        folder = make_run_folder(Path(out_root), log_path)
+    else:
+        folder.mkdir(parents=True, exist_ok=True)
     write_text(folder / "config.yaml", config_as_yaml(config))
     streamed = _stream(stages, config, truth, progress)
     estimate = stages.estimator.result() if stages.estimator is not None else None

@@ -23,7 +23,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("outputs", ("pipeline.mapping", "pipeline.outputs", "pipeline.run_folder", "pipeline.g2o", "pipeline.report",
                  "pipeline.plots", "pipeline.evaluation")),
     ("composition", ("pipeline.config", "pipeline.registry", "pipeline.runner", "pipeline.feature_survey",
-                     "pipeline.simulation")),
+                     "pipeline.simulation", "pipeline.batch")),
     ("cli", ("cli",)),
 ]
 PACKAGES = ("pipeline", "features", "backends", "cli")
