@@ -373,7 +373,7 @@ def batch(
         return
     if plan is None or out is None:
         raise BadConfigError("slamkit batch PLAN.yaml --out BATCH_FOLDER (or slamkit batch --report BATCH_FOLDER)")
-    with _batch_progress() as advance:
+    with _batch_progress(jobs) as advance:
         result = run_batch(plan, out, jobs, ray or ray_address is not None, ray_address, advance)
     console.print(f"{len(result.specs)} runs: {len(result.skipped)} complete already, {len(result.outcomes)} run, "
                   f"{len(result.failed)} not ok; table {out / 'batch.md'}", highlight=False)
@@ -384,26 +384,26 @@ def batch(
 
 
 @contextmanager
-def _batch_progress() -> Iterator[Callable]:
-    """One line per finished run; on a terminal also a bar with the runs done, failed and time left."""
+def _batch_progress(jobs: int) -> Iterator[Callable]:
+    """One line per finished run; on a terminal also a bar with the runs done, running, failed and time left."""
     failed = 0
 
     def line(outcome, done: int, total: int) -> None:  # noqa: ANN001 - an Outcome; imported with the batch
         nonlocal failed
         failed += outcome.status != "ok"
-        err.print(f"batch: {done}/{total} done ({failed} not ok): {outcome.name} {outcome.status} in "
-                  f"{outcome.seconds:.1f} s", highlight=False, markup=False)
+        err.print(f"batch: {done}/{total} done, {min(jobs, total - done)} running, {failed} not ok: {outcome.name} "
+                  f"{outcome.status} in {outcome.seconds:.1f} s", highlight=False, markup=False)
 
     if not err.is_terminal:
         yield line
         return
-    with Progress(TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[failed]} not ok"),
-                  TimeRemainingColumn(), console=err, transient=True) as progress:
-        task = progress.add_task("batch", total=None, failed=0)
+    with Progress(TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[running]} running"),
+                  TextColumn("{task.fields[failed]} not ok"), TimeRemainingColumn(), console=err, transient=True) as progress:
+        task = progress.add_task("batch", total=None, failed=0, running=jobs)
 
         def bar(outcome, done: int, total: int) -> None:  # noqa: ANN001
             line(outcome, done, total)
-            progress.update(task, completed=done, total=total, failed=failed)
+            progress.update(task, completed=done, total=total, failed=failed, running=min(jobs, total - done))
 
         yield bar
 
