@@ -52,7 +52,7 @@ def measure(log: Path, topic: str, frames: int) -> tuple[float, dict[str, float]
         for extractor in stage.extractors:
             if frame.kind in extractor.kinds:
                 started = time.perf_counter()
-                extractor.extract(deskewed)
+                extractor.extract(deskewed if extractor.reads_deskewed else frame)
                 extract_seconds[extractor.name] = extract_seconds.get(extractor.name, 0.0) + time.perf_counter() - started
         count += 1
         if count == frames:

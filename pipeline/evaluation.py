@@ -10,7 +10,7 @@ The estimators never see ground truth: ``RunTruth`` is fed beside them, frame by
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -297,54 +297,126 @@ def hide_ids(observations: tuple[LandmarkObservation, ...]) -> tuple[LandmarkObs
     return tuple(replace(o, landmark_id=None) if o.landmark_id is not None else o for o in observations)
 
 
+@dataclass(frozen=True)
+class Figures:
+    """A result that renders itself for metrics.json: its fields by name, those not measured left out."""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {name: value for name, value in asdict(self).items() if value is not None}
+
+
+@dataclass(frozen=True)
+class PositionAccuracy(Figures):
+    """A path's position errors against truth at the same stamps, and the final one over the truth's distance."""
+
+    rmse_m: float
+    mean_error_m: float
+    final_error_m: float
+    truth_distance_m: float
+    drift_percent: float
+    kitti_drift_percent: float | None = None  # the odometry's, over 100-800 m segments, when the drive is that long
+    kitti_rotation_deg_per_m: float | None = None
+    kitti_segments: int | None = None
+    odometry_rmse_m: float | None = None  # an estimate's: the odometry's RMSE in the same terms
+    ratio_to_odometry: float | None = None
+
+
+@dataclass(frozen=True)
+class AssociationScores(Figures):
+    """An unknown-correspondence association against the ids it did not see."""
+
+    precision: float
+    recall: float
+    true_landmarks: int
+
+
+@dataclass(frozen=True)
+class MapAccuracy(Figures):
+    """A landmark map against a simulated log's true landmarks (``landmark_map_errors``)."""
+
+    mapped_true_landmarks: int
+    duplicates: int
+    spurious: int
+    landmark_rms_m: float | None
+
+
+@dataclass(frozen=True)
+class Consistency(Figures):
+    """NEES of the poses (dof 3) and NIS of the corrections: means and shares in the 95% band."""
+
+    nees_mean: float | None = None
+    nees_dof: int | None = None
+    nees_in_95_band: float | None = None
+    nees_count: int | None = None
+    nis_mean: float | None = None
+    nis_dof: int | None = None
+    nis_in_95_band: float | None = None
+    nis_count: int | None = None
+
+
+@dataclass(frozen=True)
+class RunAccuracy:
+    """Every figure of a run against its truth: the ``accuracy`` section of metrics.json."""
+
+    odometry: PositionAccuracy | None = None  # from the start: both paths from their first matched pose
+    estimate: PositionAccuracy | None = None  # in the start frame, beside the odometry's in the same terms
+    association: AssociationScores | None = None
+    map: MapAccuracy | None = None
+    consistency: Consistency | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        parts = {"odometry": self.odometry, "estimate": self.estimate, "association": self.association, "map": self.map,
+                 "consistency": self.consistency}
+        return {name: part.as_dict() for name, part in parts.items() if part is not None}
+
+
 def position_errors(estimate: list[tuple[int, np.ndarray]], truth: list[tuple[int, np.ndarray]], dims: int,
-                    align_start: bool) -> dict:
+                    align_start: bool) -> tuple[PositionAccuracy, np.ndarray, np.ndarray] | None:
     """Position errors of an estimate against truth at the same stamps, in ``dims`` (2: x, y; 3:
-    x, y, z): RMSE, mean, final. With ``align_start`` both are expressed from their first matched
-    pose (odometry starts where the robot stood); without, the estimate is taken as already in the
-    truth's frame (an estimator's map frame: the base at the first truth, see ``RunTruth.in_start_frame``)."""
+    x, y, z), and the matched poses. With ``align_start`` both are expressed from their first
+    matched pose (odometry starts where the robot stood); without, the estimate is taken as already
+    in the truth's frame (an estimator's map frame: the base at the first truth, see
+    ``RunTruth.in_start_frame``). None with fewer than two matched poses."""
     truth_at = dict(truth)
     paired = [(T, truth_at[stamp]) for stamp, T in estimate if stamp in truth_at]
     if len(paired) < 2:
-        return {}
+        return None
     est, ref = np.stack([e for e, _ in paired]), np.stack([g for _, g in paired])
     if align_start:
         est, ref = invert_pose(est[0]) @ est, invert_pose(ref[0]) @ ref
     errors = np.linalg.norm(est[:, :dims, 3] - ref[:, :dims, 3], axis=1)
     distance = float(np.linalg.norm(np.diff(ref[:, :3, 3], axis=0), axis=1).sum())
-    return {"rmse_m": float(np.sqrt(np.mean(errors ** 2))), "mean_error_m": float(errors.mean()),
-            "final_error_m": float(errors[-1]), "truth_distance_m": distance,
-            "drift_percent": 100 * float(errors[-1]) / max(distance, 1e-9), "_matched": (est, ref)}
+    figures = PositionAccuracy(float(np.sqrt(np.mean(errors ** 2))), float(errors.mean()), float(errors[-1]), distance,
+                               100 * float(errors[-1]) / max(distance, 1e-9))
+    return figures, est, ref
 
 
-def odometry_accuracy(steps: list[OdometryStep], truth: RunTruth) -> dict:
+def odometry_accuracy(steps: list[OdometryStep], truth: RunTruth) -> PositionAccuracy | None:
     """The odometry against truth, both from their first matched pose, in 3D; with the KITTI
     devkit's drift over 100-800 m segments when the drive is long enough."""
-    out = position_errors([(s.stamp_ns, s.T_odom_base) for s in steps], truth.poses, 3, align_start=True)
-    if not out:
-        return {}
-    est, ref = out.pop("_matched")
+    found = position_errors([(s.stamp_ns, s.T_odom_base) for s in steps], truth.poses, 3, align_start=True)
+    if found is None:
+        return None
+    figures, est, ref = found
     kitti_t, kitti_r, segments = kitti_drift(est, ref)
-    if segments:
-        out.update({"kitti_drift_percent": kitti_t, "kitti_rotation_deg_per_m": kitti_r, "kitti_segments": segments})
-    return out
+    return replace(figures, kitti_drift_percent=kitti_t, kitti_rotation_deg_per_m=kitti_r,
+                   kitti_segments=segments) if segments else figures
 
 
-def estimate_accuracy(steps: list[OdometryStep], estimate: Estimate, truth: RunTruth, planar: bool) -> dict:
+def estimate_accuracy(steps: list[OdometryStep], estimate: Estimate, truth: RunTruth, planar: bool) -> PositionAccuracy | None:
     """The estimator's path against truth in its start frame (x, y for a planar estimator or log),
     beside the odometry's in the same terms."""
     truth_here = truth.in_start_frame()
     dims = 2 if planar or any(p.T is None for p in estimate.trajectory[:1]) else 3  # a planar estimator: x, y
     poses = [(p.stamp_ns, p.T if p.T is not None else planar_pose(*p.pose)) for p in estimate.trajectory]
-    out = position_errors(poses, truth_here, dims, align_start=False)
-    if not out:
-        return {}
-    out.pop("_matched")
+    found = position_errors(poses, truth_here, dims, align_start=False)
+    if found is None:
+        return None
     odometry = position_errors([(s.stamp_ns, s.T_odom_base) for s in steps], truth_here, dims, align_start=False)
-    if odometry:
-        out.update({"odometry_rmse_m": odometry["rmse_m"],
-                    "ratio_to_odometry": out["rmse_m"] / max(odometry["rmse_m"], 1e-9)})
-    return out
+    if odometry is None:
+        return found[0]
+    return replace(found[0], odometry_rmse_m=odometry[0].rmse_m,
+                   ratio_to_odometry=found[0].rmse_m / max(odometry[0].rmse_m, 1e-9))
 
 
 def pose_nees(trajectory: list[PoseRecord], truth: list[tuple[int, np.ndarray]]) -> list[float]:
@@ -375,7 +447,7 @@ def chi2_consistency(name: str, values: list[float], dof: int) -> dict:
 
 
 def association_scores(decisions: list[tuple[int, int, int | None]], labels: dict[tuple[int, int], int],
-                       mapped: set[int]) -> dict:
+                       mapped: set[int]) -> AssociationScores | None:
     """Precision and recall of an association against labels the estimator did not see.
 
     Each landmark of the final map (``mapped``) stands for the label most of its observations had;
@@ -384,7 +456,7 @@ def association_scores(decisions: list[tuple[int, int, int | None]], labels: dic
     """
     labelled = [(labels[(f, i)], key) for f, i, key in decisions if (f, i) in labels]
     if not labelled:
-        return {}
+        return None
     votes: dict[int, Counter] = {}
     for true, key in labelled:
         if key is not None and key in mapped:
@@ -392,34 +464,30 @@ def association_scores(decisions: list[tuple[int, int, int | None]], labels: dic
     majority = {key: counter.most_common(1)[0][0] for key, counter in votes.items()}
     assigned = [(true, key) for true, key in labelled if key is not None]
     right = sum(1 for true, key in assigned if majority.get(key) == true)
-    return {"precision": right / max(len(assigned), 1), "recall": right / len(labelled),
-            "true_landmarks": len({true for true, _ in labelled})}
+    return AssociationScores(right / max(len(assigned), 1), right / len(labelled), len({true for true, _ in labelled}))
 
 
-def accuracy(steps: list[OdometryStep], estimate: Estimate | None, truth: RunTruth, planar: bool) -> tuple[dict, list[float]]:
-    """Every figure of a run against its truth (the ``accuracy`` section of metrics.json), and the
-    NEES of each pose the estimator gave (for consistency.csv)."""
-    out: dict = {}
-    if odometry := odometry_accuracy(steps, truth):
-        out["odometry"] = odometry
+def accuracy(steps: list[OdometryStep], estimate: Estimate | None, truth: RunTruth,
+             planar: bool) -> tuple[RunAccuracy, list[float]]:
+    """Every figure of a run against its truth, and the NEES of each pose the estimator gave
+    (for consistency.csv)."""
+    odometry = odometry_accuracy(steps, truth)
     if estimate is None:
-        return out, []
-    if est := estimate_accuracy(steps, estimate, truth, planar):
-        out["estimate"] = est
+        return RunAccuracy(odometry), []
+    association = None
     if estimate.metrics.get("association") not in (None, "known"):
-        mapped = {int(lm["id"]) for lm in estimate.landmarks}
-        if scores := association_scores(estimate.decisions, truth.labels, mapped):
-            out["association"] = scores
+        association = association_scores(estimate.decisions, truth.labels, {int(lm["id"]) for lm in estimate.landmarks})
+    landmarks = None
     if truth.true_landmarks is not None and truth.T_start_world is not None and estimate.landmarks:
         origin = truth.T_start_world
         mapped_xy = np.array([[lm["x"], lm["y"]] for lm in estimate.landmarks]).reshape(-1, 2)
         true_xy = (truth.true_landmarks.positions @ origin[:3, :3].T + origin[:3, 3])[:, :2]
-        out["map"] = landmark_map_errors(mapped_xy, true_xy)
+        errors = landmark_map_errors(mapped_xy, true_xy)
+        landmarks = MapAccuracy(**errors) if errors else None
     nees = pose_nees(estimate.trajectory, truth.in_start_frame())
     consistency = {**chi2_consistency("nees", nees, 3), **chi2_consistency("nis", estimate.nis, estimate.nis_dof)}
-    if consistency:
-        out["consistency"] = consistency
-    return out, nees
+    return RunAccuracy(odometry, estimate_accuracy(steps, estimate, truth, planar), association, landmarks,
+                       Consistency(**consistency) if consistency else None), nees
 
 
 def folder_ape(folder: Path) -> dict[str, Any]:

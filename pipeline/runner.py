@@ -86,7 +86,8 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     estimate = stages.estimator.result() if stages.estimator is not None else None
     record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
     record.metrics = _metrics(log_path, config, stages, streamed, estimate)
-    record.metrics["accuracy"], record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
+    scored, record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
+    record.metrics["accuracy"] = scored.as_dict()
     _write(folder, record, config)
     if streamed.interrupted and not streamed.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", streamed.interrupted, folder, len(record.steps))

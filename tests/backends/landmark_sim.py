@@ -72,4 +72,4 @@ def scored(frames: list[LandmarkFrame], estimate: Estimate) -> dict:
     truth = RunTruth()
     for f in frames:
         truth.add(f, f.control, f.observations)
-    return accuracy([f.control for f in frames], estimate, truth, planar=True)[0]
+    return accuracy([f.control for f in frames], estimate, truth, planar=True)[0].as_dict()

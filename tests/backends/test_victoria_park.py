@@ -77,7 +77,8 @@ def test_hidden_ids_are_recovered_by_mahalanobis_association(frames: list) -> No
     assert abs(m["odometry_bias_rad_per_m"] - 0.0018) < 3 * m["odometry_bias_rad_per_m_sigma"], m
     merged = {(f.index, i): ONE_TREE_TWO_IDS.get(o.landmark_id, o.landmark_id)
               for f in frames for i, o in enumerate(f.observations)}
-    assert association_scores(estimate.decisions, merged, {lm["id"] for lm in estimate.landmarks})["precision"] > 0.99
+    scores = association_scores(estimate.decisions, merged, {lm["id"] for lm in estimate.landmarks})
+    assert scores is not None and scores.precision > 0.99
 
 
 def test_cli_run_writes_a_complete_run_folder(tmp_path) -> None:
