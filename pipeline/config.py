@@ -109,6 +109,8 @@ def load_config(
             loaded = yaml.safe_load(path.read_text())
         except FileNotFoundError as exc:
             raise BadConfigError(f"{path}: config file not found") from exc
+        except IsADirectoryError as exc:
+            raise BadConfigError(f"{path} is a folder; give a YAML config file (e.g. a run folder's config.yaml)") from exc
         except yaml.YAMLError as exc:
             raise BadConfigError(f"{path}: not valid YAML: {exc}") from exc
         if loaded is not None and not isinstance(loaded, dict):

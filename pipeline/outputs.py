@@ -17,6 +17,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from pipeline.errors import BadConfigError
 from pipeline.geometry import quat_wxyz_from_matrix
 from pipeline.types import Trajectory
 
@@ -149,6 +150,8 @@ def _jsonable(value: Any) -> Any:
 
 def make_run_folder(root: Path, log_path: Path, now: datetime | None = None) -> Path:
     """``root/<log stem>-<YYYYmmdd-HHMMSS>/`` (suffixed when taken), with ``root/latest`` pointing at it."""
+    if root.exists() and not root.is_dir():
+        raise BadConfigError(f"--out {root} is a file; give the folder run folders are made in")
     root.mkdir(parents=True, exist_ok=True)
     stamp = (now or datetime.now()).strftime("%Y%m%d-%H%M%S")
     folder = root / f"{log_path.stem}-{stamp}"

@@ -86,6 +86,19 @@ def test_bad_inputs_end_in_clear_errors(tmp_path: Path) -> None:
     assert_clean_error(run_cli("info", str(tmp_path / "empty.mcap")), 3, "the file is empty")
     (tmp_path / "text.mcap").write_text("hello")
     assert_clean_error(run_cli("info", str(tmp_path / "text.mcap")), 3, "not an MCAP file")
+    (tmp_path / "a-file").touch()
+    assert_clean_error(run_cli("run", str(SAMPLE), "--topic", "/scan", "--out", str(tmp_path / "a-file")), 2, "is a file")
+    assert_clean_error(run_cli("run", str(SAMPLE), "-c", str(tmp_path)), 2, "is a folder")
+
+
+def test_version_and_exit_codes_of_stopped_runs(tmp_path: Path) -> None:
+    """--version prints it; a run stopped by bad data exits 1 with its folder written (zero frames included)."""
+    shown = run_cli("--version")
+    assert shown.returncode == 0 and shown.stdout.startswith("slamkit ")
+    stopped = run_cli("run", str(SAMPLE), "--topic", "/lidar/points", "--set", "odometry.min_range_m=90",
+                      "--out", str(tmp_path / "runs"))
+    assert stopped.returncode == 1 and "stopped by an error" in stopped.stderr and "Traceback" not in stopped.stderr
+    assert (tmp_path / "runs" / "latest" / "metrics.json").is_file()
 
 
 def test_topic_that_does_not_exist_lists_the_valid_ones() -> None:
