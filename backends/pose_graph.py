@@ -12,12 +12,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
 
-from pipeline.errors import BadLogError, EstimationError
+from pipeline.errors import BadDataError, BadLogError, EstimationError
+from pipeline.outputs import atomic_write
 
 Method = Literal["lm", "gn", "isam2"]
 Kernel = Literal["none", "huber", "tukey"]
@@ -45,6 +46,7 @@ class Solution:
 
 def graph_format(path: Path) -> tuple[str, bool]:
     """(format, 3D) of a pose-graph file by its first record."""
+    tag = ""
     with open(path, errors="replace") as handle:
         for line in handle:
             tag = line.split()[0] if line.strip() else ""
@@ -58,7 +60,8 @@ def graph_format(path: Path) -> tuple[str, bool]:
                 return "toro", True
             if tag:
                 break
-    raise BadLogError(f"{path}: not a g2o or TORO pose graph (first record {tag!r}); expected VERTEX_SE2, "
+    first = f"first record {tag!r}" if tag else "no records: the file is empty"
+    raise BadLogError(f"{path}: not a g2o or TORO pose graph ({first}); expected VERTEX_SE2, "
                       "EDGE_SE2, VERTEX_SE3:QUAT, EDGE_SE3:QUAT, VERTEX2 or EDGE2")
 
 
@@ -149,11 +152,46 @@ def marginal_covariances(pose_graph: PoseGraph, values: gtsam.Values) -> dict[in
 
 
 def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path:
-    """The graph with the solved values, as g2o (GTSAM's writer), to a temporary name then renamed."""
-    temporary = path.with_name(f".{path.name}.tmp")
-    without_prior = gtsam.NonlinearFactorGraph()
-    for index in range(pose_graph.graph.size() - 1):  # the gauge prior was ours, not the file's
-        without_prior.add(pose_graph.graph.at(index))
-    gtsam.writeG2o(without_prior, values, str(temporary))
-    temporary.replace(path)
-    return path
+    """The graph's edges with the solved values as g2o, every number in its shortest round-trip
+    form, so re-reading it gives the solver's cost. Written here: GTSAM's writeG2o keeps six
+    significant digits (up to 1% of the cost of public graphs lost) and refuses robust noise models;
+    the kernel is not part of the format (``--kernel`` chooses it when the file is read)."""
+    graph = pose_graph.graph
+    lines = []
+    for key in sorted(values.keys()):
+        if pose_graph.is3d:
+            pose = values.atPose3(key)
+            t, q = pose.translation(), pose.rotation().toQuaternion()
+            lines.append(_g2o_line("VERTEX_SE3:QUAT", [key], [*t, q.x(), q.y(), q.z(), q.w()]))
+        else:
+            pose2 = values.atPose2(key)
+            lines.append(_g2o_line("VERTEX_SE2", [key], [pose2.x(), pose2.y(), pose2.theta()]))
+    for index in range(graph.size() - 1):  # the last factor is the gauge prior: ours, not the file's
+        lines.append(_edge_line(graph.at(index), pose_graph.is3d, path))
+    return atomic_write(path, lambda f: f.write("\n".join(lines) + "\n"))
+
+
+def _edge_line(factor: Any, is3d: bool, path: Path) -> str:
+    """One between-factor as EDGE_SE2 or EDGE_SE3:QUAT with its information's upper triangle (g2o's
+    order: translation then rotation, as GTSAM's own reader expects)."""
+    model = factor.noiseModel()
+    if isinstance(model, gtsam.noiseModel.Robust):
+        model = model.noise()
+    if not isinstance(factor, gtsam.BetweenFactorPose2 | gtsam.BetweenFactorPose3) or not hasattr(model, "R"):
+        raise BadDataError(f"{path}: only between factors with Gaussian noise can be written as g2o, "
+                           f"not {type(factor).__name__}")
+    R = np.asarray(model.R())
+    information = R.T @ R
+    a, b = factor.keys()
+    measured = factor.measured()
+    if not is3d:
+        upper = information[np.triu_indices(3)]
+        return _g2o_line("EDGE_SE2", [a, b], [measured.x(), measured.y(), measured.theta(), *upper])
+    order = np.array([3, 4, 5, 0, 1, 2])  # GTSAM's tangent is rotation first
+    upper = information[np.ix_(order, order)][np.triu_indices(6)]
+    t, q = measured.translation(), measured.rotation().toQuaternion()
+    return _g2o_line("EDGE_SE3:QUAT", [a, b], [*t, q.x(), q.y(), q.z(), q.w(), *upper])
+
+
+def _g2o_line(tag: str, keys: list[int], numbers: list[float]) -> str:
+    return " ".join([tag, *(str(int(k)) for k in keys), *(repr(float(v)) for v in numbers)])

@@ -29,7 +29,12 @@ def _information(covariance: np.ndarray) -> np.ndarray:
 
 
 def _upper(matrix: np.ndarray) -> str:
-    return " ".join(f"{v:.9g}" for v in matrix[np.triu_indices(len(matrix))])
+    return _numbers(matrix[np.triu_indices(len(matrix))])
+
+
+def _numbers(values: Sequence[float] | np.ndarray) -> str:
+    """Numbers in their shortest round-trip form: re-read, the graph is the one written."""
+    return " ".join(repr(float(v)) for v in values)
 
 
 def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
@@ -41,15 +46,15 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
 
     def write(f: IO[str]) -> None:
         for i, (x, y, theta) in enumerate(poses):
-            f.write(f"VERTEX_SE2 {i} {x:.9f} {y:.9f} {theta:.9f}\n")
+            f.write(f"VERTEX_SE2 {i} {_numbers((x, y, theta))}\n")
         for j, (x, y) in sorted((landmarks or {}).items()):
-            f.write(f"VERTEX_XY {base + j} {x:.9f} {y:.9f}\n")
+            f.write(f"VERTEX_XY {base + j} {_numbers((x, y))}\n")
         for k, step in enumerate(steps[1:len(poses)], start=1):
             dx, dy, dtheta = planar_from_pose(step.T_delta)
             info = _information(step.covariance[np.ix_(_PLANAR, _PLANAR)])
-            f.write(f"EDGE_SE2 {k - 1} {k} {dx:.9f} {dy:.9f} {dtheta:.9f} {_upper(info)}\n")
+            f.write(f"EDGE_SE2 {k - 1} {k} {_numbers((dx, dy, dtheta))} {_upper(info)}\n")
         for frame, landmark, obs in observations or []:
-            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {obs.z[0]:.9f} {obs.z[1]:.9f} {_upper(_information(obs.R))}\n")
+            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {_numbers(obs.z)} {_upper(_information(obs.R))}\n")
 
     return atomic_write(path, write)
 
@@ -63,12 +68,11 @@ def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
 
     def write(f: IO[str]) -> None:
         for i, (T, (w, x, y, z)) in enumerate(zip(poses, quats)):
-            f.write(f"VERTEX_SE3:QUAT {i} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+            f.write(f"VERTEX_SE3:QUAT {i} {_numbers((*T[:3, 3], x, y, z, w))}\n")
         edges = [(k - 1, k, step.T_delta, step.covariance) for k, step in enumerate(steps[1:len(poses)], start=1)]
         for a, b, D, covariance in edges + list(loop_closures):
             w, x, y, z = quat_wxyz_from_matrix(D[:3, :3])
             info = _information(to_quaternion @ covariance @ to_quaternion.T)
-            f.write(f"EDGE_SE3:QUAT {a} {b} {D[0, 3]:.9f} {D[1, 3]:.9f} {D[2, 3]:.9f} "
-                    f"{x:.12f} {y:.12f} {z:.12f} {w:.12f} {_upper(info)}\n")
+            f.write(f"EDGE_SE3:QUAT {a} {b} {_numbers((*D[:3, 3], x, y, z, w))} {_upper(info)}\n")
 
     return atomic_write(path, write)

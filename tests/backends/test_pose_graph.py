@@ -74,3 +74,23 @@ def test_cli_prints_costs_and_bad_files_are_clear(tmp_path: Path) -> None:
         load_graph(tmp_path / "bad.txt")
     bad = run_cli("optimize", str(tmp_path / "bad.txt"), "--out", str(tmp_path / "x.g2o"))
     assert bad.returncode == 3 and "Traceback" not in bad.stderr
+
+
+@pytest.mark.parametrize("name,kernel", [("posegraphs/intel.g2o", "huber"), ("posegraphs/manhattan.g2o", "none"),
+                                         ("posegraphs/smallGrid3D.g2o", "tukey")])
+def test_a_written_graph_reads_back_at_the_solvers_cost(name: str, kernel: str, tmp_path: Path) -> None:
+    """Full precision and every kernel. Through GTSAM's own writer (six significant digits), re-read
+    solved costs were intel 22.50212 -> 22.50238 and manhattan 1774.5 -> 5.2e12; it refused robust models."""
+    graph = load_graph(shared_file(name), kernel)  # type: ignore[arg-type]
+    solution = optimize(graph)
+    write_graph(tmp_path / "solved.g2o", graph, solution.values)
+    again = load_graph(tmp_path / "solved.g2o", kernel)  # type: ignore[arg-type]
+    assert again.graph.error(again.initial) == pytest.approx(solution.final_error, rel=1e-9)
+    result = run_cli("optimize", str(shared_file(name)), "--kernel", kernel, "--out", str(tmp_path / "cli.g2o"))
+    assert result.returncode == 0, result.stderr
+
+
+def test_an_empty_graph_file_is_a_clear_error(tmp_path: Path) -> None:
+    (tmp_path / "empty.g2o").touch()
+    result = run_cli("optimize", str(tmp_path / "empty.g2o"), "--out", str(tmp_path / "x.g2o"))
+    assert result.returncode == 3 and "the file is empty" in result.stderr and "Traceback" not in result.stderr
