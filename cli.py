@@ -18,8 +18,9 @@ import typer
 from rich.console import Console
 from rich.logging import RichHandler
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, Task, TextColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 from pipeline.config import SlamkitConfig, config_as_yaml, load_config
 from pipeline.outputs import write_text
@@ -65,13 +66,19 @@ def _main(
         logging.basicConfig(level=level, format="%(levelname)s: %(message)s", stream=sys.stderr, force=True)
 
 
+class _SpeedColumn(ProgressColumn):
+    """Frames per second to one decimal, blank until there is a rate (rich shows None and every digit)."""
+
+    def render(self, task: Task) -> Text:
+        return Text("" if task.speed is None else f"{task.speed:.1f} frames/s")
+
+
 def _progress(items: Iterable[T], total: int | None, label: str) -> Iterator[T]:
     """Iterate with a progress bar on a terminal; silently elsewhere (CI, pipes)."""
     if not err.is_terminal:
         yield from items
         return
-    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.speed} frames/s"),
-               TimeRemainingColumn())
+    columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), _SpeedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=err, transient=True) as progress:
         task = progress.add_task(label, total=total)
         for item in items:
@@ -465,11 +472,18 @@ def simulate(
         console.print(f"  plot: {plot}")
 
 
+_GLOBAL_FLAGS = ("--debug", "--verbose", "-v")
+
+
 def main() -> None:
     """Entry point of the console script."""
-    debug = "--debug" in sys.argv
+    arguments = sys.argv[1:]
+    debug = "--debug" in arguments
+    # --debug and -v work wherever they are given (click reads them only before the command).
+    flags = [a for a in arguments if a in _GLOBAL_FLAGS]
     try:
-        code = app(standalone_mode=False, prog_name="slamkit")  # click returns a typer.Exit's code here
+        code = app(args=flags + [a for a in arguments if a not in _GLOBAL_FLAGS], standalone_mode=False,
+                   prog_name="slamkit")  # click returns a typer.Exit's code here
         sys.exit(code if isinstance(code, int) else 0)
     except SlamkitError as exc:
         err.print(f"[red]error:[/] {exc}", highlight=False)

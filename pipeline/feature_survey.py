@@ -48,6 +48,7 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     counts: dict[str, list[int]] = {name: [] for name in usable}
     scores = {name: Score() for name in usable}
     seconds = 0.0
+    plotted = False
     frames = cast(Iterator[SensorFrame], iter(source))  # not a landmark log: refused above
     if progress is not None:
         frames = progress(frames, source.frame_count)
@@ -64,9 +65,13 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
             counts[name].append(len(observations))
         if plot is not None and frame.index == plot_frame and source.kind is SensorKind.SCAN:
             _plot_scan(plot, stage.deskewed(frame, skewed), stage, found, log_path)
+            plotted = True
         if truth is not None and frame.ground_truth is not None:
             _score(scores, stage, stage.deskewed(frame, skewed), found, truth, truth.in_base(frame.ground_truth.T))
     frames_seen = max((len(c) for c in counts.values()), default=0)
+    if plot is not None and not plotted:
+        raise BadConfigError(f"--plot-frame {plot_frame}: {log_path} has no such 2D scan (--plot draws a LaserScan "
+                             f"frame; this log's {source.primary_topic} has {frames_seen} frames, from 0)")
     out: dict = {"log": str(log_path), "primary_topic": source.primary_topic, "frames": frames_seen,
                  "extract_ms_per_frame": 1000 * seconds / max(frames_seen, 1), "extractors": {}}
     for name, per_frame in counts.items():

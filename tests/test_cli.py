@@ -158,3 +158,14 @@ def test_eval_prints_evo_figures_and_json() -> None:
     as_json = json.loads(run_cli("eval", str(est), str(ref), "--json", "--align", "sim3").stdout)
     assert as_json["align"] == "sim3" and as_json["matched_poses"] > 2000
     assert_clean_error(run_cli("eval", str(est), str(ref), "--align", "affine"), 2, "--align affine: choose one of")
+
+
+def test_small_failure_paths(make_log: Callable[..., Path], tmp_path: Path) -> None:
+    """A log with no sensor topic is a bad log (3); --plot-frame past the end says so (2); -v and --debug
+    work after the command too."""
+    no_sensor = make_log("imu-only.mcap", frames=0)
+    assert_clean_error(run_cli("run", str(no_sensor), "--out", str(tmp_path / "runs")), 3, "no primary sensor topic")
+    assert_clean_error(run_cli("features", str(SAMPLE), "--topic", "/scan", "--plot", str(tmp_path / "p.png"),
+                               "--plot-frame", "5000"), 2, "--plot-frame 5000", "has 20 frames")
+    verbose = run_cli("info", str(SAMPLE), "-v", "--debug")
+    assert verbose.returncode == 0, verbose.stderr

@@ -145,7 +145,7 @@ def choose_primary(topics: dict[str, TopicInfo], chosen: str | None) -> str:
             f"the log has several primary sensor topics: {', '.join(candidates)}; pick one with --topic TOPIC "
             "(or --set source.primary_topic=TOPIC)"
         )
-    raise BadConfigError(
+    raise BadLogError(  # nothing to choose: the log, not the arguments, is what cannot run
         "the log has no primary sensor topic (sensor_msgs PointCloud2, LaserScan or Image); its topics are: "
         + (", ".join(f"{t.topic} ({t.schema_name})" for t in topics.values()) or "none")
     )
