@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -475,12 +476,18 @@ def simulate(
 _GLOBAL_FLAGS = ("--debug", "--verbose", "-v")
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM (timeout, docker stop, Slurm) ends a run as Ctrl-C does: the frames done are written."""
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     """Entry point of the console script."""
     arguments = sys.argv[1:]
     debug = "--debug" in arguments
     # --debug and -v work wherever they are given (click reads them only before the command).
     flags = [a for a in arguments if a in _GLOBAL_FLAGS]
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         code = app(args=flags + [a for a in arguments if a not in _GLOBAL_FLAGS], standalone_mode=False,
                    prog_name="slamkit")  # click returns a typer.Exit's code here

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -169,3 +171,27 @@ def test_small_failure_paths(make_log: Callable[..., Path], tmp_path: Path) -> N
                                "--plot-frame", "5000"), 2, "--plot-frame 5000", "has 20 frames")
     verbose = run_cli("info", str(SAMPLE), "-v", "--debug")
     assert verbose.returncode == 0, verbose.stderr
+
+
+def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path) -> None:
+    """timeout, docker stop and Slurm send SIGTERM: the run writes the frames done and exits 130."""
+    import signal
+    import time
+
+    log = tmp_path / "city.mcap"
+    made = run_cli("simulate", "--world", "city", "--duration", "20", "--sensors", "lidar,imu,odometry",
+                   "--lidar-beams", "32", "--out", str(log))
+    assert made.returncode == 0, made.stderr
+    runs = tmp_path / "runs"
+    process = subprocess.Popen([sys.executable, "-m", "cli", "run", str(log), "--out", str(runs)], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(runs.glob("city-*/config.yaml")):
+        time.sleep(0.05)
+    time.sleep(1.0)  # some frames in
+    process.send_signal(signal.SIGTERM)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr
+    metrics = json.loads((runs / "latest" / "metrics.json").read_text())
+    assert metrics["interrupted"] == "interrupted by the user" and 0 < metrics["frames"] < 200
+    assert (runs / "latest" / "trajectory.tum").is_file()
