@@ -213,7 +213,7 @@ def run_log(
     console.print(f"run folder: {result.folder}", highlight=False)
     if result.interrupted:
         err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed")
-        raise typer.Exit(130 if result.interrupted.startswith("interrupted") else 1)
+        raise typer.Exit(result.exit_code)  # 130 interrupted; a stop by bad data 4, by a bad log 3
 
 
 def _print_lost_frames(robust: dict) -> None:

@@ -47,6 +47,7 @@ class RunResult:
     metrics: dict
     interrupted: str | None = None
     estimator: object | None = None  # the estimator itself, for callers that probe it further
+    exit_code: int = 0  # 0 complete, 130 interrupted, else the exit code of the error that stopped it
 
     @property
     def steps(self) -> list[OdometryStep]:
@@ -64,6 +65,7 @@ class _Streamed:
     steps: list[OdometryStep] = field(default_factory=list)
     scans: ScanStore | None = None
     interrupted: str | None = None
+    exit_code: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"odometry": 0.0, "features": 0.0, "estimator": 0.0})
     wall_s: float = 0.0
 
@@ -91,7 +93,7 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     _write(folder, record, config)
     if streamed.interrupted and not streamed.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", streamed.interrupted, folder, len(record.steps))
-    return RunResult(folder, record, record.metrics, streamed.interrupted, stages.estimator)
+    return RunResult(folder, record, record.metrics, streamed.interrupted, stages.estimator, streamed.exit_code)
 
 
 def _stream(stages: Stages, config: SlamkitConfig, truth: RunTruth, progress: Progress | None) -> _Streamed:
@@ -117,9 +119,9 @@ def _stream(stages: Stages, config: SlamkitConfig, truth: RunTruth, progress: Pr
                 _timed(out, "estimator", stages.estimator.step,
                        _estimator_input(frame, step, hide_ids(observations) if hidden else observations, stages))
     except KeyboardInterrupt:
-        out.interrupted = "interrupted by the user"
+        out.interrupted, out.exit_code = "interrupted by the user", 130
     except SlamkitError as exc:
-        out.interrupted = f"stopped by an error: {exc}"
+        out.interrupted, out.exit_code = f"stopped by an error: {exc}", exc.exit_code
     out.wall_s = time.perf_counter() - started
     return out
 

@@ -94,12 +94,12 @@ def test_bad_inputs_end_in_clear_errors(tmp_path: Path) -> None:
 
 
 def test_version_and_exit_codes_of_stopped_runs(tmp_path: Path) -> None:
-    """--version prints it; a run stopped by bad data exits 1 with its folder written (zero frames included)."""
+    """--version prints it; a run stopped by bad data exits 4 with its folder written (zero frames included)."""
     shown = run_cli("--version")
     assert shown.returncode == 0 and shown.stdout.startswith("slamkit ")
     stopped = run_cli("run", str(SAMPLE), "--topic", "/lidar/points", "--set", "odometry.min_range_m=90",
                       "--out", str(tmp_path / "runs"))
-    assert stopped.returncode == 1 and "stopped by an error" in stopped.stderr and "Traceback" not in stopped.stderr
+    assert stopped.returncode == 4 and "stopped by an error" in stopped.stderr and "Traceback" not in stopped.stderr
     assert (tmp_path / "runs" / "latest" / "metrics.json").is_file()
 
 
@@ -195,3 +195,13 @@ def test_sigterm_ends_a_run_like_ctrl_c(tmp_path: Path) -> None:
     metrics = json.loads((runs / "latest" / "metrics.json").read_text())
     assert metrics["interrupted"] == "interrupted by the user" and 0 < metrics["frames"] < 200
     assert (runs / "latest" / "trajectory.tum").is_file()
+
+
+def test_a_damaged_schema_record_is_a_bad_log(tmp_path: Path) -> None:
+    """A flipped byte in a schema name outside the chunks was a UnicodeDecodeError (internal error)."""
+    data = bytearray(SAMPLE.read_bytes())
+    data[data.rfind(b"sensor_msgs/msg/PointCloud2") + 3] = 0xFF
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    assert_clean_error(run_cli("info", str(damaged)), 3, "corrupt schema record at byte offset", "--skip-corrupt")
+    assert run_cli("info", str(damaged), "--skip-corrupt").returncode == 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class LaserMatcherConfig(BaseModel):
@@ -19,7 +19,7 @@ class LaserMatcherConfig(BaseModel):
     keyframe_angle_deg: float = Field(10.0, gt=0, description="Turn after which a scan becomes a keyframe")
     map_keyframes: int = Field(10, ge=1, description="Keyframes merged into the local map")
     map_resolution_m: float = Field(0.05, gt=0, description="Grid the local map is thinned to")
-    max_range_m: float = Field(40.0, gt=0, description="Returns farther than this are not matched")
+    max_range_m: float = Field(40.0, gt=0, allow_inf_nan=False, description="Returns farther than this are not matched")
 
 
 class RobustnessConfig(BaseModel):
@@ -58,8 +58,9 @@ class OdometryConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    min_range_m: float = Field(1.0, ge=0, description="Points closer to the sensor are dropped (the robot itself)")
-    max_range_m: float = Field(100.0, gt=0, description="Points farther from the sensor are dropped")
+    min_range_m: float = Field(1.0, ge=0, allow_inf_nan=False,
+                               description="Points closer to the sensor are dropped (the robot itself)")
+    max_range_m: float = Field(100.0, gt=0, allow_inf_nan=False, description="Points farther from the sensor are dropped")
     voxel_size_m: float | None = Field(None, gt=0, description="Map voxel size; None takes max_range / 100, as KISS-ICP does")
     max_points_per_voxel: int = Field(20, ge=1, description="Points kept per map voxel")
     deskew: bool = Field(True, description="Undistort each sweep with the predicted motion and the per-point times")
@@ -84,3 +85,10 @@ class OdometryConfig(BaseModel):
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")
     robustness: RobustnessConfig = Field(default_factory=RobustnessConfig, description="Lost frames, recovery, degeneracy")
     laser: LaserMatcherConfig = Field(default_factory=LaserMatcherConfig, description="2D laser scan matching")
+
+    @model_validator(mode="after")
+    def _ranges_leave_points(self) -> OdometryConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m}): "
+                             "no point would be left")
+        return self

@@ -185,12 +185,25 @@ class McapMessageStream:
                 if batch is not None:
                     yield batch
             elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE):
-                message = self._inner_record(opcode, memoryview(body), offset)
+                message = self._top_record(opcode, memoryview(body), offset)
                 if message is not None:
                     yield _Batch(None, [message])
             elif opcode == Opcode.STATISTICS:
                 self.statistics = Statistics.read(ReadDataStream(io.BytesIO(body)))
             offset = body_offset + length
+
+    def _top_record(self, opcode: int, body: memoryview, offset: int) -> LogMessage | None:
+        """A schema, channel or message record outside chunks; a damaged one is a clear error (or,
+        with ``skip_corrupt``, skipped and counted like a damaged chunk)."""
+        try:
+            return self._inner_record(opcode, body, offset)
+        except (ValueError, struct.error, UnicodeDecodeError) as exc:
+            what = {Opcode.SCHEMA: "schema", Opcode.CHANNEL: "channel"}.get(opcode, "message")
+            if not self.skip_corrupt:
+                raise BadLogError(f"{self.path}: corrupt {what} record at byte offset {offset}: {exc}; pass "
+                                  "--skip-corrupt to skip damaged records and read the rest") from exc
+            self.report.skipped_chunks.append((offset, f"{what} record: {exc}"))
+            return None
 
     def _ends_with_magic(self, f: io.BufferedReader, size: int) -> bool:
         here = f.tell()

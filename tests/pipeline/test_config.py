@@ -59,3 +59,13 @@ def test_output_formats_are_checked() -> None:
     assert load_config(None, ["output.formats=[tum, kitti]"]).output.formats == ["tum", "kitti"]
     with pytest.raises(BadConfigError, match=r"'output.formats.1': Input should be 'tum', 'kitti'"):
         load_config(None, ["output.formats=[tum, ply2]"])
+
+
+@pytest.mark.parametrize("overrides,message", [
+    (["odometry.min_range_m=200"], "must be below max_range_m"),
+    (["odometry.max_range_m=inf"], "'odometry.max_range_m': Input should be a finite number"),
+    (["odometry.laser.max_range_m=.nan"], "'odometry.laser.max_range_m': Input should be a finite number"),
+])
+def test_ranges_that_leave_no_point_are_config_errors(overrides: list[str], message: str) -> None:
+    with pytest.raises(BadConfigError, match=message):
+        load_config(None, overrides)
