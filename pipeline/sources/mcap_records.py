@@ -198,7 +198,7 @@ class McapMessageStream:
         try:
             return self._inner_record(opcode, body, offset)
         except (ValueError, struct.error, UnicodeDecodeError) as exc:
-            what = {Opcode.SCHEMA: "schema", Opcode.CHANNEL: "channel"}.get(opcode, "message")
+            what = "schema" if opcode == Opcode.SCHEMA else "channel" if opcode == Opcode.CHANNEL else "message"
             if not self.skip_corrupt:
                 raise BadLogError(f"{self.path}: corrupt {what} record at byte offset {offset}: {exc}; pass "
                                   "--skip-corrupt to skip damaged records and read the rest") from exc
