@@ -100,9 +100,11 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
     if "g2o" in formats:
         written.append(_write_graph(folder / "pose_graph.g2o", record, estimate))
     if "mcap" in formats:
-        written.append(write_results_mcap(folder / "results.mcap", estimate, truth, record.landmarks, cloud, grid))
+        # The truth where the estimate starts, so both begin together in Foxglove's map frame.
+        written.append(write_results_mcap(folder / "results.mcap", estimate, _truth_from_start(record), record.landmarks,
+                                          cloud, grid))
     if "plots" in formats:
-        written += _plots(folder, record, estimate, odometry, truth)
+        written += _plots(folder, record, estimate, odometry)
     return written
 
 
@@ -123,8 +125,15 @@ def _write_consistency(path: Path, nees: list[float], nis: list[float]) -> Path:
     return write_text(path, "\n".join(lines) + "\n")
 
 
-def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
-           truth: Trajectory | None) -> list[Path]:
+def _truth_from_start(record: RunRecord) -> Trajectory | None:
+    """The log's truth expressed from its first pose: the frame the estimate starts in."""
+    truth = record.ground_truth()
+    if truth is None:
+        return None
+    return Trajectory(truth.stamps_ns, invert_pose(truth.poses[0]) @ truth.poses, truth.frame_id)
+
+
+def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory) -> list[Path]:
     from pipeline.plots import plot_errors, plot_map  # matplotlib: imported when a run is written, not at start-up
 
     def xy(trajectory: Trajectory | None) -> np.ndarray | None:
@@ -132,8 +141,7 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
 
     # The estimate starts at the origin of the first frame; the truth is drawn from there too.
     origin = invert_pose(record.truth[0][1]) if record.truth else np.eye(4)
-    if truth is not None:
-        truth = Trajectory(truth.stamps_ns, origin @ truth.poses, truth.frame_id)
+    truth = _truth_from_start(record)
     lms = record.landmarks
     means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
     covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
