@@ -18,7 +18,6 @@ import gtsam
 import numpy as np
 
 from pipeline.errors import BadDataError, BadLogError, EstimationError
-from pipeline.outputs import atomic_write
 
 Method = Literal["lm", "gn", "isam2"]
 Kernel = Literal["none", "huber", "tukey"]
@@ -168,7 +167,10 @@ def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path
             lines.append(_g2o_line("VERTEX_SE2", [key], [pose2.x(), pose2.y(), pose2.theta()]))
     for index in range(graph.size() - 1):  # the last factor is the gauge prior: ours, not the file's
         lines.append(_edge_line(graph.at(index), pose_graph.is3d, path))
-    return atomic_write(path, lambda f: f.write("\n".join(lines) + "\n"))
+    temporary = path.with_name(f".{path.name}.tmp")  # complete or absent: written aside, then renamed
+    temporary.write_text("\n".join(lines) + "\n")
+    temporary.replace(path)
+    return path
 
 
 def _edge_line(factor: Any, is3d: bool, path: Path) -> str:
