@@ -47,7 +47,8 @@ FIGURES = [
 ]
 
 
-def _lookup(metrics: dict[str, Any], dotted: str) -> Any:
+def lookup(metrics: dict[str, Any], dotted: str) -> Any:
+    """The value at a dotted key of nested metrics (``accuracy.ape.rmse_m``), or None."""
     value: Any = metrics
     for part in dotted.split("."):
         if not isinstance(value, dict) or part not in value:
@@ -60,7 +61,7 @@ def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     """(label, formatted value) for every figure the run has."""
     rows = []
     for key, label, fmt in FIGURES:
-        value = _lookup(metrics, key)
+        value = lookup(metrics, key)
         if value is not None:
             rows.append((label, fmt.format(int(value) if fmt == "{:d}" else value)))
     return rows

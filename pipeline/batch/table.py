@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.outputs import write_text
+from pipeline.report import lookup
 
 # (column, where in metrics.json, format in batch.md)
 _FIGURES = [
@@ -26,14 +27,6 @@ _FIGURES = [
 COLUMNS = ["run", "log", "backend", "changed", "status", *[c for c, _, _ in _FIGURES]]
 
 
-def _lookup(data: dict[str, Any], dotted: str) -> Any:
-    for part in dotted.split("."):
-        if not isinstance(data, dict) or part not in data:
-            return None
-        data = data[part]
-    return data
-
-
 def rows(index: list[dict[str, Any]], batch: Path) -> list[dict[str, Any]]:
     """A row per run of the batch index (``runs.json``), its figures from the run's own folder."""
     table = []
@@ -44,7 +37,7 @@ def rows(index: list[dict[str, Any]], batch: Path) -> list[dict[str, Any]]:
         changed = "; ".join(f"{k}={v}" for k, v in run["changed"].items() if k != "backend")
         row: dict[str, Any] = {"run": run["name"], "log": Path(run["log"]).name, "backend": run["backend"],
                                "changed": changed, "status": outcome["status"]}
-        row.update({column: _lookup(metrics, key) for column, key, _ in _FIGURES})
+        row.update({column: lookup(metrics, key) for column, key, _ in _FIGURES})
         if outcome.get("truth_ate_m") is not None:  # the plan's reference, for a log without truth of its own
             row["ate_m"] = outcome["truth_ate_m"]
         table.append(row)

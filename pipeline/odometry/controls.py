@@ -11,11 +11,10 @@ from pipeline.types import LandmarkFrame, OdometryStep
 class ControlIntegrator:
     """Dead reckoning by the log's own controls."""
 
-    last_points_base = None
-    sensor_origin_base = np.zeros(3)
-
     def __init__(self, config: object = None) -> None:
         self.T = np.eye(4)
+        self.last_points_base: np.ndarray | None = None  # a landmark log has no points
+        self.sensor_origin_base = np.zeros(3)
 
     def step(self, frame: LandmarkFrame) -> OdometryStep:
         self.T = self.T @ frame.control.T_delta
