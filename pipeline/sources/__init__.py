@@ -21,7 +21,7 @@ def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSo
     log, or MCAP."""
     path = Path(path)
     if is_carmen(path):
-        return CarmenSource(path)
+        return CarmenSource(path, config.carmen_stamp)
     if is_landmark_log(path):
         return LandmarkLogSource(path)
     return McapSource(path, config)

@@ -16,7 +16,7 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Literal
 
 import numpy as np
 
@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 CARMEN_SUFFIXES = (".clf", ".log", ".carmen")
 _MAX_VALID_RANGE_M = 80.0  # SICK scanners in these logs write 81.83 for "no return"
+_KNOWN_BEAM_COUNTS = (180, 181, 360, 361)  # SICK scanners over 180 degrees at 1 or 0.5 degree
 _REORDER_LINES = 64  # FLASER lines are held this many deep to put them in time order
 
 
@@ -53,13 +54,15 @@ class CarmenStats:
     frames: int = 0
     malformed_lines: list[int] = field(default_factory=list)
     out_of_order_skipped: int = 0
+    unusual_beam_counts: list[int] = field(default_factory=list)
 
 
 class CarmenSource:
     """SensorFrames of a CARMEN log; ``odometry_poses`` lists (stamp_ns, x, y, theta) as read."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, stamp: Literal["ipc", "logger"] = "ipc") -> None:
         self.path = Path(path)
+        self._stamp_field = 8 if stamp == "ipc" else 10  # after the ranges: x y theta odom_x odom_y odom_theta ipc host logger
         if not self.path.exists():
             raise BadLogError(f"{self.path}: no such file; check the path")
         if self.path.is_dir():
@@ -111,13 +114,18 @@ class CarmenSource:
             n = int(fields[1])
             ranges = np.array(fields[2 : 2 + n], dtype=np.float32)
             x, y, theta = (float(v) for v in fields[2 + n : 5 + n])
-            stamp_ns = int(round(float(fields[10 + n]) * 1e9))  # the logger timestamp
+            stamp_ns = int(round(float(fields[self._stamp_field + n]) * 1e9))
         except (IndexError, ValueError):
             self.stats.malformed_lines.append(number)
             return None
         if len(ranges) != n:
             self.stats.malformed_lines.append(number)
             return None
+        if n not in _KNOWN_BEAM_COUNTS and n not in self.stats.unusual_beam_counts:
+            self.stats.unusual_beam_counts.append(n)
+            log.warning("%s, line %d: a FLASER of %d beams; CARMEN does not record the field of view, so the beams are "
+                        "taken to span 180 degrees from -90 (as the SICK scanners of 180, 181, 360 and 361 beams do)",
+                        self.path, number, n)
         increment = np.pi / (n - n % 2)  # 180 or 181 beams: 1 degree; 360 or 361: half a degree
         scan = LaserScan(stamp_ns, "laser", -np.pi / 2, increment, 0.01, _MAX_VALID_RANGE_M, ranges)
         odometry = WheelOdometry(stamp_ns, "odom", "base_link", planar_pose(x, y, theta), np.zeros(3), np.zeros(3),
@@ -125,10 +133,33 @@ class CarmenSource:
         return scan, odometry
 
 
-def read_corrected_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_corrected_poses(path: str | Path, stamp: Literal["ipc", "logger"] = "ipc") -> tuple[np.ndarray, np.ndarray]:
     """Stamps (ns) and planar poses (x, y, theta) of every FLASER line of a (corrected) CARMEN log."""
     stamps, poses = [], []
-    for frame in CarmenSource(path):
+    for frame in CarmenSource(path, stamp):
         stamps.append(frame.stamp_ns)
         poses.append(planar_from_pose(frame.wheel_odometry[0].T_odom_base))
     return np.array(stamps, dtype=np.int64), np.array(poses)
+
+
+def corrected_reference(raw: str | Path, corrected: str | Path, stamp: Literal["ipc", "logger"] = "ipc",
+                        window_s: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Reference poses for a raw log from its SLAM-corrected version: each corrected scan is matched
+    to the raw scan within ``window_s`` of its (logger) stamp whose ranges are the same, so bursts
+    of scans logged within a millisecond of each other are told apart; returns the raw scans'
+    stamps (``stamp``) and the corrected poses of the scans matched exactly."""
+    raw_logger, raw_chosen, raw_ranges = [], [], []
+    for logged, chosen in zip(CarmenSource(raw, "logger"), CarmenSource(raw, stamp)):
+        raw_logger.append(logged.stamp_ns)
+        raw_chosen.append(chosen.stamp_ns)
+        raw_ranges.append(logged.data.ranges)
+    logger = np.array(raw_logger)
+    stamps, poses = [], []
+    for frame in CarmenSource(corrected, "logger"):
+        lo, hi = np.searchsorted(logger, [frame.stamp_ns - window_s * 1e9, frame.stamp_ns + window_s * 1e9])
+        for i in range(lo, hi):
+            if len(raw_ranges[i]) == len(frame.data.ranges) and np.allclose(raw_ranges[i], frame.data.ranges, atol=0.006):
+                stamps.append(raw_chosen[i])
+                poses.append(planar_from_pose(frame.wheel_odometry[0].T_odom_base))
+                break
+    return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3)

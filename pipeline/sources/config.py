@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -30,6 +32,9 @@ class SourceConfig(BaseModel):
     stereo_right_topic: str | None = Field(
         None, description="Right image of a rectified stereo pair whose left image is the primary; found beside it "
         "(.../left/... -> .../right/...) when not given")
+    carmen_stamp: Literal["ipc", "logger"] = Field(
+        "ipc", description="Which time stamps a CARMEN scan: ipc (the sensor's, as the Freiburg .relations files use) or "
+        "logger (seconds since logging began, as the SLAM-corrected logs use)")
     base_frame: str = Field("base_link", description="Robot body frame the sensor extrinsics are given in")
     skip_corrupt: bool = Field(False, description="Skip corrupt chunks and undecodable messages (counted) instead of stopping")
     validate_crcs: bool = Field(True, description="Check each chunk's CRC while reading")

@@ -30,8 +30,11 @@ class TrueLandmarks:
 
 
 def read_true_landmarks(path: str | Path) -> TrueLandmarks | None:
-    """The log's true landmarks, or None when it has none (a real recording)."""
+    """The log's true landmarks, or None when it has none (a real recording, or a log that is not
+    MCAP: only the simulator attaches them)."""
     path = Path(path)
+    if path.suffix.lower() != ".mcap":
+        return None
     try:
         with open(path, "rb") as stream:
             for attachment in make_reader(stream).iter_attachments():
