@@ -338,23 +338,34 @@ def export_run(
 @app.command("eval")
 def evaluate_trajectory(
     estimate: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM or KITTI)")],
-    reference: Annotated[Path, typer.Argument(help="Reference trajectory (TUM or KITTI)")],
+    reference: Annotated[Path | None, typer.Argument(help="Reference trajectory (TUM or KITTI); omit with --relations")] = None,
+    relations: Annotated[Path | None, typer.Option("--relations", help="Score against a Kümmerle et al. 2009 .relations "
+                                                   "file instead of a reference trajectory")] = None,
     file_format: Annotated[str, typer.Option("--format", help="auto, tum or kitti")] = "auto",
     align: Annotated[str, typer.Option("--align", help="se3, sim3, origin or none")] = "se3",
-    max_diff: Annotated[float, typer.Option("--max-diff", help="Largest timestamp difference to pair poses (s)")] = 0.01,
+    max_diff: Annotated[float | None, typer.Option("--max-diff", help="Largest timestamp difference to pair poses (s; "
+                                                   "default 0.01, or 0.001 to the stamps of relations)")] = None,
     rpe_delta: Annotated[float, typer.Option("--delta", help="RPE step")] = 1.0,
     rpe_unit: Annotated[str, typer.Option("--delta-unit", help="RPE step unit: frames, m or s")] = "frames",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON")] = False,
 ) -> None:
-    """APE and RPE (evo's metrics) and the KITTI devkit drift of an estimate against a reference."""
+    """APE and RPE (evo's metrics) and the KITTI devkit drift of an estimate against a reference, or
+    the relation metric against a .relations file."""
     from pipeline.evaluation import EvaluationOptions, evaluate
+
+    if relations is not None:
+        _print_relation_errors(estimate, relations, 0.001 if max_diff is None else max_diff, as_json)
+        return
+    if reference is None:
+        raise BadConfigError("slamkit eval ESTIMATE REFERENCE, or slamkit eval ESTIMATE --relations FILE.relations")
 
     choices = {"--format": (file_format, ("auto", "tum", "kitti")), "--align": (align, ("se3", "sim3", "origin", "none")),
                "--delta-unit": (rpe_unit, ("frames", "m", "s"))}
     for flag, (value, allowed) in choices.items():
         if value not in allowed:
             raise BadConfigError(f"{flag} {value}: choose one of {', '.join(allowed)}")
-    result = evaluate(estimate, reference, EvaluationOptions(file_format, align, max_diff, rpe_delta, rpe_unit))
+    options = EvaluationOptions(file_format, align, 0.01 if max_diff is None else max_diff, rpe_delta, rpe_unit)
+    result = evaluate(estimate, reference, options)
     if as_json:
         console.print_json(json.dumps(result))
         return
@@ -371,6 +382,27 @@ def evaluate_trajectory(
     if kitti["segments"]:
         console.print(f"KITTI drift: {kitti['drift_percent']:.3f}% translation, {kitti['rotation_deg_per_m']:.5f} deg/m "
                       f"rotation over {kitti['segments']} segments of 100-800 m", highlight=False)
+
+
+def _print_relation_errors(estimate: Path, relations_file: Path, max_diff: float, as_json: bool) -> None:
+    """The relation metric of ``estimate`` against ``relations_file``, as a table or JSON."""
+    from pipeline.relations import read_relations, trajectory_relation_errors
+
+    result = trajectory_relation_errors(estimate, read_relations(relations_file), max_difference_s=max_diff)
+    if as_json:
+        console.print_json(json.dumps(result))
+        return
+    table = Table(show_edge=False, title=f"{estimate.name} against {relations_file.name}: {result['relations']} relations"
+                  + (f" ({result['unmatched']} without both poses within {max_diff} s)" if result["unmatched"] else ""))
+    for column in ("error", "mean", "std", "max"):
+        table.add_column(column, justify="left" if column == "error" else "right")
+    table.add_row("translational (m)", *(f"{result[f'translation_{k}_m']:.4f}" for k in ("mean", "std", "max")))
+    table.add_row("rotational (deg)", *(f"{result[f'rotation_{k}_deg']:.4f}" for k in ("mean", "std", "max")))
+    table.add_row("squared translational (m²)", f"{result['translation_squared_mean_m2']:.5f}",
+                  f"{result['translation_squared_std_m2']:.5f}", "")
+    table.add_row("squared rotational (deg²)", f"{result['rotation_squared_mean_deg2']:.4f}",
+                  f"{result['rotation_squared_std_deg2']:.4f}", "")
+    console.print(table)
 
 
 @app.command("batch")

@@ -163,7 +163,7 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
                             np.array(stamps, dtype=np.float64) / 1e9)
 
 
-def _read(path: Path, file_format: str) -> Any:
+def read_trajectory(path: Path, file_format: str = "auto") -> Any:
     """An evo trajectory (TUM or an MCAP topic, timed) or path (KITTI, untimed), with clear errors.
 
     An MCAP topic is named ``log.mcap:/topic``.
@@ -202,7 +202,7 @@ def evaluate(estimate: str | Path, reference: str | Path, options: EvaluationOpt
     from evo.core.units import Unit
 
     options = options or EvaluationOptions()
-    est, ref = _read(Path(estimate), options.file_format), _read(Path(reference), options.file_format)
+    est, ref = read_trajectory(Path(estimate), options.file_format), read_trajectory(Path(reference), options.file_format)
     if isinstance(est, PoseTrajectory3D) and isinstance(ref, PoseTrajectory3D):
         try:
             ref, est = sync.associate_trajectories(ref, est, max_diff=options.max_difference_s)
