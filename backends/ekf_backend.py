@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.special import expit
 
 from backends import association as assoc
 from backends import bearing, odometry_bias, point_landmark
@@ -335,7 +336,7 @@ class EkfSlamBackend:
             table.append({
                 "id": record.key, "log_id": record.log_id, "x": float(mean[0]), "y": float(mean[1]),
                 "cov_xx": float(cov[0, 0]), "cov_xy": float(cov[0, 1]), "cov_yy": float(cov[1, 1]),
-                "sightings": record.sightings, "existence": float(1.0 / (1.0 + np.exp(-record.existence))),
+                "sightings": record.sightings, "existence": float(expit(record.existence)),
                 "confirmed": record.sightings >= self.config.min_sightings or self.known,
                 "signature": record.signature,
             })

@@ -35,6 +35,21 @@ def planar_from_pose(T: np.ndarray) -> np.ndarray:
     return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
 
 
+def planar_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The planar poses ``b`` (x, y, theta) expressed in the frames of ``a``: a^-1 (+) b, for one
+    pose (3,) or many (N, 3)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack((c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])), axis=-1)
+
+
+def planar_transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N, 2) of the frame at planar ``pose`` in the frame the pose is given in."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
+
+
 _PLANAR_ROWS, _PLANAR_COLUMNS = np.array([[0], [1], [5]]), np.array([0, 1, 5])  # x, y, yaw of (x y z roll pitch yaw)
 
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.special import expit
 
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.scan_store import ScanStore
@@ -34,7 +35,8 @@ class OccupancyGrid:
     origin_xy: np.ndarray
 
     def probabilities(self) -> np.ndarray:
-        return 1.0 / (1.0 + np.exp(-self.log_odds))
+        """Each cell's occupancy probability (the logistic of its log-odds, without overflow)."""
+        return expit(self.log_odds)
 
     def trinary(self) -> np.ndarray:
         """map_server's pixel values, top row first (the image's first row is the largest y)."""

@@ -10,41 +10,31 @@ map and line normals from each map point's neighbours.
 
 from __future__ import annotations
 
+import logging
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from pipeline.geometry import wrap_angle
 from pipeline.errors import BadDataError
-from pipeline.geometry import planar_from_pose, planar_pose
+from pipeline.geometry import planar_between, planar_from_pose, planar_pose, planar_transform, wrap_angle
+from pipeline.motion_models import compose_motion
 from pipeline.odometry.config import LaserMatcherConfig
 from pipeline.types import LaserScan, OdometryStep, SensorFrame
 
 _PLANAR_LOCKED_VARIANCE = 1e-8  # z, roll, pitch of planar odometry: known, not estimated
+_MIN_MATCHED_POINTS = 10  # a scan with fewer valid returns is not matched
+_UNMATCHED_SIGMA = (0.1, 0.1, 0.05)  # x, y (m), theta (rad): an unmatched scan's step, from the prediction alone
+log = logging.getLogger(__name__)
 
 
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2]))])
+class LineMap:
+    """Points in one frame, thinned to a grid, with the line normal and planarity at each (from its
+    neighbours): what ``match_to_lines`` registers a scan against. ``keyframes`` bounds how many
+    added clouds it keeps (the oldest drop out)."""
 
-
-def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The pose of b in a's frame."""
-    c, s = np.cos(a[2]), np.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(b[2] - a[2]))])
-
-
-def _transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    return points @ np.array([[c, s], [-s, c]]) + pose[:2]
-
-
-class _LocalMap:
-    """Points of the last keyframes in the odometry frame, thinned to a grid, with line normals."""
-
-    def __init__(self, keyframes: int, resolution: float) -> None:
+    def __init__(self, resolution: float, keyframes: int | None = None) -> None:
         self._clouds: deque[np.ndarray] = deque(maxlen=keyframes)
         self._resolution = resolution
         self.points = np.zeros((0, 2))
@@ -52,8 +42,8 @@ class _LocalMap:
         self.planarity = np.zeros(0)
         self.tree: cKDTree | None = None
 
-    def add(self, points_odom: np.ndarray) -> None:
-        self._clouds.append(points_odom)
+    def add(self, points: np.ndarray) -> None:
+        self._clouds.append(points)
         merged = np.vstack(self._clouds)
         _, keep = np.unique(np.floor(merged / self._resolution).astype(np.int64), axis=0, return_index=True)
         self.points = merged[np.sort(keep)]
@@ -66,18 +56,65 @@ class _LocalMap:
         self.planarity = eigenvalues[:, 0] / np.maximum(eigenvalues[:, 1], 1e-12)
 
 
+@dataclass(frozen=True)
+class LineMatch:
+    """A registration's pose, its 3x3 covariance (sigma^2 H^-1 of the point-to-line residuals), the
+    share of the scan's points that found a line within the Huber width, and their RMS residual."""
+
+    pose: np.ndarray
+    covariance: np.ndarray
+    inlier_share: float
+    rms_m: float
+
+
+def match_to_lines(points: np.ndarray, line_map: LineMap, guess: np.ndarray, config: LaserMatcherConfig) -> LineMatch:
+    """Gauss-Newton point-to-line ICP of ``points`` (N, 2) against ``line_map`` from the planar
+    pose ``guess``, coarse to fine in the correspondence distance, with a Huber kernel."""
+    pose = guess.copy()
+    tree, normals, targets = line_map.tree, line_map.normals, line_map.points
+    assert tree is not None  # registering needs a map: the first scan makes one
+    distance = config.max_correspondence_m
+    H = np.eye(3)
+    residuals = np.zeros(1)
+    for iteration in range(config.max_iterations):
+        moved = planar_transform(pose, points)
+        found, index = tree.query(moved, distance_upper_bound=distance)
+        valid = np.isfinite(found) & (line_map.planarity[np.minimum(index, len(targets) - 1)] < 0.1)
+        if np.count_nonzero(valid) < 10:
+            break
+        n, q, p, m = normals[index[valid]], targets[index[valid]], points[valid], moved[valid]
+        residuals = np.einsum("ij,ij->i", n, m - q)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        d_theta = np.column_stack((-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]))
+        J = np.column_stack((n, np.einsum("ij,ij->i", n, d_theta)))
+        weights = np.minimum(1.0, config.huber_m / np.maximum(np.abs(residuals), 1e-12))
+        H = J.T @ (J * weights[:, None])
+        step = -np.linalg.solve(H + 1e-9 * np.eye(3), J.T @ (weights * residuals))
+        pose = np.array([pose[0] + step[0], pose[1] + step[1], float(wrap_angle(pose[2] + step[2]))])
+        if np.abs(step[:2]).max() < 1e-4 and abs(step[2]) < 1e-5:
+            if distance > 2 * config.huber_m and iteration < config.max_iterations - 1:
+                distance = max(distance / 2, 2 * config.huber_m)  # coarse to fine
+                continue
+            break
+    sigma2 = float(np.mean(residuals**2)) if residuals.size > 3 else 0.01
+    inliers = np.abs(residuals) <= config.huber_m
+    return LineMatch(pose, sigma2 * np.linalg.inv(H + 1e-9 * np.eye(3)), float(inliers.sum()) / max(len(points), 1),
+                     float(np.sqrt(np.mean(residuals[inliers] ** 2))) if inliers.any() else float("inf"))
+
+
 class LaserOdometry:
     """Odometry of one planar scanner: ``step(frame)`` registers the scan and returns an OdometryStep."""
 
     def __init__(self, config: LaserMatcherConfig) -> None:
         self.config = config
-        self._map = _LocalMap(config.map_keyframes, config.map_resolution_m)
+        self._map = LineMap(config.map_resolution_m, config.map_keyframes)
         self._pose = np.zeros(3)
         self._last_keyframe: np.ndarray | None = None
         self._last_odometry: np.ndarray | None = None
         self._last_delta = np.zeros(3)
         self._last_stamp: int | None = None
         self._index = 0
+        self.unmatched_scans = 0
         self.last_points_base: np.ndarray | None = None  # the last scan, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
 
@@ -86,15 +123,15 @@ class LaserOdometry:
         return self.last_points_base
 
     def metrics(self) -> dict:
-        """The 2D matcher reports no figures of its own."""
-        return {}
+        """How many scans had too few returns to match."""
+        return {"unmatched_scans": self.unmatched_scans}
 
     def _prediction(self, frame: SensorFrame) -> tuple[np.ndarray, str]:
         if frame.wheel_odometry:
             odometry = planar_from_pose(frame.wheel_odometry[-1].T_odom_base)
             previous, self._last_odometry = self._last_odometry, odometry
             if previous is not None:
-                return _between(previous, odometry), "wheel_odometry"
+                return planar_between(previous, odometry), "wheel_odometry"
         return self._last_delta, "constant_velocity"
 
     def step(self, frame: SensorFrame) -> OdometryStep:
@@ -116,19 +153,25 @@ class LaserOdometry:
                 points = self._deskew(points, beam_times, np.array([*odom.twist_linear[:2], odom.twist_angular[2]]), 1.0)
         self._last_stamp = frame.stamp_ns
         previous = self._pose
-        if self._index == 0 or len(points) < 10:
-            pose, covariance = _compose(previous, delta), np.diag([0.1, 0.1, 0.05]) ** 2
-            if self._index == 0:
-                pose = np.zeros(3)
+        if self._index == 0:  # the odometry frame's origin: known exactly
+            pose, covariance = np.zeros(3), np.zeros((3, 3))
+        elif len(points) < _MIN_MATCHED_POINTS:  # nothing to match: the prediction, with a wide covariance
+            pose, covariance = compose_motion(previous, delta), np.diag(_UNMATCHED_SIGMA) ** 2
+            self.unmatched_scans += 1
+            if self.unmatched_scans == 1:
+                log.warning("frame %d: %d valid returns (of %d beams) are too few to match; its pose is the %s prediction "
+                            "(counted in metrics.json as odometry.unmatched_scans)", frame.index, len(points),
+                            len(scan.ranges), guess)
         else:
-            pose, covariance = self._register(points, _compose(previous, delta))
-        self._last_delta = _between(previous, pose)
+            match = match_to_lines(points, self._map, compose_motion(previous, delta), self.config)
+            pose, covariance = match.pose, match.covariance * self.config.covariance_scale
+        self._last_delta = planar_between(previous, pose)
         self._pose = pose
         moved = self._last_keyframe is None or (
-            np.hypot(*_between(self._last_keyframe, pose)[:2]) > self.config.keyframe_distance_m
+            np.hypot(*planar_between(self._last_keyframe, pose)[:2]) > self.config.keyframe_distance_m
             or abs(wrap_angle(pose[2] - self._last_keyframe[2])) > np.deg2rad(self.config.keyframe_angle_deg))
-        if moved and len(points) >= 10:
-            self._map.add(_transform(pose, points))
+        if moved and len(points) >= _MIN_MATCHED_POINTS:
+            self._map.add(planar_transform(pose, points))
             self._last_keyframe = pose
         cov6 = np.diag([0.0, 0.0, _PLANAR_LOCKED_VARIANCE, _PLANAR_LOCKED_VARIANCE, _PLANAR_LOCKED_VARIANCE, 0.0])
         cov6[np.ix_([0, 1, 5], [0, 1, 5])] = covariance
@@ -149,34 +192,3 @@ class LaserOdometry:
         c, s = np.cos(theta), np.sin(theta)
         x, y = points[:, 0], points[:, 1]
         return np.column_stack((c * x - s * y + fraction * delta[0], s * x + c * y + fraction * delta[1]))
-
-    def _register(self, points: np.ndarray, guess: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton point-to-line ICP from ``guess``; the pose and its 3x3 covariance."""
-        pose = guess.copy()
-        tree, normals, targets = self._map.tree, self._map.normals, self._map.points
-        assert tree is not None  # registering needs a map: the first scan makes one
-        distance = self.config.max_correspondence_m
-        H = np.eye(3)
-        residuals = np.zeros(1)
-        for iteration in range(self.config.max_iterations):
-            moved = _transform(pose, points)
-            found, index = tree.query(moved, distance_upper_bound=distance)
-            valid = np.isfinite(found) & (self._map.planarity[np.minimum(index, len(targets) - 1)] < 0.1)
-            if np.count_nonzero(valid) < 10:
-                break
-            n, q, p, m = normals[index[valid]], targets[index[valid]], points[valid], moved[valid]
-            residuals = np.einsum("ij,ij->i", n, m - q)
-            c, s = np.cos(pose[2]), np.sin(pose[2])
-            d_theta = np.column_stack((-s * p[:, 0] - c * p[:, 1], c * p[:, 0] - s * p[:, 1]))
-            J = np.column_stack((n, np.einsum("ij,ij->i", n, d_theta)))
-            weights = np.minimum(1.0, self.config.huber_m / np.maximum(np.abs(residuals), 1e-12))
-            H = J.T @ (J * weights[:, None])
-            step = -np.linalg.solve(H + 1e-9 * np.eye(3), J.T @ (weights * residuals))
-            pose = np.array([pose[0] + step[0], pose[1] + step[1], float(wrap_angle(pose[2] + step[2]))])
-            if np.abs(step[:2]).max() < 1e-4 and abs(step[2]) < 1e-5:
-                if distance > 2 * self.config.huber_m and iteration < self.config.max_iterations - 1:
-                    distance = max(distance / 2, 2 * self.config.huber_m)  # coarse to fine
-                    continue
-                break
-        sigma2 = float(np.mean(residuals**2)) if residuals.size > 3 else 0.01
-        return pose, sigma2 * np.linalg.inv(H + 1e-9 * np.eye(3))

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import SlamkitConfig
+from pipeline.config import SlamkitConfig, load_config
 from pipeline.evaluation import aligned_ate_rmse, associate
 from pipeline.odometry.config import LaserMatcherConfig
 from pipeline.odometry.laser import LaserOdometry
@@ -31,9 +31,10 @@ def test_carmen_lines_are_read_in_time_order(tmp_path: Path) -> None:
              "FLASER 180 1.0 2.0\n", flaser([81.83] * 181, 0.3, 0, 0.1, 0.3)]
     path.write_bytes(bz2.compress("".join(lines).encode()))
     assert is_carmen(path) and not is_carmen(tmp_path / "x.mcap")
-    source = CarmenSource(path)
+    source = CarmenSource(path, stamp="logger")
     frames = list(source)
     assert [f.stamp_ns for f in frames] == [0, 100_000_000, 200_000_000, 300_000_000]
+    assert [f.stamp_ns for f in CarmenSource(path)][0] == 1000 * 10**9  # the ipc timestamp by default
     assert frames[1].data.ranges[0] == pytest.approx(1.5)
     assert frames[0].data.angle_min == pytest.approx(-np.pi / 2)
     assert frames[0].data.angle_increment == pytest.approx(np.pi / 180)
@@ -58,10 +59,10 @@ def test_simulated_corridor_laser_drift(tmp_path: Path) -> None:
 @pytest.mark.realdata
 def test_intel_lab_scan_matching_beats_wheel_odometry() -> None:
     raw = shared_file("laser-2d/intel.clf.bz2")
-    reference_stamps, reference = read_corrected_poses(shared_file("laser-2d/intel-corrected.log.gz"))
+    reference_stamps, reference = read_corrected_poses(shared_file("laser-2d/intel-corrected.log.gz"), "logger")
     odometry = LaserOdometry(LaserMatcherConfig())
     stamps, matched, wheel = [], [], []
-    for frame in CarmenSource(raw):
+    for frame in CarmenSource(raw, stamp="logger"):  # the corrected log is stamped with the raw log's logger time
         step = odometry.step(frame)
         stamps.append(step.stamp_ns)
         matched.append(step.T_odom_base[:2, 3])
@@ -73,3 +74,23 @@ def test_intel_lab_scan_matching_beats_wheel_odometry() -> None:
     wheel_ate = aligned_ate_rmse(np.array(wheel)[ours], reference[theirs, :2])
     print(f"Intel lab ATE against the corrected log: scan matching {scan_ate:.3f} m, wheel odometry {wheel_ate:.3f} m")
     assert scan_ate < 1.0 and scan_ate < wheel_ate / 10  # measured 0.56 m and 24.0 m
+
+
+def test_unusual_scans_run_with_warnings_not_errors(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A laser of 1,080 beams and one of 90, and a scan with every range invalid, in CARMEN logs
+    through both estimators: the runs complete, the empty scan rides on its prediction (counted)."""
+    from tests.features.test_scan2d import ray_cast
+
+    for beams in (1080, 90):
+        angles = -np.pi / 2 + np.arange(beams) * np.pi / beams
+        lines = [flaser(list(ray_cast(angles)), 0.0, 0.0, 0.0, 0.2 * k) for k in range(20)]
+        lines[7] = flaser([81.83] * beams, 0.0, 0.0, 0.0, 1.4)  # no return at all
+        log = tmp_path / f"room{beams}.clf"
+        log.write_text("".join(lines))
+        for backend in ("ekf", "graph"):
+            with caplog.at_level("WARNING"):
+                result = run(log, load_config(None, [], backend=backend), tmp_path / "runs")
+            assert result.exit_code == 0 and result.metrics["frames"] == 20
+            assert result.metrics["odometry"]["unmatched_scans"] == 1
+            assert f"a FLASER of {beams} beams" in caplog.text and "too few to match" in caplog.text
+            caplog.clear()
