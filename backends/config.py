@@ -58,6 +58,45 @@ class LoopClosureConfig(BaseModel):
     kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
 
 
+class ScanGraphConfig(BaseModel):
+    """The pose graph of 2D laser logs (``--backend graph``): nodes, submaps, and the correlative
+    search that matches each node's scan against them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    node_distance_m: float = Field(0.3, gt=0, description="Travel after which a scan becomes a graph node")
+    node_angle_deg: float = Field(10.0, gt=0, description="Turn after which a scan becomes a graph node")
+    submap_nodes: int = Field(25, ge=2, description="Nodes whose scans make one submap")
+    resolution_m: float = Field(0.05, gt=0, description="Cell size of the submaps' likelihood fields")
+    likelihood_sigma_m: float = Field(0.05, gt=0, description="Standard deviation of a return about the map's surfaces")
+    block_cells: int = Field(8, ge=2, description="Branch and bound: offsets bounded together per axis")
+    scan_voxel_m: float = Field(0.1, gt=0, description="A node's scan is thinned to this grid before it is matched")
+    search_radius_m: float = Field(10.0, gt=0, description="Submaps whose nodes' centre lies this near the node's estimate "
+        "are matched")
+    max_loop_submaps: int = Field(2, ge=0, description="Older submaps (loop closures) matched per node at most, nearest first")
+    linear_window_m: float = Field(0.5, gt=0, description="Search window (half width) around the estimate, before drift")
+    angular_window_deg: float = Field(8.0, gt=0, description="Heading search window (half width), before drift")
+    drift_fraction: float = Field(0.05, ge=0, description="The linear window grows by this fraction of the path travelled "
+        "since the submap")
+    heading_drift_deg_per_m: float = Field(1.0, ge=0, description="The heading window grows by this per metre of that path "
+        "(turning on the spot drifts the heading too, without travel)")
+    max_linear_window_m: float = Field(3.0, gt=0, description="Widest linear window")
+    max_angular_window_deg: float = Field(30.0, gt=0, description="Widest heading window")
+    min_score: float = Field(0.55, gt=0, lt=1, description="Lowest mean likelihood of a match against a submap")
+    min_loop_score: float = Field(0.6, gt=0, lt=1, description="Lowest mean likelihood of a loop closure (an older submap)")
+    min_inlier_share: float = Field(0.5, gt=0, le=1, description="Fewest of the scan's points ICP refinement must fit")
+    max_refinement_cells: float = Field(2.0, gt=0, description="Geometric check: ICP may move the correlative pose at most "
+        "this many cells (and this many heading steps)")
+    constraint_sigma: tuple[float, float] = Field(
+        (0.02, 0.5), description="Standard deviations added to every match's covariance: metres, degrees (what the fit's own "
+        "covariance does not see: the submap's blur and its own drift)")
+    control_sigma: tuple[float, float] = Field(
+        (0.01, 0.2), description="Standard deviations added per metre travelled to the odometry between nodes: metres, degrees")
+    kernel: Literal["cauchy", "huber", "none"] = Field("cauchy", description="Robust kernel on match factors, so a false "
+        "match does not wreck the map")
+    kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
+
+
 class EkfConfig(BaseModel):
     """EKF-SLAM and EKF localization (``--backend ekf``, ``--set backend.KEY=VALUE``)."""
 
@@ -124,12 +163,14 @@ class EkfConfig(BaseModel):
 
 
 class GraphConfig(BaseModel):
-    """Graph SLAM with GTSAM (``--backend graph``): landmark logs with their ids, LiDAR logs with loop closure."""
+    """Graph SLAM with GTSAM (``--backend graph``): landmark logs with their ids, LiDAR and 2D laser logs with
+    loop closure."""
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf or graph (--backend)")
     loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="Loop closure of LiDAR logs")
+    scan: ScanGraphConfig = Field(default_factory=ScanGraphConfig, description="The pose graph of 2D laser logs")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
     observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
     association: Literal["auto", "known", "unknown"] = Field(

@@ -39,9 +39,11 @@ def _numbers(values: Sequence[float] | np.ndarray) -> str:
 
 def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
                        observations: list[tuple[int, int, LandmarkObservation]] | None = None,
-                       landmarks: dict[int, np.ndarray] | None = None) -> Path:
-    """Poses (F, 3) as VERTEX_SE2 0..F-1, step k > 0 as EDGE_SE2 k-1 -> k, and (frame, landmark, obs)
-    as EDGE_SE2_XY to VERTEX_XY F + landmark."""
+                       landmarks: dict[int, np.ndarray] | None = None,
+                       loop_closures: Sequence[tuple[int, int, np.ndarray, np.ndarray]] = ()) -> Path:
+    """Poses (F, 3) as VERTEX_SE2 0..F-1, step k > 0 as EDGE_SE2 k-1 -> k, (frame, landmark, obs)
+    as EDGE_SE2_XY to VERTEX_XY F + landmark, and loop closures (old, new, T_old_new, 6x6
+    covariance) as EDGE_SE2 old -> new."""
     base = len(poses)
 
     def write(f: IO[str]) -> None:
@@ -55,6 +57,9 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
             f.write(f"EDGE_SE2 {k - 1} {k} {_numbers((dx, dy, dtheta))} {_upper(info)}\n")
         for frame, landmark, obs in observations or []:
             f.write(f"EDGE_SE2_XY {frame} {base + landmark} {_numbers(obs.z)} {_upper(_information(obs.R))}\n")
+        for old, new, T, covariance in loop_closures:
+            info = _information(covariance[np.ix_(_PLANAR, _PLANAR)])
+            f.write(f"EDGE_SE2 {old} {new} {_numbers(planar_from_pose(T))} {_upper(info)}\n")
 
     return atomic_write(path, write)
 

@@ -52,6 +52,10 @@ def _graph(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.lidar_graph import LidarGraphBackend
 
         return LidarGraphBackend(backend)
+    if kind is SensorKind.SCAN:
+        from backends.laser_graph import LaserGraphBackend
+
+        return LaserGraphBackend(backend)
     from backends.graph_backend import GraphSlamBackend
 
     return GraphSlamBackend(backend, known_correspondence=backend.association == "known")
@@ -69,11 +73,11 @@ class BackendRow:
 
 BACKENDS: dict[str, BackendRow] = {
     "none": BackendRow(None, NoBackendConfig, tuple(SensorKind)),
-    "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.LANDMARKS),
-                      "the EKF needs landmark observations and landmark extraction from it is not built yet (run a "
-                      "LiDAR log, a landmark log such as victoria_park.txt, or --backend none)"),
-    "graph": BackendRow(_graph, GraphConfig, (SensorKind.LIDAR, SensorKind.LANDMARKS),
-                        "the graph runs landmark logs (victoria_park.txt) and LiDAR logs: use --backend none"),
+    "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
+                      "the EKF needs landmark observations, which are extracted from LiDAR and 2D laser logs or given "
+                      "by a landmark log such as victoria_park.txt: use --backend none"),
+    "graph": BackendRow(_graph, GraphConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
+                        "the graph runs landmark logs (victoria_park.txt), LiDAR and 2D laser logs: use --backend none"),
 }
 
 
@@ -101,6 +105,6 @@ def build_stages(config: SlamkitConfig, source: Source) -> Stages:
     odometry_class, _, section = ODOMETRY[kind]
     odometry = odometry_class(section(config))
     estimator = None if row.build is None else row.build(config, kind)
-    observes = kind is SensorKind.LIDAR and (
-        isinstance(config.backend, EkfConfig) or (isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks))
+    observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, EkfConfig)) or (
+        kind is SensorKind.LIDAR and isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks)
     return Stages(source, odometry, FeatureStage(config.features) if observes else None, estimator)

@@ -114,7 +114,7 @@ def _write_graph(path: Path, record: RunRecord, estimate: Trajectory) -> Path:
     planar = np.array([planar_from_pose(T) for T in estimate.poses])
     landmarks = {lm["id"]: np.array([lm["x"], lm["y"]]) for lm in record.landmarks}
     observations = [o for o in record.observations if o[1] in landmarks]
-    return write_planar_graph(path, planar, record.steps, observations, landmarks)
+    return write_planar_graph(path, planar, record.steps, observations, landmarks, record.loop_closures)
 
 
 def _write_consistency(path: Path, nees: list[float], nis: list[float]) -> Path:

@@ -147,8 +147,10 @@ def test_run_writes_a_folder_and_says_where(tmp_path: Path) -> None:
     assert "30 frames" in result.stdout and "run folder:" in result.stdout
     assert (tmp_path / "runs" / "latest" / "odometry.tum").exists()
     assert_clean_error(run_cli("run", str(log), "--backend", "slam"), 2, "available backends: none, ekf, graph")
-    assert_clean_error(run_cli("run", str(log), "--backend", "graph"), 2, "the graph runs landmark logs")
-    assert_clean_error(run_cli("run", str(log), "--backend", "ekf"), 2, "the EKF needs landmark observations")
+    for backend in ("ekf", "graph"):  # a 2D laser log runs through either estimator
+        mapped = run_cli("run", str(log), "--backend", backend, "--out", str(tmp_path / backend))
+        assert mapped.returncode == 0, mapped.stderr
+        assert (tmp_path / backend / "latest" / "occupancy.pgm").exists()
 
 
 @pytest.mark.realdata
