@@ -59,7 +59,8 @@ def read_relations(path: str | Path) -> Relations:
 def _nanoseconds(text: str) -> int:
     """Seconds written in decimal, as integer nanoseconds without float rounding."""
     whole, _, fraction = text.partition(".")
-    return int(whole) * 1_000_000_000 + (int((fraction + "000000000")[:9]) if fraction else 0) * (-1 if text.startswith("-") else 1)
+    nanoseconds = int((fraction + "000000000")[:9]) if fraction else 0
+    return int(whole) * 1_000_000_000 + nanoseconds * (-1 if text.startswith("-") else 1)
 
 
 def write_relations(path: str | Path, relations: Relations) -> Path:

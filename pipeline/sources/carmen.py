@@ -152,14 +152,20 @@ def corrected_reference(raw: str | Path, corrected: str | Path, stamp: Literal["
     for logged, chosen in zip(CarmenSource(raw, "logger"), CarmenSource(raw, stamp)):
         raw_logger.append(logged.stamp_ns)
         raw_chosen.append(chosen.stamp_ns)
-        raw_ranges.append(logged.data.ranges)
+        raw_ranges.append(_ranges(logged))
     logger = np.array(raw_logger)
     stamps, poses = [], []
     for frame in CarmenSource(corrected, "logger"):
+        ranges = _ranges(frame)
         lo, hi = np.searchsorted(logger, [frame.stamp_ns - window_s * 1e9, frame.stamp_ns + window_s * 1e9])
         for i in range(lo, hi):
-            if len(raw_ranges[i]) == len(frame.data.ranges) and np.allclose(raw_ranges[i], frame.data.ranges, atol=0.006):
+            if len(raw_ranges[i]) == len(ranges) and np.allclose(raw_ranges[i], ranges, atol=0.006):  # both write centimetres
                 stamps.append(raw_chosen[i])
                 poses.append(planar_from_pose(frame.wheel_odometry[0].T_odom_base))
                 break
     return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3)
+
+
+def _ranges(frame: SensorFrame) -> np.ndarray:
+    assert isinstance(frame.data, LaserScan)  # every CARMEN frame is a scan
+    return frame.data.ranges
