@@ -35,6 +35,7 @@ X = gtsam.symbol_shorthand.X
 _PRIOR_SIGMA = 1e-6
 _LOCKED_VARIANCE = 1e-8  # z, roll, pitch of a planar constraint written as 6x6
 _MIN_NODE_POINTS = 20  # a scan with fewer returns rides on the last node instead of becoming one
+_WIDEST_VARIANCE = 100.0  # (10 m)^2, or (10 rad)^2: no information, but a well-conditioned graph
 
 
 @dataclass
@@ -65,6 +66,14 @@ class ScanMatch:
     covariance: np.ndarray
     score: float
     loop: bool
+
+
+def _bounded(covariance: np.ndarray) -> np.ndarray:
+    """A 3x3 covariance symmetric, with its variances at most _WIDEST_VARIANCE: a degenerate scan
+    match (a bare corridor, a scan of a few returns) knows nothing along some direction, and a
+    variance of 1e8 there leaves the graph too poorly conditioned for GTSAM to solve."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    return (vectors * np.clip(values, 1e-12, _WIDEST_VARIANCE)) @ vectors.T
 
 
 def _thin(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -124,7 +133,7 @@ class LaserGraphBackend:
         covariance = self._since_covariance * self.control_scale + np.diag(floor**2) * max(self._since_travelled, 1e-3)
         n = len(self.node_frames)
         return gtsam.BetweenFactorPose2(X(n - 1), X(n), gtsam.Pose2(*self._since),
-                                        gtsam.noiseModel.Gaussian.Covariance(0.5 * (covariance + covariance.T)))
+                                        gtsam.noiseModel.Gaussian.Covariance(_bounded(covariance)))
 
     def _add_node(self, frame_index: int, points: np.ndarray | None, odometry: gtsam.BetweenFactorPose2 | None) -> None:
         n = len(self.node_frames)
@@ -203,7 +212,7 @@ class LaserGraphBackend:
     def match_factor(self, match: ScanMatch) -> gtsam.BetweenFactorPose2:
         """The robust factor of a submap match."""
         cfg = self.config
-        model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(0.5 * (match.covariance + match.covariance.T))
+        model: gtsam.noiseModel.Base = gtsam.noiseModel.Gaussian.Covariance(_bounded(match.covariance))
         if cfg.kernel != "none":
             kernel = (gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.kernel_width) if cfg.kernel == "cauchy"
                       else gtsam.noiseModel.mEstimator.Huber.Create(cfg.kernel_width))

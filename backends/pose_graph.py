@@ -72,11 +72,15 @@ def load_graph(path: str | Path, kernel: Kernel = "none") -> PoseGraph:
     file_format, is3d = graph_format(path)
     if file_format == "toro" and is3d:
         raise BadLogError(f"{path}: 3D TORO graphs (EDGE3) are not read; convert them to g2o EDGE_SE3:QUAT")
-    if file_format == "g2o":
-        graph, initial = gtsam.readG2o(str(path), is3d, _KERNELS[kernel])
-    else:
-        graph, initial = gtsam.load2D(str(path), noiseFormat=gtsam.NoiseFormat.NoiseFormatTORO,
-                                      kernelFunctionType=_KERNELS[kernel])
+    try:
+        if file_format == "g2o":
+            graph, initial = gtsam.readG2o(str(path), is3d, _KERNELS[kernel])
+        else:
+            graph, initial = gtsam.load2D(str(path), noiseFormat=gtsam.NoiseFormat.NoiseFormatTORO,
+                                          kernelFunctionType=_KERNELS[kernel])
+    except RuntimeError as exc:  # GTSAM's reader: a malformed line, a vertex given twice, a bad information matrix
+        raise BadLogError(f"{path}: GTSAM cannot read this {file_format} graph: {exc}; each vertex needs its id and pose "
+                          "once, each edge two ids, a pose and its information matrix's upper triangle") from exc
     if initial.size() == 0:
         raise BadLogError(f"{path}: no vertices read")
     first = min(initial.keys())

@@ -113,6 +113,8 @@ def load_config(
             raise BadConfigError(f"{path} is a folder; give a YAML config file (e.g. a run folder's config.yaml)") from exc
         except yaml.YAMLError as exc:
             raise BadConfigError(f"{path}: not valid YAML: {exc}") from exc
+        except UnicodeDecodeError as exc:
+            raise BadConfigError(f"{path}: not UTF-8 text (byte {exc.start}); give a YAML config file") from exc
         if loaded is not None and not isinstance(loaded, dict):
             raise BadConfigError(f"{path}: the config must be a mapping of sections, got {type(loaded).__name__}")
         data = loaded or {}

@@ -44,6 +44,16 @@ def planar_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack((c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])), axis=-1)
 
 
+def with_planar_state(T: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
+    """The 4x4 pose ``T`` moved to (x, y) and turned to ``yaw`` about the vertical, keeping its
+    height, roll and pitch: a planar estimator's pose in the 3D frame of the odometry it corrects."""
+    turn = planar_pose(0.0, 0.0, yaw - float(np.arctan2(T[1, 0], T[0, 0])))[:3, :3]
+    out = T.copy()
+    out[:3, :3] = turn @ T[:3, :3]
+    out[:2, 3] = x, y
+    return out
+
+
 def planar_transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Points (N, 2) of the frame at planar ``pose`` in the frame the pose is given in."""
     c, s = np.cos(pose[2]), np.sin(pose[2])

@@ -22,7 +22,7 @@ from backends.config import EkfConfig, GraphConfig
 from pipeline.config import SlamkitConfig, config_as_yaml, resolve
 from pipeline.errors import SlamkitError
 from pipeline.evaluation import RunTruth, accuracy, folder_ape, hide_ids
-from pipeline.geometry import planar_pose
+from pipeline.geometry import with_planar_state
 from pipeline.mapping.scan_store import ScanStore
 from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.registry import Stages, build_stages
@@ -153,8 +153,10 @@ def _estimator_input(frame: SensorFrame | LandmarkFrame, step: OdometryStep,
 def _record(streamed: _Streamed, estimate: Estimate | None, truth: RunTruth, planar: bool) -> RunRecord:
     """What the run folder's outputs are made from."""
     record = RunRecord(streamed.steps, planar, truth=truth.poses, scans=streamed.scans)
-    if estimate is not None and len(estimate.trajectory) == len(streamed.steps):
-        record.estimate_poses = np.stack([r.T if r.T is not None else planar_pose(*r.pose) for r in estimate.trajectory])
+    if estimate is not None and streamed.steps and len(estimate.trajectory) == len(streamed.steps):
+        # A planar estimator's poses keep the odometry's height, roll and pitch (flat on a 3D log otherwise).
+        record.estimate_poses = np.stack([r.T if r.T is not None else with_planar_state(step.T_odom_base, *r.pose)
+                                          for r, step in zip(estimate.trajectory, streamed.steps)])
         record.estimate_covariances = np.stack([r.covariance for r in estimate.trajectory])
         record.landmarks = estimate.landmarks
         record.observations = estimate.associations
@@ -176,6 +178,8 @@ def _metrics(log_path: Path, config: SlamkitConfig, stages: Stages, streamed: _S
                "stage_seconds": dict(streamed.seconds), "interrupted": streamed.interrupted, "odometry": odometry}
     if estimate is not None:
         metrics["estimator"] = estimate.metrics
+        if stages.source.kind is SensorKind.LIDAR and any(r.T is None for r in estimate.trajectory):
+            metrics["estimator"]["pose_3d"] = "x, y and yaw estimated; z, roll and pitch from the odometry"
     return metrics
 
 

@@ -20,6 +20,9 @@ class LaserMatcherConfig(BaseModel):
     map_keyframes: int = Field(10, ge=1, description="Keyframes merged into the local map")
     map_resolution_m: float = Field(0.05, gt=0, description="Grid the local map is thinned to")
     max_range_m: float = Field(40.0, gt=0, allow_inf_nan=False, description="Returns farther than this are not matched")
+    max_prediction_m: float = Field(
+        5.0, gt=0, description="A wheel-odometry step longer than this between two scans is a corrupt pose: the last "
+        "step is predicted instead (counted as odometry.implausible_wheel_steps)")
     covariance_scale: float = Field(
         10.0, gt=0, description="Multiply each step's sigma^2 H^-1 by this: it counts every return as an independent "
         "measurement, but neighbouring returns on one wall err together and the local map errs too (10 puts the EKF's "

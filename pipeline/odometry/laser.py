@@ -115,6 +115,7 @@ class LaserOdometry:
         self._last_stamp: int | None = None
         self._index = 0
         self.unmatched_scans = 0
+        self.implausible_wheel_steps = 0
         self.last_points_base: np.ndarray | None = None  # the last scan, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
 
@@ -123,15 +124,20 @@ class LaserOdometry:
         return self.last_points_base
 
     def metrics(self) -> dict:
-        """How many scans had too few returns to match."""
-        return {"unmatched_scans": self.unmatched_scans}
+        """How many scans had too few returns to match, and how many wheel steps were implausible."""
+        return {"unmatched_scans": self.unmatched_scans, "implausible_wheel_steps": self.implausible_wheel_steps}
 
     def _prediction(self, frame: SensorFrame) -> tuple[np.ndarray, str]:
+        """The step since the last scan: the wheels', unless they jumped farther than any robot
+        moves between two scans (a corrupt pose: counted), else the last step again."""
         if frame.wheel_odometry:
             odometry = planar_from_pose(frame.wheel_odometry[-1].T_odom_base)
             previous, self._last_odometry = self._last_odometry, odometry
             if previous is not None:
-                return planar_between(previous, odometry), "wheel_odometry"
+                delta = planar_between(previous, odometry)
+                if np.hypot(delta[0], delta[1]) <= self.config.max_prediction_m:
+                    return delta, "wheel_odometry"
+                self.implausible_wheel_steps += 1
         return self._last_delta, "constant_velocity"
 
     def step(self, frame: SensorFrame) -> OdometryStep:

@@ -29,7 +29,9 @@ log = logging.getLogger(__name__)
 CARMEN_SUFFIXES = (".clf", ".log", ".carmen")
 _MAX_VALID_RANGE_M = 80.0  # SICK scanners in these logs write 81.83 for "no return"
 _KNOWN_BEAM_COUNTS = (180, 181, 360, 361)  # SICK scanners over 180 degrees at 1 or 0.5 degree
-_REORDER_LINES = 64  # FLASER lines are held this many deep to put them in time order
+_REORDER_LINES = 64
+_LARGEST_COORDINATE_M = 1e9
+_LATEST_STAMP_S = 9.2e9  # int64 nanoseconds end early in 2262  # FLASER lines are held this many deep to put them in time order
 
 
 def is_carmen(path: Path) -> bool:
@@ -114,11 +116,13 @@ class CarmenSource:
             n = int(fields[1])
             ranges = np.array(fields[2 : 2 + n], dtype=np.float32)
             x, y, theta = (float(v) for v in fields[2 + n : 5 + n])
-            stamp_ns = int(round(float(fields[self._stamp_field + n]) * 1e9))
+            stamp_s = float(fields[self._stamp_field + n])
         except (IndexError, ValueError):
             self.stats.malformed_lines.append(number)
             return None
-        if len(ranges) != n:
+        # A pose or stamp no robot has (NaN, Inf, beyond 1e9 m or the year 2261) is a damaged line, as a short one is.
+        if not (np.all(np.isfinite([x, y, theta])) and max(abs(x), abs(y)) < _LARGEST_COORDINATE_M
+                and 0 <= stamp_s < _LATEST_STAMP_S) or n < 2 or len(ranges) != n:
             self.stats.malformed_lines.append(number)
             return None
         if n not in _KNOWN_BEAM_COUNTS and n not in self.stats.unusual_beam_counts:
@@ -126,6 +130,7 @@ class CarmenSource:
             log.warning("%s, line %d: a FLASER of %d beams; CARMEN does not record the field of view, so the beams are "
                         "taken to span 180 degrees from -90 (as the SICK scanners of 180, 181, 360 and 361 beams do)",
                         self.path, number, n)
+        stamp_ns = int(round(stamp_s * 1e9))
         increment = np.pi / (n - n % 2)  # 180 or 181 beams: 1 degree; 360 or 361: half a degree
         scan = LaserScan(stamp_ns, "laser", -np.pi / 2, increment, 0.01, _MAX_VALID_RANGE_M, ranges)
         odometry = WheelOdometry(stamp_ns, "odom", "base_link", planar_pose(x, y, theta), np.zeros(3), np.zeros(3),

@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import BadDataError, BadLogError
-from pipeline.geometry import planar_pose
+from pipeline.geometry import planar_covariance, planar_pose
 from pipeline.types import LandmarkFrame, LandmarkObservation, OdometryStep, SensorKind
 
 _KEYWORDS = ("ODOMETRY", "LANDMARK")
 _FIELDS = {"ODOMETRY": 11, "LANDMARK": 7}
 _FLAT_VARIANCE = 1e-12  # z, roll and pitch of a planar control: known, but kept positive definite
+_LARGEST_VALUE = 1e12  # beyond any pose, motion or variance in metres and radians: a corrupt number
 
 
 def is_landmark_log(path: Path) -> bool:
@@ -76,8 +77,11 @@ class LandmarkLogSource:
                     yield self._frame(index, pose_id, control, observations)
                     index, pose_id = index + 1, j
                     T = planar_pose(*values[2:5])
-                    control = OdometryStep(index, index * 1_000_000_000, np.eye(4), T,
-                                           planar_control_covariance(*values[5:11]))
+                    covariance = planar_control_covariance(*values[5:11])
+                    if np.linalg.eigvalsh(planar_covariance(covariance)).min() < 0:
+                        raise BadLogError(f"{self.path}:{number}: ODOMETRY's covariance (the upper triangle of x, y, "
+                                          "theta) is not positive semi-definite; check its six numbers")
+                    control = OdometryStep(index, index * 1_000_000_000, np.eye(4), T, covariance)
                     observations = []
                 else:
                     i, landmark = int(values[0]), int(values[1])
@@ -110,6 +114,9 @@ class LandmarkLogSource:
             raise BadLogError(f"{self.path}:{number}: {keyword}: {exc}") from exc
         if not all(map(math.isfinite, values)):
             raise BadLogError(f"{self.path}:{number}: {keyword} has NaN or Inf values")
+        if any(abs(v) > _LARGEST_VALUE for v in values):
+            raise BadLogError(f"{self.path}:{number}: {keyword} has a value beyond ±{_LARGEST_VALUE:g}, which no pose, "
+                              "motion or variance in metres and radians reaches; check the line")
         return values
 
     def _frame(self, index: int, pose_id: int, control: OdometryStep,

@@ -47,7 +47,11 @@ def read_true_landmarks(path: str | Path) -> TrueLandmarks | None:
         raise BadLogError(f"{path}: cannot read the landmarks attachment: {exc}") from exc
     if data.get("schema") != SCHEMA:
         raise BadLogError(f"{path}: landmarks.json has schema {data.get('schema')!r}, expected {SCHEMA!r}")
-    items = data["landmarks"]
-    return TrueLandmarks(np.array([i["id"] for i in items], dtype=np.int64), [i["kind"] for i in items],
-                         np.array([i["position"] for i in items], dtype=np.float64).reshape(-1, 3),
-                         np.array([i.get("radius", 0.0) for i in items], dtype=np.float64))
+    try:
+        items = data["landmarks"]
+        return TrueLandmarks(np.array([i["id"] for i in items], dtype=np.int64), [str(i["kind"]) for i in items],
+                             np.array([i["position"] for i in items], dtype=np.float64).reshape(-1, 3),
+                             np.array([i.get("radius", 0.0) for i in items], dtype=np.float64))
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise BadLogError(f"{path}: the landmarks.json attachment is damaged ({type(exc).__name__}: {exc}); each landmark "
+                          "needs id, kind, position and radius") from exc

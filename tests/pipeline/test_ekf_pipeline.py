@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.config import load_config
@@ -29,3 +30,7 @@ def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
     assert a["map"]["duplicates"] <= 1 and a["map"]["spurious"] == 0, a
     landmarks = json.loads((result.folder / "landmarks.json").read_text())["landmarks"]
     assert len(landmarks) == e["landmarks"] and all(lm["signature"] > 0 for lm in landmarks)
+    # The planar filter's path keeps the odometry's height and tilt: the park's ground is not flat.
+    estimate, odometry = (np.loadtxt(result.folder / f"{name}.tum") for name in ("trajectory", "odometry"))
+    assert np.ptp(odometry[:, 3]) > 0.02 and np.allclose(estimate[:, 3], odometry[:, 3])  # 0.041 m of height
+    assert not np.allclose(estimate[:, 4:6], 0.0) and "z, roll and pitch" in e["pose_3d"]

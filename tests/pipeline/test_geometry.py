@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from pipeline.geometry import interpolate_pose, local_surfaces
+from pipeline.geometry import interpolate_pose, local_surfaces, planar_from_pose, with_planar_state
 
 
 def _patches(rng: np.random.Generator, count: int, spread: tuple[float, float, float]) -> np.ndarray:
@@ -49,3 +49,14 @@ def test_interpolate_pose_follows_slerp_and_lerp() -> None:
             np.testing.assert_allclose(T[:3, :3], slerp(fraction).as_matrix(), atol=1e-12)
             np.testing.assert_allclose(T[:3, 3], (1 - fraction) * T0[:3, 3] + fraction * T1[:3, 3], atol=1e-12)
             np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
+
+
+def test_a_planar_state_keeps_the_height_and_tilt() -> None:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("ZYX", [0.4, 0.05, -0.03]).as_matrix()  # yaw, pitch, roll
+    T[:3, 3] = [1.0, 2.0, 0.7]
+    moved = with_planar_state(T, 5.0, -1.0, -2.0)
+    np.testing.assert_allclose(planar_from_pose(moved), [5.0, -1.0, -2.0], atol=1e-12)
+    assert moved[2, 3] == 0.7
+    np.testing.assert_allclose(moved[2, :3], T[2, :3], atol=1e-12)  # the tilt: where the base's axes point up
+    np.testing.assert_allclose(moved[:3, :3] @ moved[:3, :3].T, np.eye(3), atol=1e-12)
