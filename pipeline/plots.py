@@ -25,11 +25,29 @@ def covariance_ellipses(covariances: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return widths, heights, angles
 
 
+_NICE_SCALES = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+
+def ellipse_scale(widths: np.ndarray, extent_m: float) -> int:
+    """How many times the ellipses are drawn larger so the median one is about 1% of the plot's
+    extent (1 when they are visible as they are)."""
+    median = float(np.median(widths)) if len(widths) else 0.0
+    wanted = 0.01 * extent_m / max(median, 1e-9)
+    return next((s for s in _NICE_SCALES if s >= wanted), _NICE_SCALES[-1]) if wanted > 1 else 1
+
+
 def plot_map(path: Path, estimate: np.ndarray, odometry: np.ndarray | None = None, truth: np.ndarray | None = None,
              landmarks: np.ndarray | None = None, landmark_covariances: np.ndarray | None = None,
-             true_landmarks: np.ndarray | None = None, title: str = "") -> Path:
-    """Trajectories (N, 2) from above with the landmarks and their 95% covariance ellipses."""
+             true_landmarks: np.ndarray | None = None, title: str = "",
+             occupancy: tuple[np.ndarray, tuple[float, float, float, float]] | None = None) -> Path:
+    """Trajectories (N, 2) from above over the map: the occupancy grid (probabilities, NaN where
+    unobserved, and its extent x0, x1, y0, y1) and the landmarks with their 95% covariance ellipses."""
     fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    if occupancy is not None:
+        probabilities, extent = occupancy
+        ax.imshow(probabilities, origin="lower", extent=extent, cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest",
+                  zorder=0)
+        ax.set_facecolor("0.88")  # unobserved cells (NaN) show the background: grey, as map_server draws them
     if truth is not None and len(truth):
         ax.plot(truth[:, 0], truth[:, 1], color="0.2", lw=1.2, label="ground truth")
     if odometry is not None and len(odometry):
@@ -37,17 +55,22 @@ def plot_map(path: Path, estimate: np.ndarray, odometry: np.ndarray | None = Non
     ax.plot(estimate[:, 0], estimate[:, 1], color="tab:blue", lw=1.2, label="estimate")
     if true_landmarks is not None and len(true_landmarks):
         ax.scatter(true_landmarks[:, 0], true_landmarks[:, 1], marker="x", s=14, color="0.3", label="true landmarks")
+    scale = 1
     if landmarks is not None and len(landmarks):
         ax.scatter(landmarks[:, 0], landmarks[:, 1], s=6, color="tab:red", label=f"landmarks ({len(landmarks)})")
         if landmark_covariances is not None:
             widths, heights, angles = covariance_ellipses(landmark_covariances)
-            ax.add_collection(EllipseCollection(widths, heights, angles, units="xy", offsets=landmarks,
+            everything = np.vstack([a for a in (estimate, landmarks, truth, odometry) if a is not None and len(a)])
+            scale = ellipse_scale(widths, float(np.ptp(everything, axis=0).max()))
+            ax.add_collection(EllipseCollection(widths * scale, heights * scale, angles, units="xy", offsets=landmarks,
                                                 offset_transform=ax.transData, facecolors="none",
                                                 edgecolors="tab:red", linewidths=0.6, alpha=0.7))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(title or "trajectory and map (ellipses: 95%)")
+    drawn = "" if scale == 1 else f", drawn {scale}x"
+    ax.set_title(title or ("trajectory and map" + (f" (ellipses: 95%{drawn})" if landmarks is not None and len(landmarks)
+                                                    else "")))
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, path)

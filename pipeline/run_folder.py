@@ -23,7 +23,7 @@ from pipeline.errors import BadConfigError
 from pipeline.g2o import write_planar_graph, write_se3_graph
 from pipeline.geometry import invert_pose, planar_from_pose
 from pipeline.mapping.config import MappingConfig
-from pipeline.mapping.occupancy import build_grid, write_map_server
+from pipeline.mapping.occupancy import OccupancyGrid, build_grid, write_map_server
 from pipeline.mapping.results_mcap import write_results_mcap
 from pipeline.mapping.scan_store import KeptScan, ScanStore
 from pipeline.output_config import FORMATS
@@ -93,7 +93,7 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
 
         cloud = assemble(record.scans, poses, mapping.map_voxel_m)
         written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
-    if record.scans is not None and record.scans.scans and formats & {"occupancy", "mcap"}:
+    if record.scans is not None and record.scans.scans and formats & {"occupancy", "mcap", "plots"}:
         grid = build_grid(record.scans, poses, mapping)
         if grid is not None and "occupancy" in formats:
             written += write_map_server(folder, grid)
@@ -104,7 +104,7 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
         written.append(write_results_mcap(folder / "results.mcap", estimate, _truth_from_start(record), record.landmarks,
                                           cloud, grid))
     if "plots" in formats:
-        written += _plots(folder, record, estimate, odometry)
+        written += _plots(folder, record, estimate, odometry, grid)
     return written
 
 
@@ -133,7 +133,8 @@ def _truth_from_start(record: RunRecord) -> Trajectory | None:
     return Trajectory(truth.stamps_ns, invert_pose(truth.poses[0]) @ truth.poses, truth.frame_id)
 
 
-def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory) -> list[Path]:
+def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
+           grid: OccupancyGrid | None) -> list[Path]:
     from pipeline.plots import plot_errors, plot_map  # matplotlib: imported when a run is written, not at start-up
 
     def xy(trajectory: Trajectory | None) -> np.ndarray | None:
@@ -146,8 +147,14 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
     means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
     covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
     has_estimator = record.estimate_poses is not None
+    occupancy = None
+    if grid is not None:  # the map under the path: free white, occupied black, unobserved left blank
+        height, width = grid.log_odds.shape
+        x0, y0 = grid.origin_xy
+        occupancy = (np.where(grid.observed, grid.probabilities(), np.nan),
+                     (x0, x0 + width * grid.resolution, y0, y0 + height * grid.resolution))
     paths = [plot_map(folder / "trajectory.png", estimate.poses[:, :2, 3], xy(odometry) if has_estimator else None,
-                      xy(truth), means, covs)]
+                      xy(truth), means, covs, occupancy=occupancy)]
     if truth is not None:
         truth_at = dict(record.truth)
         keep = [i for i, s in enumerate(record.stamps) if int(s) in truth_at]
