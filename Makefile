@@ -46,6 +46,8 @@ bench: setup
 	$(PY) benchmarks/odometry.py
 	$(PY) benchmarks/ekf.py
 	$(PY) benchmarks/graph.py
+	$(PY) benchmarks/laser_slam.py
+	$(PY) benchmarks/fuzz.py --cases 10000
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -177,9 +177,10 @@ def _metrics(log_path: Path, config: SlamkitConfig, stages: Stages, streamed: _S
                "frames_per_second": len(steps) / max(streamed.wall_s, 1e-9),
                "stage_seconds": dict(streamed.seconds), "interrupted": streamed.interrupted, "odometry": odometry}
     if estimate is not None:
-        metrics["estimator"] = estimate.metrics
+        estimator = dict(estimate.metrics)
         if stages.source.kind is SensorKind.LIDAR and any(r.T is None for r in estimate.trajectory):
-            metrics["estimator"]["pose_3d"] = "x, y and yaw estimated; z, roll and pitch from the odometry"
+            estimator["pose_3d"] = "x, y and yaw estimated; z, roll and pitch from the odometry"
+        metrics["estimator"] = estimator
     return metrics
 
 
