@@ -1,12 +1,14 @@
 """Fuzzing the command line: mutated logs, pose graphs and configs through ``slamkit info``, ``run``
-and ``optimize``, in this process, each case under a 60 s alarm; every exit must be one the README
+and ``optimize``, each case in a forked child under a 60 s alarm; every exit must be one the README
 documents (0, 2, 3, 4) and none an internal error (70) or a hang.
 
 The corpus: ``data/sample.mcap`` as recorded (many chunks) and rewritten into one chunk, and when
 ``../shared/data`` is beside the repository the start of the raw Intel CARMEN log, the start of the
 Victoria Park landmark log and the Intel pose graph, and a config from ``slamkit config``. The
 mutations: bytes flipped, the file truncated, a span zeroed, a span duplicated in place, two spans
-swapped (for text files also whole lines), numbers turned into nan, inf or 1e308.
+swapped (for text files also whole lines), numbers turned into nan, inf or 1e308. Each case runs in a
+forked child that is killed when it outlives the alarm (native code does not return to Python to
+hear it).
 Run: ``.venv/bin/python benchmarks/fuzz.py [--cases 10000] [--seed 0]``; a failing case is kept in
 the work folder with the command that failed.
 """
@@ -17,6 +19,9 @@ import argparse
 import bz2
 import contextlib
 import io
+import multiprocessing
+import multiprocessing.queues
+import queue
 import random
 import re
 import shutil
@@ -140,6 +145,28 @@ def mutate(data: bytes, text: bool, rng: random.Random) -> tuple[bytes, str]:
     return data[:m.start()] + rng.choice([b"nan", b"inf", b"-inf", b"1e308", b"0", b"-1"]) + data[m.end():], "number"
 
 
+def _child(arguments: list[str], results: "multiprocessing.queues.Queue") -> None:
+    results.put(run_case(arguments))
+
+
+def isolated_case(arguments: list[str]) -> tuple[int | str, str]:
+    """``run_case`` in a forked child (cheap: every module is loaded already), killed after ``HANG_S``:
+    a loop inside GTSAM or numpy never returns to Python, so the alarm alone cannot stop it."""
+    context = multiprocessing.get_context("fork")
+    results = context.Queue()
+    child = context.Process(target=_child, args=(arguments, results))
+    child.start()
+    child.join(HANG_S + 5)
+    if child.is_alive():
+        child.kill()
+        child.join()
+        return "hang", f"killed after {HANG_S + 5} s"
+    try:
+        return results.get(timeout=5)
+    except queue.Empty:
+        return f"died ({child.exitcode})", "the child ended without a result (a crash in native code)"
+
+
 def run_case(arguments: list[str]) -> tuple[int | str, str]:
     """The CLI in this process: its exit code (or "hang") and the last line it printed to stderr."""
     import cli
@@ -198,7 +225,7 @@ def fuzz(cases: int, seed: int, work: Path | None = None) -> list[tuple[str, lis
         mutated.write_bytes(data)
         out = work / "out"
         arguments = command(mutated, out)
-        code, last = run_case(arguments)
+        code, last = isolated_case(arguments)
         shutil.rmtree(out, ignore_errors=True)
         codes[name][code] += 1
         if code not in DOCUMENTED:
@@ -206,6 +233,8 @@ def fuzz(cases: int, seed: int, work: Path | None = None) -> list[tuple[str, lis
             kept.write_bytes(data)
             failures.append((name, [a if a != str(mutated) else str(kept) for a in arguments], code, last))
             print(f"case {case} ({name}, {kind}): exit {code}: {last}\n  slamkit {' '.join(failures[-1][1])}", flush=True)
+        if (case + 1) % 1000 == 0:
+            print(f"{case + 1} cases, {len(failures)} undocumented, {time.perf_counter() - started:.0f} s", flush=True)
     seconds = time.perf_counter() - started
     for name, counter in codes.items():
         print(f"{name:15} {sum(counter.values()):6d} cases, exits: "
