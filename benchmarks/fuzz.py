@@ -81,7 +81,7 @@ def corpus(work: Path) -> dict[str, tuple[Path, Callable[[Path, Path], list[str]
     seeds["mcap-one-chunk"] = (one_chunk_copy(sample, work / "one-chunk.mcap"),
                                lambda f, out: ["run", str(f), "--topic", "/scan", "--out", str(out), "--backend", "graph",
                                                *LIGHT_RUN])
-    seeds["mcap-info"] = (sample, lambda f, out: ["info", str(f), "--frames"])
+    seeds["mcap-info"] = (sample, lambda f, out: ["info", str(f), "--frames", "--topic", "/lidar/points"])
     intel, victoria, graph = (SHARED / "laser-2d" / "intel.clf.bz2", SHARED / "victoria-park" / "victoria_park.txt",
                               SHARED / "posegraphs" / "intel.g2o")
     if intel.exists():
