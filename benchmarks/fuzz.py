@@ -76,8 +76,10 @@ def corpus(work: Path) -> dict[str, tuple[Path, Callable[[Path, Path], list[str]
     """Name -> (seed file, the command line for a mutated copy and an output folder)."""
     sample = ROOT / "data" / "sample.mcap"
     seeds: dict[str, tuple[Path, Callable[[Path, Path], list[str]]]] = {}
+    # Without the CRC check a flipped byte reaches the decoders instead of failing the chunk's checksum.
     seeds["mcap-chunks"] = (sample, lambda f, out: ["run", str(f), "--topic", "/lidar/points", "--out", str(out),
-                                                    "--backend", "ekf", *LIGHT_RUN])
+                                                    "--backend", "ekf", "--set", "source.validate_crcs=false",
+                                                    *LIGHT_RUN])
     seeds["mcap-one-chunk"] = (one_chunk_copy(sample, work / "one-chunk.mcap"),
                                lambda f, out: ["run", str(f), "--topic", "/scan", "--out", str(out), "--backend", "graph",
                                                *LIGHT_RUN])
