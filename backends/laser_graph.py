@@ -87,6 +87,7 @@ class LaserGraphBackend:
     def __init__(self, config: GraphConfig) -> None:
         self.config: ScanGraphConfig = config.scan
         self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
+        # ICP refines a correlative pose a cell or two off: a short reach and few iterations do.
         self._icp = LaserMatcherConfig(max_correspondence_m=0.3, huber_m=0.05, max_iterations=20)
         self.isam = gtsam.ISAM2()
         self.graph = gtsam.NonlinearFactorGraph()
