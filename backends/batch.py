@@ -1,4 +1,4 @@
-"""The end of an incremental graph: iSAM2's estimate polished by batch Levenberg-Marquardt on the
+"""An incremental graph grown in iSAM2 and, at its end, iSAM2's estimate polished by batch Levenberg-Marquardt on the
 whole graph (iSAM2 relinearizes lazily and stops short of the optimum), with the marginals at it."""
 
 from __future__ import annotations
@@ -18,6 +18,16 @@ class BatchSolution:
     incremental_cost: float
     final_cost: float
     seconds: float
+
+
+def grow(isam: gtsam.ISAM2, graph: gtsam.NonlinearFactorGraph, factors: gtsam.NonlinearFactorGraph,
+         values: gtsam.Values, extra_iterations: int = 0) -> None:
+    """Add factors and values to iSAM2, and the factors to the whole graph the polish solves; after
+    a loop closure, ``extra_iterations`` more passes let iSAM2 relinearize the poses it moved."""
+    isam.update(factors, values)
+    for _ in range(extra_iterations):
+        isam.update()
+    graph.push_back(factors)
 
 
 def polish(isam: gtsam.ISAM2, graph: gtsam.NonlinearFactorGraph, max_iterations: int) -> BatchSolution:

@@ -22,7 +22,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, polish
+from backends.batch import BatchSolution, grow, polish
 from backends.config import GraphConfig, ScanGraphConfig
 from backends.correlative import LikelihoodGrid
 from pipeline.geometry import planar_between, planar_covariance, planar_from_pose, planar_pose, planar_transform
@@ -250,13 +250,10 @@ class LaserGraphBackend:
     def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
                 extra_iterations: int = 0) -> None:
         started = time.perf_counter()
-        self.isam.update(factors, values)
-        for _ in range(extra_iterations):  # a loop moves many poses: let iSAM2 relinearize them
-            self.isam.update()
+        grow(self.isam, self.graph, factors, values, extra_iterations)
         p = self.isam.calculateEstimatePose2(X(newest))
         self._last_node_pose = np.array([p.x(), p.y(), p.theta()])
         self.update_seconds.append(time.perf_counter() - started)
-        self.graph.push_back(factors)
         self.__dict__.pop("_final", None)
 
     @cached_property

@@ -19,7 +19,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, polish
+from backends.batch import BatchSolution, grow, polish
 from backends.config import GraphConfig
 from backends.loop_closure import LoopClosure, LoopDetector
 from pipeline.geometry import planar_from_pose
@@ -206,12 +206,9 @@ class LidarGraphBackend:
     def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
                 extra_iterations: int = 0) -> None:
         started = time.perf_counter()
-        self.isam.update(factors, values)
-        for _ in range(extra_iterations):  # a loop moves many poses: let iSAM2 relinearize them
-            self.isam.update()
+        grow(self.isam, self.graph, factors, values, extra_iterations)
         self._last = self.isam.calculateEstimatePose3(X(newest))
         self.update_seconds.append(time.perf_counter() - started)
-        self.graph.push_back(factors)
         self.__dict__.pop("_final", None)
 
     @cached_property

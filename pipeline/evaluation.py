@@ -21,14 +21,19 @@ from pipeline.geometry import invert_pose, planar_from_pose, planar_pose, wrap_a
 from pipeline.types import Estimate, LandmarkFrame, LandmarkObservation, OdometryStep, PoseRecord, SensorFrame
 
 
+def nearest_stamps(stamps: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """The index of the stamp nearest each query; ``stamps`` must be sorted."""
+    right = np.clip(np.searchsorted(stamps, query), 1, max(len(stamps) - 1, 1))
+    left = right - 1
+    return np.where(np.abs(stamps[left] - query) <= np.abs(stamps[right] - query), left, right)
+
+
 def associate(stamps: np.ndarray, reference_stamps: np.ndarray, max_difference_ns: int) -> tuple[np.ndarray, np.ndarray]:
     """Indices (into stamps, into reference_stamps) of the nearest pairs within ``max_difference_ns``.
 
     ``stamps`` must be sorted.
     """
-    right = np.clip(np.searchsorted(stamps, reference_stamps), 1, max(len(stamps) - 1, 1))
-    left = right - 1
-    nearest = np.where(np.abs(stamps[left] - reference_stamps) <= np.abs(stamps[right] - reference_stamps), left, right)
+    nearest = nearest_stamps(stamps, reference_stamps)
     close = np.abs(stamps[nearest] - reference_stamps) <= max_difference_ns
     return nearest[close], np.flatnonzero(close)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import BadDataError
-from pipeline.evaluation import read_trajectory
+from pipeline.evaluation import nearest_stamps, read_trajectory
 from pipeline.geometry import planar_between
 
 
@@ -99,7 +99,7 @@ def relation_errors(stamps_ns: np.ndarray, poses: np.ndarray, relations: Relatio
     the relations both of whose stamps the estimate has (within ``max_difference_s``)."""
     order = np.argsort(stamps_ns)
     stamps_ns, poses = stamps_ns[order], poses[order]
-    index = np.stack([_nearest(stamps_ns, relations.stamps_ns[:, k]) for k in (0, 1)], axis=1)
+    index = np.stack([nearest_stamps(stamps_ns, relations.stamps_ns[:, k]) for k in (0, 1)], axis=1)
     gap = np.abs(stamps_ns[index] - relations.stamps_ns).max(axis=1)
     matched = gap <= max_difference_s * 1e9
     if not matched.any():
@@ -118,13 +118,6 @@ def relation_errors(stamps_ns: np.ndarray, poses: np.ndarray, relations: Relatio
             "rotation_max_deg": float(rotation.max()),
             "rotation_squared_mean_deg2": float((rotation**2).mean()),
             "rotation_squared_std_deg2": float((rotation**2).std())}
-
-
-def _nearest(sorted_stamps: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """The index of the stamp nearest each query in a sorted array."""
-    right = np.clip(np.searchsorted(sorted_stamps, query), 1, len(sorted_stamps) - 1)
-    left = right - 1
-    return np.where(np.abs(sorted_stamps[left] - query) <= np.abs(sorted_stamps[right] - query), left, right)
 
 
 def trajectory_relation_errors(path: str | Path, relations: Relations, file_format: str = "auto",
