@@ -207,3 +207,10 @@ def test_a_damaged_schema_record_is_a_bad_log(tmp_path: Path) -> None:
     damaged.write_bytes(bytes(data))
     assert_clean_error(run_cli("info", str(damaged)), 3, "corrupt schema record at byte offset", "--skip-corrupt")
     assert run_cli("info", str(damaged), "--skip-corrupt").returncode == 0
+
+
+def test_a_log_cut_before_its_first_message_is_a_bad_log(tmp_path: Path) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(SAMPLE.read_bytes()[:650_000])  # the sample's one chunk is 686 kB: nothing complete is left
+    result = run_cli("run", str(cut), "--topic", "/scan", "--out", str(tmp_path / "runs"))
+    assert_clean_error(result, 3, "no readable topic at all", "truncated")

@@ -115,6 +115,9 @@ def _pick(
         namespace = near.rsplit("/", 1)[0] + "/"
         fitting = [t for t in fitting if t.startswith(namespace)] or fitting
     if chosen is not None:
+        if not topics:  # the log, not the argument: empty, or cut or damaged before its first complete message
+            raise BadLogError(f"topic '{chosen}' ({key}): the log has no readable topic at all; it is empty, or truncated "
+                              "or damaged before its first complete message (see the warning above)")
         if chosen not in topics:
             raise BadConfigError(
                 f"topic '{chosen}' ({key}) is not in the log; its topics are: {', '.join(sorted(topics)) or 'none'}"
