@@ -280,7 +280,9 @@ def optimize_graph(
     solution = optimize(pose_graph, method)  # type: ignore[arg-type]
     out.parent.mkdir(parents=True, exist_ok=True)
     write_graph(out, pose_graph, solution.values)
-    console.print(f"{graph}: {pose_graph.initial.size()} poses, {pose_graph.graph.size() - 1} edges "
+    landmarks = pose_graph.landmarks
+    console.print(f"{graph}: {pose_graph.initial.size() - landmarks} poses, {landmarks} landmarks, "
+                  f"{pose_graph.graph.size() - 1} edges "
                   f"({pose_graph.file_format}, {'3D' if pose_graph.is3d else '2D'}); {method}, kernel {kernel}", highlight=False)
     console.print(f"cost before {solution.initial_error:.6f}, after {solution.final_error:.6f} "
                   f"(GTSAM's 0.5 sum of squared whitened residuals, gauge prior on the first pose included; "

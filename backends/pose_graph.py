@@ -10,13 +10,14 @@ g2o's, the chi^2 sum (twice GTSAM's).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import gtsam
 import numpy as np
 
+from backends.bearing import bearing_range_covariance
 from pipeline.errors import BadDataError, BadLogError, EstimationError
 
 Method = Literal["lm", "gn", "isam2"]
@@ -24,6 +25,7 @@ Kernel = Literal["none", "huber", "tukey"]
 _KERNELS = {"none": gtsam.KernelFunctionType.KernelFunctionTypeNONE, "huber": gtsam.KernelFunctionType.KernelFunctionTypeHUBER,
             "tukey": gtsam.KernelFunctionType.KernelFunctionTypeTUKEY}
 _PRIOR_SIGMA = 1e-6
+_L = gtsam.symbol_shorthand.L  # GTSAM's reader keys landmark vertex j as l(j)
 
 
 @dataclass
@@ -32,6 +34,15 @@ class PoseGraph:
     initial: gtsam.Values
     is3d: bool
     file_format: str  # g2o or toro
+    landmark_lines: list[str] = field(default_factory=list)  # the file's landmark edges, as written there
+
+    @property
+    def landmarks(self) -> int:
+        return sum(1 for key in self.initial.keys() if _is_landmark(key))
+
+
+def _is_landmark(key: int) -> bool:
+    return gtsam.Symbol(key).chr() == ord("l")
 
 
 @dataclass
@@ -83,12 +94,60 @@ def load_graph(path: str | Path, kernel: Kernel = "none") -> PoseGraph:
                           "once, each edge two ids, a pose and its information matrix's upper triangle") from exc
     if initial.size() == 0:
         raise BadLogError(f"{path}: no vertices read")
+    if file_format == "g2o" and not is3d:
+        graph.push_back(_planar_landmark_factors(path, initial, kernel))
     first = min(initial.keys())
     if is3d:
         graph.add(gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, _PRIOR_SIGMA)))
     else:
         graph.add(gtsam.PriorFactorPose2(first, initial.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, _PRIOR_SIGMA)))
-    return PoseGraph(graph, initial, is3d, file_format)
+    return PoseGraph(graph, initial, is3d, file_format, _landmark_lines(path) if file_format == "g2o" else [])
+
+
+def _planar_landmark_factors(path: Path, initial: gtsam.Values, kernel: Kernel) -> gtsam.NonlinearFactorGraph:
+    """g2o's planar landmark edges (``EDGE_SE2_XY pose landmark x y I11 I12 I22``), which GTSAM's
+    reader passes over (it reads its own ``LANDMARK`` tag, assuming a circular covariance), as the
+    bearing-range factors slamkit's graph builds from the same measurement and covariance."""
+    factors = gtsam.NonlinearFactorGraph()
+    with open(path, errors="replace") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.startswith("EDGE_SE2_XY"):
+                continue
+            fields = line.split()
+            try:
+                pose, landmark = int(fields[1]), int(fields[2])
+                x, y, i11, i12, i22 = (float(v) for v in fields[3:8])
+            except (IndexError, ValueError) as exc:
+                raise BadLogError(f"{path}:{number}: EDGE_SE2_XY needs two ids, x y and the information's upper "
+                                  "triangle I11 I12 I22") from exc
+            information = np.array([[i11, i12], [i12, i22]])
+            if not (np.isfinite(information).all() and np.isfinite([x, y]).all() and np.hypot(x, y) > 0
+                    and np.all(np.linalg.eigvalsh(information) > 0)):
+                raise BadLogError(f"{path}:{number}: EDGE_SE2_XY needs a finite, nonzero x y and a positive "
+                                  "definite information matrix")
+            if not (0 <= pose < 2**56 and 0 <= landmark < 2**56) or not initial.exists(pose) or not initial.exists(
+                    _L(landmark)):
+                raise BadLogError(f"{path}:{number}: EDGE_SE2_XY {pose} {landmark} names a vertex the file does not "
+                                  "have (VERTEX_SE2 for the pose, VERTEX_XY for the landmark)")
+            bearing, distance, covariance = bearing_range_covariance(np.array([x, y]), np.linalg.inv(information))
+            model = gtsam.noiseModel.Gaussian.Covariance(covariance)
+            if kernel != "none":  # the widths GTSAM's reader gives the other edges
+                estimator = (gtsam.noiseModel.mEstimator.Huber.Create(1.345) if kernel == "huber"
+                             else gtsam.noiseModel.mEstimator.Tukey.Create(4.6851))
+                model = gtsam.noiseModel.Robust.Create(estimator, model)
+            factors.add(gtsam.BearingRangeFactor2D(pose, _L(landmark), gtsam.Rot2(bearing), distance, model))
+    return factors
+
+
+_LANDMARK_TAGS = ("EDGE_SE2_XY", "EDGE_SE3_TRACKXYZ", "PARAMS_SE3OFFSET")
+
+
+def _landmark_lines(path: Path) -> list[str]:
+    """The lines of a g2o file's landmark edges (and the sensor offsets they name). Solving moves
+    vertices, never edges: written back as read, they give the cost GTSAM solved, where converting
+    GTSAM's bearing-range factors back to x y (z) would not."""
+    with open(path, errors="replace") as handle:
+        return [line.strip() for line in handle if line.startswith(_LANDMARK_TAGS)]
 
 
 def optimize(pose_graph: PoseGraph, method: Method = "lm", max_iterations: int = 100,
@@ -128,6 +187,11 @@ def _isam2(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool)
         new_factors = gtsam.NonlinearFactorGraph()
         for index in by_step.get(step, []):
             new_factors.add(graph.at(index))
+        if _is_landmark(key):  # a landmark: sorted after every pose, it joins with its edges
+            new_values = gtsam.Values()
+            new_values.insert(key, initial.atPoint3(key) if is3d else initial.atPoint2(key))
+            isam.update(new_factors, new_values)
+            continue
         guess = initial.atPose3(key) if is3d else initial.atPose2(key)
         if step > 0:
             previous = keys[step - 1]
@@ -151,7 +215,7 @@ def _isam2(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool)
 def marginal_covariances(pose_graph: PoseGraph, values: gtsam.Values) -> dict[int, np.ndarray]:
     """The marginal covariance of every pose (3x3 or 6x6, in GTSAM's tangent order)."""
     marginals = gtsam.Marginals(pose_graph.graph, values)
-    return {int(k): marginals.marginalCovariance(k) for k in values.keys()}
+    return {int(k): marginals.marginalCovariance(k) for k in values.keys() if not _is_landmark(k)}
 
 
 def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path:
@@ -162,7 +226,11 @@ def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path
     graph = pose_graph.graph
     lines = []
     for key in sorted(values.keys()):
-        if pose_graph.is3d:
+        if _is_landmark(key):  # GTSAM reads landmark vertex j as key l(j)
+            point = values.atPoint3(key) if pose_graph.is3d else values.atPoint2(key)
+            lines.append(_g2o_line("VERTEX_TRACKXYZ" if pose_graph.is3d else "VERTEX_XY", [gtsam.Symbol(key).index()],
+                                   list(point)))
+        elif pose_graph.is3d:
             pose = values.atPose3(key)
             t, q = pose.translation(), pose.rotation().toQuaternion()
             lines.append(_g2o_line("VERTEX_SE3:QUAT", [key], [*t, q.x(), q.y(), q.z(), q.w()]))
@@ -170,7 +238,10 @@ def write_graph(path: Path, pose_graph: PoseGraph, values: gtsam.Values) -> Path
             pose2 = values.atPose2(key)
             lines.append(_g2o_line("VERTEX_SE2", [key], [pose2.x(), pose2.y(), pose2.theta()]))
     for index in range(graph.size() - 1):  # the last factor is the gauge prior: ours, not the file's
-        lines.append(_edge_line(graph.at(index), pose_graph.is3d, path))
+        factor = graph.at(index)
+        if not isinstance(factor, gtsam.BearingRangeFactor2D | gtsam.BearingRangeFactor3D):  # those: as read
+            lines.append(_edge_line(factor, pose_graph.is3d, path))
+    lines += pose_graph.landmark_lines
     temporary = path.with_name(f".{path.name}.tmp")  # complete or absent: written aside, then renamed
     temporary.write_text("\n".join(lines) + "\n")
     temporary.replace(path)

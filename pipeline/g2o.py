@@ -4,7 +4,8 @@ observations) as edges with their information matrices.
 Planar graphs use VERTEX_SE2 / EDGE_SE2 (dx dy dtheta, information upper triangle I11 I12 I13 I22
 I23 I33) and VERTEX_XY / EDGE_SE2_XY for landmarks; 3D graphs use VERTEX_SE3:QUAT / EDGE_SE3:QUAT,
 whose information is over (x, y, z, qx, qy, qz): a rotation-vector covariance is mapped through
-q_vec ~ r / 2.
+q_vec ~ r / 2, and VERTEX_TRACKXYZ / EDGE_SE3_TRACKXYZ (through the identity PARAMS_SE3OFFSET 0)
+for landmarks.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ from pipeline.types import LandmarkObservation, OdometryStep
 
 _PLANAR = np.array([0, 1, 5])
 _MIN_VARIANCE = 1e-12  # a control known exactly still needs a finite information
+# A pole observed by a planar extractor is a point at the base's height, known only roughly there:
+# the standard deviation the LiDAR graph gives it (backends.config, loop.landmark_height_sigma_m).
+FOOT_HEIGHT_SIGMA_M = 0.5
 
 
 def _information(covariance: np.ndarray) -> np.ndarray:
@@ -65,11 +69,16 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
 
 
 def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
-                    loop_closures: Sequence[tuple[int, int, np.ndarray, np.ndarray]] = ()) -> Path:
+                    loop_closures: Sequence[tuple[int, int, np.ndarray, np.ndarray]] = (),
+                    observations: list[tuple[int, int, LandmarkObservation]] | None = None,
+                    landmarks: dict[int, np.ndarray] | None = None) -> Path:
     """Poses (F, 4, 4) as VERTEX_SE3:QUAT, consecutive steps and loop closures (old, new, T_old_new,
-    6x6 covariance) as EDGE_SE3:QUAT."""
+    6x6 covariance) as EDGE_SE3:QUAT, and landmarks ((x, y) by id) as VERTEX_TRACKXYZ F + id with
+    their observations as EDGE_SE3_TRACKXYZ (which GTSAM reads as bearing-range factors)."""
     quats = quat_wxyz_from_matrix(poses[:, :3, :3])
     to_quaternion = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
+    base = len(poses)
+    seen = [o for o in observations or [] if o[0] < base and o[1] in (landmarks or {})]
 
     def write(f: IO[str]) -> None:
         for i, (T, (w, x, y, z)) in enumerate(zip(poses, quats)):
@@ -79,5 +88,26 @@ def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
             w, x, y, z = quat_wxyz_from_matrix(D[:3, :3])
             info = _information(to_quaternion @ covariance @ to_quaternion.T)
             f.write(f"EDGE_SE3:QUAT {a} {b} {_numbers((*D[:3, 3], x, y, z, w))} {_upper(info)}\n")
+        if not seen:
+            return
+        f.write("PARAMS_SE3OFFSET 0 0 0 0 0 0 0 1\n")  # the observations are in the base frame itself
+        for j, height in sorted(_foot_heights(poses, seen).items()):
+            x, y = (landmarks or {})[j][:2]
+            f.write(f"VERTEX_TRACKXYZ {base + j} {_numbers((x, y, height))}\n")
+        for frame, landmark, obs in seen:
+            covariance = np.zeros((3, 3))
+            covariance[:2, :2] = obs.R
+            covariance[2, 2] = FOOT_HEIGHT_SIGMA_M ** 2
+            f.write(f"EDGE_SE3_TRACKXYZ {frame} {base + landmark} 0 {_numbers((*obs.z, 0.0))} "
+                    f"{_upper(_information(covariance))}\n")
 
     return atomic_write(path, write)
+
+
+def _foot_heights(poses: np.ndarray, observations: list[tuple[int, int, LandmarkObservation]]) -> dict[int, float]:
+    """Each landmark's height: the mean of its observations' feet (at the base's height) in the map."""
+    heights: dict[int, list[float]] = {}
+    for frame, landmark, obs in observations:
+        T = poses[frame]
+        heights.setdefault(landmark, []).append(float(T[2, :2] @ obs.z + T[2, 3]))
+    return {j: float(np.mean(h)) for j, h in heights.items()}

@@ -109,11 +109,11 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
 
 
 def _write_graph(path: Path, record: RunRecord, estimate: Trajectory) -> Path:
-    if not record.planar:
-        return write_se3_graph(path, estimate.poses, record.steps, record.loop_closures)
-    planar = np.array([planar_from_pose(T) for T in estimate.poses])
     landmarks = {lm["id"]: np.array([lm["x"], lm["y"]]) for lm in record.landmarks}
     observations = [o for o in record.observations if o[1] in landmarks]
+    if not record.planar:
+        return write_se3_graph(path, estimate.poses, record.steps, record.loop_closures, observations, landmarks)
+    planar = np.array([planar_from_pose(T) for T in estimate.poses])
     return write_planar_graph(path, planar, record.steps, observations, landmarks, record.loop_closures)
 
 

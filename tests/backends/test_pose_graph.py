@@ -11,7 +11,10 @@ import pytest
 
 from backends.pose_graph import load_graph, marginal_covariances, optimize, write_graph
 from pipeline.errors import BadLogError
-from tests.conftest import run_cli, shared_file
+from pipeline.g2o import write_planar_graph, write_se3_graph
+from pipeline.geometry import planar_from_pose
+from pipeline.types import LandmarkObservation, OdometryStep
+from tests.conftest import T0, planar_pose, run_cli, shared_file
 
 
 def bare_gtsam_cost(path: Path, is3d: bool) -> float:
@@ -94,3 +97,49 @@ def test_an_empty_graph_file_is_a_clear_error(tmp_path: Path) -> None:
     (tmp_path / "empty.g2o").touch()
     result = run_cli("optimize", str(tmp_path / "empty.g2o"), "--out", str(tmp_path / "x.g2o"))
     assert result.returncode == 3 and "the file is empty" in result.stderr and "Traceback" not in result.stderr
+
+
+def _landmark_world(seed: int = 0) -> tuple[np.ndarray, list[OdometryStep], list, dict[int, np.ndarray]]:
+    """A noisy drive once round a circle past 12 landmarks: poses, steps, observations, landmark guesses."""
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    truth = [planar_pose(10 * np.cos(a), 10 * np.sin(a), a + np.pi / 2, z=0.1 * np.sin(a)) for a in angles]
+    centres = {j: np.array([14 * np.cos(b), 14 * np.sin(b)]) for j, b in enumerate(np.linspace(0, 2 * np.pi, 12,
+                                                                                                    endpoint=False))}
+    covariance = np.diag([0.05, 0.05, 0.01, 0.001, 0.001, 0.002]) ** 2
+    steps, poses = [], [truth[0]]
+    for k, T in enumerate(truth):
+        delta = np.linalg.inv(truth[k - 1]) @ T if k else np.eye(4)
+        noisy = delta @ planar_pose(*rng.normal(0, [0.05, 0.05, 0.002]))
+        steps.append(OdometryStep(k, T0 + k * 10**8, poses[-1] @ noisy if k else np.eye(4), noisy, covariance))
+        if k:
+            poses.append(poses[-1] @ noisy)
+    observations = []
+    for k, T in enumerate(truth):
+        for j, c in centres.items():
+            body = np.linalg.inv(T) @ np.array([*c, T[2, 3], 1.0])
+            if np.hypot(*body[:2]) < 9:
+                observations.append((k, j, LandmarkObservation(body[:2] + rng.normal(0, 0.1, 2), np.eye(2) * 0.01)))
+    guesses = {j: c + rng.normal(0, 0.5, 2) for j, c in centres.items()}
+    return np.stack(poses), steps, observations, guesses
+
+
+@pytest.mark.parametrize("is3d", [False, True], ids=["planar", "3d"])
+def test_landmarks_are_in_the_graph_and_read_back_at_the_solvers_cost(is3d: bool, tmp_path: Path) -> None:
+    """A run's pose_graph.g2o with landmarks (EDGE_SE2_XY, which GTSAM's reader passes over, or
+    EDGE_SE3_TRACKXYZ): every observation is a factor, and the solved graph re-reads at its cost."""
+    poses, steps, observations, guesses = _landmark_world()
+    path = tmp_path / "run.g2o"
+    if is3d:
+        write_se3_graph(path, poses, steps, observations=observations, landmarks=guesses)
+    else:
+        write_planar_graph(path, np.array([planar_from_pose(T) for T in poses]), steps, observations, guesses)
+    graph = load_graph(path)
+    assert graph.landmarks == 12 and graph.graph.size() == len(steps) - 1 + len(observations) + 1  # + the gauge
+    solution = optimize(graph)
+    assert solution.final_error < 0.5 * solution.initial_error
+    write_graph(tmp_path / "solved.g2o", graph, solution.values)
+    again = load_graph(tmp_path / "solved.g2o")
+    assert again.graph.error(again.initial) == pytest.approx(solution.final_error, rel=1e-9)
+    assert optimize(graph, "isam2").final_error == pytest.approx(solution.final_error, rel=0.05)  # one pass, not converged
+    assert len(marginal_covariances(graph, solution.values)) == len(poses)  # the poses' only

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from backends.pose_graph import load_graph
 from pipeline.config import load_config
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
@@ -34,3 +35,6 @@ def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
     estimate, odometry = (np.loadtxt(result.folder / f"{name}.tum") for name in ("trajectory", "odometry"))
     assert np.ptp(odometry[:, 3]) > 0.02 and np.allclose(estimate[:, 3], odometry[:, 3])  # 0.041 m of height
     assert not np.allclose(estimate[:, 4:6], 0.0) and "z, roll and pitch" in e["pose_3d"]
+    # The 3D pose graph holds the trees too, so `slamkit optimize` on it solves the map, not the odometry alone.
+    graph = load_graph(result.folder / "pose_graph.g2o")
+    assert graph.landmarks == len(landmarks) and graph.graph.size() > 3 * metrics["frames"]
