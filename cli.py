@@ -187,7 +187,7 @@ def show_config(
 
 @app.command("run")
 def run_log(
-    log: Annotated[Path, typer.Argument(help="MCAP, CARMEN or landmark log")],
+    log: Annotated[Path | None, typer.Argument(help="MCAP, CARMEN or landmark log")] = None,
     backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph "
                                                 "(sets backend.kind; default none)")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
@@ -195,13 +195,28 @@ def run_log(
     skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
     config: ConfigOption = None,
     overrides: SetOption = None,
+    resume_folder: Annotated[Path | None, typer.Option(
+        "--resume", help="Go on with a killed or interrupted run from its folder's last checkpoint (its log and "
+                         "config; no other option)")] = None,
 ) -> None:
     """Run the pipeline over a log and write a run folder (runs/<log>-<time>/, runs/latest)."""
+    from pipeline.checkpoint import CHECKPOINT_DIR
     from pipeline.report import metric_rows
-    from pipeline.runner import run
+    from pipeline.runner import resume, run
 
-    cfg = _config(config, overrides, topic, skip_corrupt, backend)
-    result = run(log, cfg, out, progress=lambda frames, total: _progress(frames, total, "odometry"))
+    def progress(frames: Iterator, total: int | None) -> Iterator:
+        return _progress(frames, total, "odometry")
+
+    if resume_folder is not None:
+        given = [flag for flag, value in (("LOG", log), ("--backend", backend), ("--topic", topic), ("-c", config),
+                                          ("--set", overrides), ("--skip-corrupt", skip_corrupt)) if value]
+        if given:
+            raise BadConfigError(f"--resume goes on with the run's own log and config: drop {', '.join(given)}")
+        result = resume(resume_folder, progress)
+    elif log is None:
+        raise BadConfigError("slamkit run needs a LOG (or --resume RUN_FOLDER): e.g. slamkit run data/sample.mcap")
+    else:
+        result = run(log, _config(config, overrides, topic, skip_corrupt, backend), out, progress=progress)
     m = result.metrics
     console.print(f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s), "
                   f"backend {m['backend']}", highlight=False)
@@ -212,7 +227,10 @@ def run_log(
     console.print(table)
     console.print(f"run folder: {result.folder}", highlight=False)
     if result.interrupted:
-        err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed")
+        again = (f"; go on with: slamkit run --resume {result.folder}"
+                 if (result.folder / CHECKPOINT_DIR).exists() and result.exit_code == 130 else "")
+        err.print(f"[yellow]warning:[/] {result.interrupted}; the run folder holds the frames processed{again}",
+                  highlight=False)
         raise typer.Exit(result.exit_code)  # 130 interrupted; a stop by bad data 4, by a bad log 3
 
 

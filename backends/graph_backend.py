@@ -17,7 +17,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, polish
+from backends.batch import BatchSolution, RecordedIsam2, polish
 from backends.bearing import bearing_range_covariance
 from backends.config import GraphConfig, with_sensor_defaults
 from pipeline.motion_models import compose_motion
@@ -37,7 +37,7 @@ class GraphSlamBackend:
             raise BadConfigError("--backend graph needs the log's landmark ids (backend.association=known); "
                                  "with hidden ids use --backend ekf")
         self.config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
-        self.isam = gtsam.ISAM2()
+        self.isam = RecordedIsam2()
         self.graph = gtsam.NonlinearFactorGraph()  # everything added, for the final marginals and cost
         self.stamps: list[int] = []
         self.landmark_ids: list[int] = []

@@ -22,7 +22,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, grow, polish
+from backends.batch import BatchSolution, RecordedIsam2, grow, polish
 from backends.config import GraphConfig, ScanGraphConfig
 from backends.correlative import LikelihoodGrid
 from pipeline.geometry import planar_between, planar_covariance, planar_from_pose, planar_pose, planar_transform
@@ -89,7 +89,7 @@ class LaserGraphBackend:
         self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
         # ICP refines a correlative pose a cell or two off: a short reach and few iterations do.
         self._icp = LaserMatcherConfig(max_correspondence_m=0.3, huber_m=0.05, max_iterations=20)
-        self.isam = gtsam.ISAM2()
+        self.isam = RecordedIsam2()
         self.graph = gtsam.NonlinearFactorGraph()
         self.node_frames: list[int] = []  # the frame index of each node
         self.stamps: list[int] = []  # every frame's stamp

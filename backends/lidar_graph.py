@@ -19,7 +19,7 @@ from functools import cached_property
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, grow, polish
+from backends.batch import BatchSolution, RecordedIsam2, grow, polish
 from backends.config import GraphConfig
 from backends.loop_closure import LoopClosure, LoopDetector
 from pipeline.geometry import planar_from_pose
@@ -69,7 +69,7 @@ class LidarGraphBackend:
         self.loop_config = loop
         self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
         self.detector = LoopDetector(loop)
-        self.isam = gtsam.ISAM2()
+        self.isam = RecordedIsam2()
         self.graph = gtsam.NonlinearFactorGraph()
         self.stamps: list[int] = []
         self.closures: list[LoopClosure] = []

@@ -91,6 +91,20 @@ class LoopDetector:
         self.rejected = 0
         self.inconsistent = 0
 
+    def __getstate__(self) -> dict:
+        """Picklable state: Open3D's clouds as their points and normals."""
+        state = dict(self.__dict__)
+        state["clouds"] = [(np.asarray(c.points), np.asarray(c.normals)) for c in self.clouds]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.clouds = []
+        for points, normals in state["clouds"]:
+            cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+            cloud.normals = o3d.utility.Vector3dVector(normals)
+            self.clouds.append(cloud)
+
     def add(self, frame: int, stamp_ns: int, points_base: np.ndarray, travelled_m: float) -> None:
         """Make a frame a keyframe (its deskewed points in its base frame, the path length so far)."""
         descriptor = scan_context(points_base, self.config)

@@ -19,3 +19,10 @@ class OutputConfig(BaseModel):
         default_factory=lambda: list(get_args(OutputFormat)),
         description="Outputs a run writes (e.g. [tum, kitti] for poses only; `slamkit export` writes the others "
                     "later from record.npz). The TUM trajectories are always written: the run's evaluation reads them")
+    checkpoint_every_s: float | None = Field(
+        30.0, gt=0, allow_inf_nan=False,
+        description="Seconds between checkpoints of the run's state (checkpoint/ in the run folder, for "
+                    "`slamkit run --resume FOLDER` after a kill); at least 20 times a checkpoint's own time "
+                    "apart, so they cost at most 5%; null: none by time")
+    checkpoint_every_frames: int | None = Field(
+        None, gt=0, description="Frames between checkpoints as well (null: by time only)")

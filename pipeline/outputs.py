@@ -50,16 +50,25 @@ def _atomic(path: Path, mode: str, write: Callable[[IO], object]) -> Path:
     return path
 
 
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+
+
+def tum_line(stamp_ns: int, T: np.ndarray, quat_wxyz: np.ndarray) -> str:
+    """One TUM line: t in seconds with nanosecond precision, position, quaternion x y z w."""
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    w, x, y, z = quat_wxyz
+    return f"{sec}.{nsec:09d} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n"
+
+
 def write_tum(path: Path, trajectory: Trajectory) -> Path:
     """TUM: ``t x y z qx qy qz qw`` per line, t in seconds with nanosecond precision."""
 
     quats = quat_wxyz_from_matrix(trajectory.poses[:, :3, :3]) if len(trajectory) else np.zeros((0, 4))
 
     def write(f: IO[str]) -> None:
-        f.write("# timestamp tx ty tz qx qy qz qw\n")
-        for stamp, T, (w, x, y, z) in zip(trajectory.stamps_ns, trajectory.poses, quats):
-            sec, nsec = divmod(int(stamp), 1_000_000_000)
-            f.write(f"{sec}.{nsec:09d} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n")
+        f.write(TUM_HEADER)
+        for stamp, T, quat in zip(trajectory.stamps_ns, trajectory.poses, quats):
+            f.write(tum_line(stamp, T, quat))
 
     return atomic_write(path, write)
 

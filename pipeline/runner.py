@@ -3,11 +3,14 @@
 ``run`` resolves the config for the log, builds and checks every stage (``pipeline.registry``)
 before it makes the run folder, streams the log through them timing each, gathers the truth beside
 the estimator (which never sees it), scores the estimate (``pipeline.evaluation``) and writes the
-run folder, also with whatever was computed when the run is interrupted or a stage fails.
+run folder, also with whatever was computed when the run is interrupted or a stage fails. While it
+streams it appends the odometry and checkpoints the stages (``pipeline.checkpoint``); ``resume``
+goes on from a killed or interrupted run's last checkpoint.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections import Counter
@@ -20,9 +23,12 @@ import numpy as np
 
 from backends.config import EkfConfig, GraphConfig
 from pipeline.config import SlamkitConfig, config_as_yaml, resolve
-from pipeline.errors import SlamkitError
+from pipeline.checkpoint import CheckpointSchedule, TumAppender, load_checkpoint, remove_checkpoint, save_checkpoint
+from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import RunTruth, accuracy, folder_ape, hide_ids
+from pipeline.feature_stage import FeatureStage
 from pipeline.geometry import with_planar_state
+from pipeline.interrupts import InterruptGuard
 from pipeline.mapping.scan_store import ScanStore
 from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.registry import Stages, build_stages
@@ -30,6 +36,7 @@ from pipeline.report import write_report
 from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
+from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame,
                             SensorKind)
 
@@ -60,7 +67,7 @@ class RunResult:
 
 @dataclass
 class _Streamed:
-    """What streaming the log through the stages gave."""
+    """What streaming the log through the stages gave (carried by checkpoints)."""
 
     steps: list[OdometryStep] = field(default_factory=list)
     scans: ScanStore | None = None
@@ -68,6 +75,21 @@ class _Streamed:
     exit_code: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"odometry": 0.0, "features": 0.0, "estimator": 0.0})
     wall_s: float = 0.0
+    complete: bool = False  # every frame of the log went through
+    resumed_at: list[int] = field(default_factory=list)  # the frames done when each resume began
+
+
+@dataclass
+class _Checkpoint:
+    """A run's state at a frame boundary: what ``--resume`` goes on from."""
+
+    log_path: Path
+    config: SlamkitConfig
+    odometry: Odometry
+    features: FeatureStage | None
+    estimator: Estimator | None
+    truth: RunTruth
+    streamed: _Streamed
 
 
 def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "runs",
@@ -84,46 +106,110 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     else:
         folder.mkdir(parents=True, exist_ok=True)
     write_text(folder / "config.yaml", config_as_yaml(config))
-    streamed = _stream(stages, config, truth, progress)
-    estimate = stages.estimator.result() if stages.estimator is not None else None
-    record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
-    record.metrics = _metrics(log_path, config, stages, streamed, estimate)
-    scored, record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
-    record.metrics["accuracy"] = scored.as_dict()
-    _write(folder, record, config)
+    streamed = _Streamed()
+    if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
+        streamed.scans = ScanStore(config.mapping.frame_voxel_m)
+    return _go(folder, _Checkpoint(log_path, config, stages.odometry, stages.features, stages.estimator, truth,
+                                   streamed), source, progress)
+
+
+def resume(folder: Path, progress: Progress | None = None) -> RunResult:
+    """Go on with a run from its folder's last checkpoint, with its config, and write its run
+    folder as an uninterrupted run would have."""
+    state = load_checkpoint(folder)
+    if not isinstance(state, _Checkpoint):
+        raise BadConfigError(f"--resume {folder}: its checkpoint holds no run state: run the log again")
+    if not state.log_path.exists():
+        raise BadConfigError(f"--resume {folder}: the log it read, {state.log_path}, is gone; put it back there")
+    source = open_source(state.log_path, state.config.source)
+    state.streamed.interrupted, state.streamed.exit_code = None, 0
+    state.streamed.resumed_at.append(len(state.streamed.steps))
+    log.info("resuming %s at frame %d", folder, len(state.streamed.steps))
+    return _go(folder, state, source, progress)
+
+
+def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | None) -> RunResult:
+    """Stream the frames not yet done, then estimate, score and write the run folder; Ctrl-C and
+    SIGTERM end it at a frame boundary with a checkpoint to resume from."""
+    guard = InterruptGuard()
+    stages = Stages(source, state.odometry, state.features, state.estimator)
+    streamed, config, truth = state.streamed, state.config, state.truth
+    with guard.installed():
+        whole = streamed.complete or _stream(folder, state, stages, guard, progress)
+        with guard.holding():
+            if whole:  # what remains (the estimate, the outputs) can be redone from here after a kill
+                save_checkpoint(folder, state, _progress_of(state))
+            estimate = stages.estimator.result() if stages.estimator is not None else None
+            record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
+            record.metrics = _metrics(state.log_path, config, stages, streamed, estimate)
+            scored, record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
+            record.metrics["accuracy"] = scored.as_dict()
+            _write(folder, record, config)
+            if streamed.interrupted is None:
+                remove_checkpoint(folder)
     if streamed.interrupted and not streamed.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", streamed.interrupted, folder, len(record.steps))
     return RunResult(folder, record, record.metrics, streamed.interrupted, stages.estimator, streamed.exit_code)
 
 
-def _stream(stages: Stages, config: SlamkitConfig, truth: RunTruth, progress: Progress | None) -> _Streamed:
-    """Every frame through odometry, features and the estimator (each timed), the truth beside them."""
-    out = _Streamed()
-    if config.mapping.enabled and stages.source.kind is not SensorKind.LANDMARKS:
-        out.scans = ScanStore(config.mapping.frame_voxel_m)
+def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGuard, progress: Progress | None) -> bool:
+    """The frames not yet done through odometry, features and the estimator (each timed), the truth
+    beside them; a frame joins the record only once every stage has taken it, and a checkpoint is
+    written at a frame boundary when due. True when it ended at a frame boundary (the stages' state
+    is whole), False when a frame was cut short."""
+    out, config, truth = state.streamed, state.config, state.truth
     planar = stages.source.kind is SensorKind.SCAN
     hidden = isinstance(config.backend, EkfConfig | GraphConfig) and config.backend.association == "unknown"
-    frames: Iterator = iter(stages.source)
+    done = len(out.steps)
+    frames: Iterator = itertools.islice(iter(stages.source), done, None)
     if progress is not None:
-        frames = progress(frames, stages.source.frame_count)
+        total = stages.source.frame_count
+        frames = progress(frames, None if total is None else max(total - done, 0))
+    schedule = CheckpointSchedule(config.output.checkpoint_every_s, config.output.checkpoint_every_frames)
+    appender = TumAppender(folder / "odometry.tum", out.steps)
     started = time.perf_counter()
+    in_frame = False  # between taking a frame and its joining the record
     try:
         for frame in frames:
+            in_frame = True
             step = _timed(out, "odometry", stages.odometry.step, frame)
-            if out.scans is not None and stages.odometry.last_points_base is not None:
-                out.scans.add(len(out.steps), stages.odometry.last_points_base, stages.odometry.sensor_origin_base, planar)
-            out.steps.append(step)
+            points = stages.odometry.last_points_base
             observations = _timed(out, "features", _observations, frame, stages)
-            truth.add(frame, step, observations)
             if stages.estimator is not None:
                 _timed(out, "estimator", stages.estimator.step,
                        _estimator_input(frame, step, hide_ids(observations) if hidden else observations, stages))
-    except KeyboardInterrupt:
-        out.interrupted, out.exit_code = "interrupted by the user", 130
+            if out.scans is not None and points is not None:
+                out.scans.add(len(out.steps), points, stages.odometry.sensor_origin_base, planar)
+            out.steps.append(step)
+            truth.add(frame, step, observations)
+            appender.append(step)
+            in_frame = False
+            if guard.requested:
+                out.interrupted, out.exit_code = "interrupted by the user", 130
+                return True
+            if schedule.due(len(out.steps)):
+                with guard.holding():
+                    out.wall_s += time.perf_counter() - started
+                    started = time.perf_counter()
+                    schedule.done(len(out.steps), save_checkpoint(folder, state, _progress_of(state)))
+        out.complete = True
+        return True
+    except KeyboardInterrupt:  # a second signal (or one without the guard): inside a frame, or between two
+        out.interrupted, out.exit_code = f"interrupted by the user{' inside a frame' if in_frame else ''}", 130
+        if not in_frame:
+            return True
     except SlamkitError as exc:
         out.interrupted, out.exit_code = f"stopped by an error: {exc}", exc.exit_code
-    out.wall_s = time.perf_counter() - started
-    return out
+    finally:
+        appender.close()
+        out.wall_s += time.perf_counter() - started
+    return False
+
+
+def _progress_of(state: _Checkpoint) -> dict:
+    steps = state.streamed.steps
+    return {"log": str(state.log_path), "frames_done": len(steps), "last_stamp_ns": steps[-1].stamp_ns if steps else None,
+            "complete": state.streamed.complete, "runtime_s": state.streamed.wall_s}
 
 
 def _timed(out: _Streamed, stage: str, call: Callable[..., T], *args: Any) -> T:
@@ -175,7 +261,8 @@ def _metrics(log_path: Path, config: SlamkitConfig, stages: Stages, streamed: _S
     metrics = {"log": str(log_path), "primary_topic": stages.source.primary_topic, "backend": config.backend.kind,
                "frames": len(steps), "runtime_s": streamed.wall_s,
                "frames_per_second": len(steps) / max(streamed.wall_s, 1e-9),
-               "stage_seconds": dict(streamed.seconds), "interrupted": streamed.interrupted, "odometry": odometry}
+               "stage_seconds": dict(streamed.seconds), "interrupted": streamed.interrupted,
+               "resumed_at_frames": list(streamed.resumed_at), "odometry": odometry}
     if estimate is not None:
         estimator = dict(estimate.metrics)
         if stages.source.kind is SensorKind.LIDAR and any(r.T is None for r in estimate.trajectory):

@@ -50,11 +50,24 @@ class Deskewer:
     """KISS-ICP's preprocessing (range limits, deskew at constant velocity) and the gyroscope's deskew."""
 
     def __init__(self, kiss: KISSConfig) -> None:
-        kiss.data.deskew = True
-        self._preprocessor = get_preprocessor(kiss)
-        kiss.data.deskew = False  # KISS-ICP divides by the time span: constant times need the plain one
-        self._range_filter = get_preprocessor(kiss)
+        self._kiss = kiss.model_copy(deep=True)
+        self._build_preprocessors()
         self.times = TimeReport()
+
+    def _build_preprocessors(self) -> None:
+        """KISS-ICP's preprocessors (C++ objects without state, rebuilt after a checkpoint)."""
+        deskewing = self._kiss.model_copy(deep=True)
+        deskewing.data.deskew = True
+        self._preprocessor = get_preprocessor(deskewing)
+        deskewing.data.deskew = False  # KISS-ICP divides by the time span: constant times need the plain one
+        self._range_filter = get_preprocessor(deskewing)
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_preprocessor", "_range_filter")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._build_preprocessors()
 
     def sweep_times(self, cloud: PointCloud, period_ns: int | None, index: int) -> tuple[np.ndarray | None, int, int]:
         """Usable per-point times (or None, with the reason counted), the sweep's start and end ns."""

@@ -84,19 +84,44 @@ class Tracker:
     def __init__(self, config: OdometryConfig, kiss: KISSConfig, voxel_size: float) -> None:
         self.config = config
         self.voxel_size = voxel_size
-        self.registration = get_registration(kiss)
-        # Along an unconstrained direction ICP slides slowly to wherever the sampling pulls it, using all
-        # its iterations (six times KISS-ICP's time in a bare hallway); the slide is discarded anyway.
-        kiss.registration.max_num_iterations = min(config.max_iterations, _DEGENERATE_ITERATIONS)
-        self._degenerate_registration = get_registration(kiss)
-        self.threshold = get_threshold_estimator(kiss)
-        self.map = get_voxel_hash_map(kiss)
+        self._kiss = kiss.model_copy(deep=True)
+        self._deviations: list[np.ndarray] = []  # every model deviation the threshold learnt, for a checkpoint
+        self._build_kiss_parts()
         robust = config.robustness
         self.detector = FailureDetector(robust, voxel_size, config.max_range_m) if robust.detect_failures else None
         self.robustness = RobustnessReport()
         self.fitted: FittedSweep | None = None  # the last sweep, when fitted in continuous time
         self._weakest: deque[float] = deque(maxlen=_DEGENERACY_MEMORY)  # the least observed share of recent frames
         self._index = 0  # the frame being registered, for messages
+
+    def _build_kiss_parts(self) -> None:
+        """KISS-ICP's registrations, adaptive threshold and local map (C++ objects, rebuilt after a checkpoint)."""
+        self.registration = get_registration(self._kiss)
+        # Along an unconstrained direction ICP slides slowly to wherever the sampling pulls it, using all
+        # its iterations (six times KISS-ICP's time in a bare hallway); the slide is discarded anyway.
+        degenerate = self._kiss.model_copy(deep=True)
+        degenerate.registration.max_num_iterations = min(self.config.max_iterations, _DEGENERATE_ITERATIONS)
+        self._degenerate_registration = get_registration(degenerate)
+        self.threshold = get_threshold_estimator(self._kiss)
+        self.map = get_voxel_hash_map(self._kiss)
+
+    def __getstate__(self) -> dict:
+        """Picklable state: the local map as its points, the threshold as the deviations it learnt."""
+        state = {k: v for k, v in self.__dict__.items()
+                 if k not in ("registration", "_degenerate_registration", "threshold", "map")}
+        state["map_points"] = self.map.point_cloud()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """Rebuild KISS-ICP's parts: the map from its points (each voxel's points in their order, so
+        the same map), the threshold by replaying its deviations (the same running mean)."""
+        map_points = state.pop("map_points")
+        self.__dict__.update(state)
+        self._build_kiss_parts()
+        if len(map_points):
+            self.map.add_points(map_points)
+        for deviation in self._deviations:
+            self.threshold.update_model_deviation(deviation)
 
     def degeneracy(self, source: np.ndarray, dense: cKDTree) -> Degeneracy:
         """Which directions the sweep's surfaces leave unconstrained (in this frame, or in the median of
@@ -160,7 +185,9 @@ class Tracker:
                   sigma: float) -> np.ndarray:
         """A healthy registration: the threshold learns its correction; a bent sweep is fitted from it."""
         self.robustness.fitness.append(fitness)
-        self.threshold.update_model_deviation(invert_pose(initial) @ pose)
+        deviation = invert_pose(initial) @ pose
+        self.threshold.update_model_deviation(deviation)
+        self._deviations.append(deviation)
         return pose if bent is None else self.fit_sweep(*bent, pose, sigma)[0]
 
     def _lost(self, source: np.ndarray, frame_points: np.ndarray, pose: np.ndarray, initial: np.ndarray, fitness: float,
