@@ -4,7 +4,8 @@ documents (0, 2, 3, 4) and none an internal error (70) or a hang.
 
 The corpus: ``data/sample.mcap`` as recorded (many chunks) and rewritten into one chunk, and when
 ``../shared/data`` is beside the repository the start of the raw Intel CARMEN log, the start of the
-Victoria Park landmark log and the Intel pose graph, and a config from ``slamkit config``. The
+Victoria Park landmark log, the EKF's pose graph of it (with landmarks) and the Intel pose graph,
+and a config from ``slamkit config``. The
 mutations: bytes flipped, the file truncated, a span zeroed, a span duplicated in place, two spans
 swapped (for text files also whole lines), numbers turned into nan, inf or 1e308. Each case runs in a
 forked child that is killed when it outlives the alarm (native code does not return to Python to
@@ -95,6 +96,13 @@ def corpus(work: Path) -> dict[str, tuple[Path, Callable[[Path, Path], list[str]
         (work / "victoria-start.txt").write_text("".join(open(victoria).readlines()[:400]))
         seeds["landmarks"] = (work / "victoria-start.txt",
                               lambda f, out: ["run", str(f), "--out", str(out), "--backend", "ekf", *LIGHT_RUN])
+        from pipeline.config import load_config
+        from pipeline.runner import run
+
+        # A run's own pose graph, with landmarks (EDGE_SE2_XY, which slamkit reads itself).
+        landmark_graph = run(work / "victoria-start.txt", load_config(backend="ekf"), work / "seed-run").folder
+        seeds["g2o-landmarks"] = (landmark_graph / "pose_graph.g2o",
+                                  lambda f, out: ["optimize", str(f), "--out", str(out / "solved.g2o"), "--kernel", "huber"])
     if graph.exists():
         seeds["g2o"] = (graph, lambda f, out: ["optimize", str(f), "--out", str(out / "solved.g2o")])
     from pipeline.config import SlamkitConfig, config_as_yaml
