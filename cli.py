@@ -143,7 +143,7 @@ def _print_frames(summary: FrameSummary) -> None:
 
 @app.command()
 def info(
-    log: Annotated[Path, typer.Argument(help="MCAP log")],
+    log: Annotated[Path, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, CARMEN or landmark log")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables")] = False,
     frames: Annotated[bool, typer.Option("--frames", help="Also stream the log into SensorFrames and summarise them")] = False,
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic for --frames")] = None,
@@ -187,7 +187,7 @@ def show_config(
 
 @app.command("run")
 def run_log(
-    log: Annotated[Path | None, typer.Argument(help="MCAP, CARMEN or landmark log")] = None,
+    log: Annotated[Path | None, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, CARMEN or landmark log")] = None,
     backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph "
                                                 "(sets backend.kind; default none)")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),

@@ -29,9 +29,9 @@ log = logging.getLogger(__name__)
 CARMEN_SUFFIXES = (".clf", ".log", ".carmen")
 _MAX_VALID_RANGE_M = 80.0  # SICK scanners in these logs write 81.83 for "no return"
 _KNOWN_BEAM_COUNTS = (180, 181, 360, 361)  # SICK scanners over 180 degrees at 1 or 0.5 degree
-_REORDER_LINES = 64
+_REORDER_LINES = 64  # FLASER lines are held this many deep to put them in time order
 _LARGEST_COORDINATE_M = 1e9
-_LATEST_STAMP_S = 9.2e9  # int64 nanoseconds end early in 2262  # FLASER lines are held this many deep to put them in time order
+_LATEST_STAMP_S = 9.2e9  # int64 nanoseconds end early in 2262
 
 
 def is_carmen(path: Path) -> bool:

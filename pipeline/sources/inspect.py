@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from mcap.reader import make_reader
 
+from pipeline.sources.bag_records import BagMessageStream, bag_kind
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import McapMessageStream, check_mcap_path, read_summary
 from pipeline.sources.mcap_source import McapSource, discover_topics, topics_from_records
@@ -61,8 +62,11 @@ def _header(path: Path) -> tuple[str, str]:
 def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo:
     """Summarise a log from its summary section, or by reading it whole when it has none."""
     path = Path(path)
-    check_mcap_path(path)
     config = config or SourceConfig()
+    bag = bag_kind(path)
+    if bag is not None:
+        return _inspect_bag(path, bag, config)
+    check_mcap_path(path)
     profile, library = _header(path)
     summary = read_summary(path)
     warnings: list[str] = []
@@ -98,6 +102,18 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
         for t in topic_infos.values()
     ]
     return LogInfo(str(path), path.stat().st_size, profile, library, indexed, start, end, total, topics, warnings)
+
+
+def _inspect_bag(path: Path, kind: str, config: SourceConfig) -> LogInfo:
+    """A bag's summary from its index (rosbags reads it without the messages)."""
+    stream = BagMessageStream(path, kind)
+    infos = topics_from_records(stream.channels, stream.schemas, stream.counts, config.ground_truth_topic)
+    duration_s = max(stream.end_ns - stream.start_ns, 0) / 1e9
+    topics = [TopicSummary(t.topic, t.schema_name, t.message_count, t.message_count / duration_s if duration_s > 0 else 0.0,
+                           t.role.value) for t in infos.values()]
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else path.stat().st_size
+    return LogInfo(str(path), size, f"{kind} bag", "rosbags", True, stream.start_ns, stream.end_ns,
+                   sum(stream.counts.values()), topics)
 
 
 @dataclass

@@ -49,6 +49,7 @@ class ReadReport:
     truncation_reason: str = ""
     skipped_chunks: list[tuple[int, str]] = field(default_factory=list)  # (byte offset, why)
     out_of_order: int = 0  # messages that could not be put in log-time order
+    skipped_messages: int = 0  # messages the reader could not read (a bag's, through rosbags)
 
 
 @dataclass(frozen=True)
@@ -82,11 +83,9 @@ def check_mcap_path(path: Path) -> None:
     with open(path, "rb") as f:
         head = f.read(len(MAGIC))
     if head != MAGIC[: len(head)] or len(head) < len(MAGIC):
-        kind = "a ROS 1 bag" if head.startswith(b"#ROSBAG") else "a SQLite file (a ROS 2 .db3 bag)" if head.startswith(
-            b"SQLite f") else "not an MCAP file"
         raise BadLogError(
-            f"{path}: {kind} (it does not start with the MCAP magic bytes); "
-            "convert it to MCAP first, e.g. with `ros2 bag convert` or `rosbags-convert`"
+            f"{path}: not a log slamkit reads (it does not start with the MCAP magic bytes, nor is it a ROS 1 bag, a ROS 2 "
+            "bag, a CARMEN log (.clf, .log) or a landmark log (.txt)); check the file"
         )
 
 

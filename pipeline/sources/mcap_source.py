@@ -25,6 +25,7 @@ from pipeline.errors import BadConfigError, BadDataError, BadLogError
 from pipeline.geometry import interpolate_pose
 from pipeline.ros2.convert import CONVERTERS, POSE_CONVERTERS, normalize_schema_name, stamp_ns
 from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr
+from pipeline.sources.bag_records import BagMessageStream, bag_kind
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
 from pipeline.sources.roles import PRIMARY_ROLES, Role, role_of
@@ -207,13 +208,21 @@ class _AssemblyState:
 
 
 class McapSource:
-    """SensorFrames of one MCAP log; ``topics``, ``primary_topic`` and ``stats`` describe it."""
+    """SensorFrames of one MCAP log, or of a ROS 1 or ROS 2 bag read as one (``bag_records``);
+    ``topics``, ``primary_topic`` and ``stats`` describe it."""
 
     def __init__(self, path: str | Path, config: SourceConfig | None = None) -> None:
         self.path = Path(path)
         self.config = config or SourceConfig()
-        self._stream = McapMessageStream(self.path, self.config.skip_corrupt, self.config.validate_crcs)
-        self.topics = discover_topics(self.path, self.config)
+        bag = bag_kind(self.path)
+        self._stream: McapMessageStream | BagMessageStream
+        if bag is None:
+            self._stream = McapMessageStream(self.path, self.config.skip_corrupt, self.config.validate_crcs)
+            self.topics = discover_topics(self.path, self.config)
+        else:
+            self._stream = BagMessageStream(self.path, bag)
+            self.topics = topics_from_records(self._stream.channels, self._stream.schemas, self._stream.counts,
+                                              self.config.ground_truth_topic)
         c = self.config
         self.primary_topic = choose_primary(self.topics, c.primary_topic)
         self.primary_role = self.topics[self.primary_topic].role

@@ -19,6 +19,7 @@ from pipeline.ros2.pointcloud2 import encode_pointcloud2
 from pipeline.ros2.schemas import msgdef
 
 from pipeline.errors import BadLogError
+from pipeline.sources import open_source
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.inspect import inspect_log
 from pipeline.sources.mcap_records import McapMessageStream
@@ -60,12 +61,15 @@ def test_missing_file_directory_and_empty_file(tmp_path: Path) -> None:
 def test_not_an_mcap_file(tmp_path: Path) -> None:
     text = tmp_path / "notes.mcap"
     text.write_text("these are not the bytes you are looking for\n")
-    with pytest.raises(BadLogError, match=r"notes.mcap: not an MCAP file .*convert it to MCAP"):
+    with pytest.raises(BadLogError, match=r"notes.mcap: not a log slamkit reads .*ROS 1 bag"):
         McapMessageStream(text)
     bag = tmp_path / "old.bag"
     bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(100))
-    with pytest.raises(BadLogError, match="a ROS 1 bag"):
-        McapMessageStream(bag)
+    with pytest.raises(BadLogError, match="old.bag: rosbags cannot read this bag"):
+        open_source(bag, SourceConfig())
+    bag.write_bytes(b"#ROSBAG V1.2\n" + bytes(100))
+    with pytest.raises(BadLogError, match="a ROS 1 bag of version 1.2"):
+        open_source(bag, SourceConfig())
 
 
 @pytest.mark.parametrize("fraction", [0.3, 0.77, 0.999])
