@@ -195,6 +195,10 @@ def run_log(
     skip_corrupt: Annotated[bool, typer.Option("--skip-corrupt", help="Skip corrupt chunks instead of stopping")] = False,
     config: ConfigOption = None,
     overrides: SetOption = None,
+    start: Annotated[float | None, typer.Option("--start", help="Start this many seconds after the first frame")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Take this many seconds of frames")] = None,
+    max_frames: Annotated[int | None, typer.Option("--max-frames", help="Take at most this many frames")] = None,
+    every: Annotated[int | None, typer.Option("--every", help="Keep every K-th frame (keyframe thinning)")] = None,
     resume_folder: Annotated[Path | None, typer.Option(
         "--resume", help="Go on with a killed or interrupted run from its folder's last checkpoint (its log and "
                          "config; no other option)")] = None,
@@ -209,14 +213,19 @@ def run_log(
 
     if resume_folder is not None:
         given = [flag for flag, value in (("LOG", log), ("--backend", backend), ("--topic", topic), ("-c", config),
-                                          ("--set", overrides), ("--skip-corrupt", skip_corrupt)) if value]
+                                          ("--set", overrides), ("--skip-corrupt", skip_corrupt), ("--start", start),
+                                          ("--duration", duration), ("--max-frames", max_frames), ("--every", every))
+                 if value is not None and value is not False]
         if given:
             raise BadConfigError(f"--resume goes on with the run's own log and config: drop {', '.join(given)}")
         result = resume(resume_folder, progress)
     elif log is None:
         raise BadConfigError("slamkit run needs a LOG (or --resume RUN_FOLDER): e.g. slamkit run data/sample.mcap")
     else:
-        result = run(log, _config(config, overrides, topic, skip_corrupt, backend), out, progress=progress)
+        part = [f"source.{key}={value}" for key, value in (("start_s", start), ("duration_s", duration),
+                                                           ("max_frames", max_frames), ("every", every)) if value is not None]
+        result = run(log, _config(config, [*(overrides or []), *part], topic, skip_corrupt, backend), out,
+                     progress=progress)
     m = result.metrics
     console.print(f"{m['frames']} frames in {m['runtime_s']:.1f} s ({m['frames_per_second']:.1f} frames/s), "
                   f"backend {m['backend']}", highlight=False)

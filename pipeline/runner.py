@@ -36,6 +36,7 @@ from pipeline.report import write_report
 from pipeline.run_folder import RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
+from pipeline.sources.window import check_window, takes_everything, window
 from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame,
                             SensorKind)
@@ -99,6 +100,7 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     log_path = Path(log_path)
     source = open_source(log_path, config.source)
     config = resolve(config, source.kind)
+    check_window(config.source, source.kind)
     stages = build_stages(config, source)
     truth = RunTruth(read_true_landmarks(log_path) if stages.features is not None else None)
     if folder is None:
@@ -161,9 +163,9 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
     planar = stages.source.kind is SensorKind.SCAN
     hidden = isinstance(config.backend, EkfConfig | GraphConfig) and config.backend.association == "unknown"
     done = len(out.steps)
-    frames: Iterator = itertools.islice(iter(stages.source), done, None)
+    frames: Iterator = itertools.islice(window(iter(stages.source), config.source), done, None)
     if progress is not None:
-        total = stages.source.frame_count
+        total = stages.source.frame_count if takes_everything(config.source) else config.source.max_frames
         frames = progress(frames, None if total is None else max(total - done, 0))
     schedule = CheckpointSchedule(config.output.checkpoint_every_s, config.output.checkpoint_every_frames)
     appender = TumAppender(folder / "odometry.tum", out.steps)

@@ -42,3 +42,10 @@ class SourceConfig(BaseModel):
     sync_window_s: float = Field(
         0.1, ge=0, description="Seconds a frame waits (in log time) for samples stamped up to it, and the tolerance for pairing"
     )
+    start_s: float = Field(0.0, ge=0, allow_inf_nan=False,
+                           description="Seconds after the first frame where the run starts (`run --start`)")
+    duration_s: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                     description="Seconds of frames the run takes from its start (`run --duration`)")
+    max_frames: int | None = Field(None, gt=0, description="At most this many frames (`run --max-frames`)")
+    every: int = Field(1, ge=1, description="Keep every K-th frame, the samples of those between joining the next one "
+                                            "kept (`run --every`): keyframe thinning")
