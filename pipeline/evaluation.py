@@ -276,7 +276,7 @@ class RunTruth:
             self.labels.update({(frame.index, i): o.landmark_id for i, o in enumerate(observations)
                                 if o.landmark_id is not None})
             return
-        if frame.ground_truth is None or frame.T_base_sensor is None:
+        if frame.ground_truth is None:  # without extrinsics the sensor is the base (the source warned), truth too
             return
         self.poses.append((step.stamp_ns, frame.ground_truth.T))
         if self.T_start_world is None:  # odometry starts at identity at the first frame: the base there

@@ -229,6 +229,10 @@ class McapSource:
         self.imu_topic = _pick(self.topics, (Role.IMU,), c.imu_topic, "IMU", "source.imu_topic")
         self.odometry_topic = _pick(self.topics, (Role.ODOMETRY,), c.odometry_topic, "odometry", "source.odometry_topic")
         self.ground_truth_topic = c.ground_truth_topic if c.ground_truth_topic in self.topics else None
+        if self.ground_truth_topic is None and c.ground_truth_topic != SourceConfig.model_fields["ground_truth_topic"].default:
+            # a topic the user named (not the default, which a log need not have, nor a saved config.yaml's copy of it)
+            raise BadConfigError(f"ground-truth topic '{c.ground_truth_topic}' (source.ground_truth_topic) is not in the "
+                                 f"log; its topics are: {', '.join(sorted(self.topics)) or 'none'}")
         if self.ground_truth_topic and self.topics[self.ground_truth_topic].role is not Role.GROUND_TRUTH:
             raise BadConfigError(
                 f"ground-truth topic '{c.ground_truth_topic}' is a {self.topics[c.ground_truth_topic].schema_name}; "
@@ -383,7 +387,9 @@ class McapSource:
             if T_base_sensor is None:
                 if self.stats.frames_without_extrinsics == 0:
                     log.warning(
-                        "no TF from '%s' to sensor frame '%s' at %d ns; frames carry no extrinsics (known frames: %s)",
+                        "no TF from '%s' to sensor frame '%s' at %d ns (known frames: %s): the sensor is taken as the "
+                        "base (identity extrinsic), so the trajectory, and the ground truth it is scored against, are "
+                        "the sensor's; set source.base_frame if the base has another name",
                         self.config.base_frame, data.frame_id, stamp, ", ".join(self.tf.frames) or "none",
                     )
                 self.stats.frames_without_extrinsics += 1

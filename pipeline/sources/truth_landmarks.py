@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from mcap.reader import make_reader
 from pipeline.errors import BadLogError
 
 SCHEMA = "slamkit.landmarks/1"
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -43,8 +45,10 @@ def read_true_landmarks(path: str | Path) -> TrueLandmarks | None:
                     break
             else:
                 return None
-    except (McapError, OSError, ValueError) as exc:
-        raise BadLogError(f"{path}: cannot read the landmarks attachment: {exc}") from exc
+    except (McapError, OSError, ValueError) as exc:  # a truncated log loses its attachments first: go on without
+        log.warning("%s: the true landmarks (attachment landmarks.json) cannot be read (%s); the log is truncated or "
+                    "damaged at its end: the run goes on without scoring the map against them", path, exc)
+        return None
     if data.get("schema") != SCHEMA:
         raise BadLogError(f"{path}: landmarks.json has schema {data.get('schema')!r}, expected {SCHEMA!r}")
     try:

@@ -47,3 +47,46 @@ def test_a_combination_that_cannot_run_leaves_no_run_folder(park_log: Path, tmp_
     with pytest.raises(BadConfigError, match="unknown extractor"):
         run(park_log, load_config(None, ["features.extractors=[poles,pols]"], backend="ekf"), tmp_path / "runs")
     assert not (tmp_path / "runs").exists()
+
+
+def _copy_without(source: Path, target: Path, topics: set[str]) -> Path:
+    """``source`` rewritten without ``topics`` (and without its attachments)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(source, "rb") as f_in, open(target, "wb") as f_out:
+        writer = Writer(f_out)
+        writer.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in make_reader(f_in).iter_messages():
+            if channel.topic in topics:
+                continue
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                               schemas.get(channel.schema_id, 0))
+            writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
+        writer.finish()
+    return target
+
+
+def test_truth_without_tf_is_used_with_the_identity_extrinsic(park_log: Path, tmp_path: Path,
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    """A log with a ground-truth topic but no TF (common in real datasets) is still scored."""
+    log = _copy_without(park_log, tmp_path / "no-tf.mcap", {"/tf", "/tf_static"})
+    result = run(log, load_config(), tmp_path / "runs")
+    assert (result.folder / "ground_truth.tum").exists() and result.metrics["accuracy"]["ape"]["rmse_m"] < 1.0
+    assert "identity extrinsic" in caplog.text
+
+
+def test_a_truncated_simulated_log_runs_every_backend_without_its_attachment(park_log: Path, tmp_path: Path,
+                                                                              caplog: pytest.LogCaptureFixture) -> None:
+    data = park_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])  # the attachment of true landmarks is at the end: gone
+    for backend in ("ekf", "graph"):
+        result = run(cut, load_config(backend=backend), tmp_path / backend)
+        assert result.exit_code == 0 and result.metrics["frames"] >= 10, result.interrupted
+    assert "true landmarks (attachment landmarks.json) cannot be read" in caplog.text
