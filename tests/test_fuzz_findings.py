@@ -85,3 +85,21 @@ def test_the_laser_graph_takes_a_step_that_knows_nothing_along_a_direction() -> 
         backend.step(EstimatorInput(k, k * 10**8, step, (), points))
     poses = np.array([r.pose for r in backend.result().trajectory])
     assert np.all(np.isfinite(poses)) and len(poses) == 5
+
+
+def test_an_imu_reading_beyond_any_imu_is_dropped_and_counted(make_log, caplog: pytest.LogCaptureFixture) -> None:
+    """Fuzz case 2720 of the 10,000 (two spans of the sample swapped): a gyroscope rate of 2.6e253
+    rad/s, integrated into the sweep's rotation, gave scipy a zero-norm quaternion (exit 70)."""
+    from pipeline.sources.config import SourceConfig
+    from pipeline.sources.mcap_source import McapSource
+    from pipeline.types import ImuSample
+    from tests.conftest import T0
+
+    def corrupt(writer) -> None:
+        writer.write_imu("/imu", ImuSample(T0 + 15_000_000, "imu", np.array([-2.6e253, 0.0, 0.7]), np.zeros(3)))
+
+    source = McapSource(make_log(extra=corrupt), SourceConfig())
+    frames = list(source)
+    assert len(frames) == 5 and source.stats.implausible_imu_samples == 1
+    assert all(np.abs(s.angular_velocity).max() < 1.0 for f in frames for s in f.imu)
+    assert "beyond any IMU's range" in caplog.text

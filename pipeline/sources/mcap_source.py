@@ -70,6 +70,7 @@ class SourceStats:
     empty_frames_skipped: int = 0
     out_of_order_frames_skipped: int = 0
     late_samples_dropped: int = 0
+    implausible_imu_samples: int = 0
     undecodable_messages: int = 0
     frames_without_extrinsics: int = 0
     unsupported_topics: list[str] = field(default_factory=list)
@@ -153,6 +154,16 @@ def choose_primary(topics: dict[str, TopicInfo], chosen: str | None) -> str:
         "the log has no primary sensor topic (sensor_msgs PointCloud2, LaserScan or Image); its topics are: "
         + (", ".join(f"{t.topic} ({t.schema_name})" for t in topics.values()) or "none")
     )
+
+
+# Beyond any IMU's range (MEMS gyroscopes reach 35-70 rad/s, accelerometers a few hundred g): a
+# corrupt reading, which integrated into a rotation gives NaN.
+_MAX_RATE_RAD_S, _MAX_ACCELERATION_M_S2 = 1e3, 1e5
+
+
+def _plausible_imu(sample: ImuSample) -> bool:
+    return bool(np.all(np.abs(sample.angular_velocity) < _MAX_RATE_RAD_S)
+                and np.all(np.abs(sample.linear_acceleration) < _MAX_ACCELERATION_M_S2))
 
 
 class _TimedSamples:
@@ -365,6 +376,13 @@ class McapSource:
             state.right_info = item
 
     def _add_sample(self, samples: _TimedSamples, item: ImuSample | WheelOdometry) -> None:
+        if isinstance(item, ImuSample) and not _plausible_imu(item):
+            if not self.stats.implausible_imu_samples:
+                log.warning("%s: IMU sample at %d ns reads %s rad/s and %s m/s^2, beyond any IMU's range; such "
+                            "samples are dropped and counted", self.imu_topic, item.stamp_ns, item.angular_velocity,
+                            item.linear_acceleration)
+            self.stats.implausible_imu_samples += 1
+            return
         if not samples.add(item.stamp_ns, item):
             self.stats.late_samples_dropped += 1
 
