@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.errors import BadDataError
+
 
 def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
     """Angles wrapped to [-pi, pi)."""
@@ -12,11 +14,15 @@ def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
 
 
 def pose_from_translation_quat(translation_xyz: np.ndarray, quat_wxyz: np.ndarray) -> np.ndarray:
-    """A 4x4 pose from a translation and a (possibly unnormalised) w, x, y, z quaternion."""
+    """A 4x4 pose from a translation and a (possibly unnormalised) w, x, y, z quaternion; the zero
+    quaternion (ROS's "no orientation") is the identity."""
     q = np.asarray(quat_wxyz, dtype=np.float64)
     T = np.eye(4)
-    if np.linalg.norm(q) > 0:
-        T[:3, :3] = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    largest = float(np.abs(q).max())
+    if not np.isfinite(largest):
+        raise BadDataError(f"quaternion {q.tolist()} has NaN or Inf entries")
+    if largest > 0:  # scaled first: a quaternion of 1e-200 or 1e200 entries squares to 0 or inf
+        T[:3, :3] = Rotation.from_quat(q / largest, scalar_first=True).as_matrix()
     T[:3, 3] = translation_xyz
     return T
 

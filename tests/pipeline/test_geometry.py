@@ -4,6 +4,7 @@ eigendecomposition, pose interpolation against scipy's Slerp."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from pipeline.geometry import interpolate_pose, local_surfaces, planar_from_pose, with_planar_state
@@ -60,3 +61,17 @@ def test_a_planar_state_keeps_the_height_and_tilt() -> None:
     assert moved[2, 3] == 0.7
     np.testing.assert_allclose(moved[2, :3], T[2, :3], atol=1e-12)  # the tilt: where the base's axes point up
     np.testing.assert_allclose(moved[:3, :3] @ moved[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_a_quaternion_of_tiny_or_huge_entries_is_still_a_rotation() -> None:
+    """Fuzz cases 2832 and 2928: a ground-truth quaternion of entries near 1e-200 became a zero matrix,
+    which interpolating the truth refused (exit 70)."""
+    from pipeline.errors import BadDataError
+    from pipeline.geometry import pose_from_translation_quat
+
+    for scale in (1e-200, 1.0, 1e200):
+        T = pose_from_translation_quat(np.zeros(3), np.array([1.0, 0.0, 0.0, 1.0]) * scale)
+        assert np.isclose(np.linalg.det(T[:3, :3]), 1.0) and np.isclose(T[0, 1], -1.0)  # 90 degrees about z
+    assert np.array_equal(pose_from_translation_quat(np.ones(3), np.zeros(4))[:3, :3], np.eye(3))
+    with pytest.raises(BadDataError, match="NaN or Inf"):
+        pose_from_translation_quat(np.zeros(3), np.array([np.inf, 0.0, 0.0, 1.0]))
