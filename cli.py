@@ -367,10 +367,11 @@ def export_run(
 @app.command("eval")
 def evaluate_trajectory(
     estimate: Annotated[Path, typer.Argument(help="Estimated trajectory (TUM or KITTI)")],
-    reference: Annotated[Path | None, typer.Argument(help="Reference trajectory (TUM or KITTI); omit with --relations")] = None,
+    reference: Annotated[Path | None, typer.Argument(help="Reference trajectory (TUM, KITTI, EuRoC CSV or LOG:TOPIC of an "
+                                                     "MCAP or a bag); omit with --relations")] = None,
     relations: Annotated[Path | None, typer.Option("--relations", help="Score against a Kümmerle et al. 2009 .relations "
                                                    "file instead of a reference trajectory")] = None,
-    file_format: Annotated[str, typer.Option("--format", help="auto, tum or kitti")] = "auto",
+    file_format: Annotated[str, typer.Option("--format", help="auto, tum, kitti or euroc")] = "auto",
     align: Annotated[str, typer.Option("--align", help="se3, sim3, origin or none")] = "se3",
     max_diff: Annotated[float | None, typer.Option("--max-diff", help="Largest timestamp difference to pair poses (s; "
                                                    "default 0.01, or 0.001 to the stamps of relations)")] = None,
@@ -388,8 +389,8 @@ def evaluate_trajectory(
     if reference is None:
         raise BadConfigError("slamkit eval ESTIMATE REFERENCE, or slamkit eval ESTIMATE --relations FILE.relations")
 
-    choices = {"--format": (file_format, ("auto", "tum", "kitti")), "--align": (align, ("se3", "sim3", "origin", "none")),
-               "--delta-unit": (rpe_unit, ("frames", "m", "s"))}
+    choices = {"--format": (file_format, ("auto", "tum", "kitti", "euroc")),
+               "--align": (align, ("se3", "sim3", "origin", "none")), "--delta-unit": (rpe_unit, ("frames", "m", "s"))}
     for flag, (value, allowed) in choices.items():
         if value not in allowed:
             raise BadConfigError(f"{flag} {value}: choose one of {', '.join(allowed)}")

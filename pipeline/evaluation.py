@@ -124,23 +124,25 @@ def landmark_map_errors(estimated: np.ndarray, true: np.ndarray, radius: float =
 class EvaluationOptions:
     """How ``slamkit eval`` compares an estimate with a reference."""
 
-    file_format: str = "auto"  # auto, tum or kitti
+    file_format: str = "auto"  # auto, tum, kitti or euroc
     align: str = "se3"  # se3, sim3, origin or none
     max_difference_s: float = 0.01  # timestamp association (TUM)
     rpe_delta: float = 1.0
     rpe_unit: str = "frames"  # frames, m or s
 
 
-def _read_mcap_topic(path: Path, topic: str) -> Any:
-    """An evo trajectory from the poses on one topic of an MCAP log (header stamps)."""
+def _read_log_topic(path: Path, topic: str) -> Any:
+    """An evo trajectory from the poses on one topic of an MCAP log or a ROS 1 / ROS 2 bag (header stamps)."""
     from evo.core.trajectory import PoseTrajectory3D
     from mcap_ros2.decoder import DecoderFactory
 
     from pipeline.geometry import quat_wxyz_from_matrix
     from pipeline.ros2.convert import POSE_CONVERTERS, normalize_schema_name
+    from pipeline.sources.bag_records import BagMessageStream, bag_kind
     from pipeline.sources.mcap_records import McapMessageStream
 
-    stream = McapMessageStream(path)
+    bag = bag_kind(path)
+    stream = McapMessageStream(path) if bag is None else BagMessageStream(path, bag)
     factory, seen = DecoderFactory(), set()
     stamps: list[int] = []
     poses: list[np.ndarray] = []
@@ -169,27 +171,34 @@ def _read_mcap_topic(path: Path, topic: str) -> Any:
 
 
 def read_trajectory(path: Path, file_format: str = "auto") -> Any:
-    """An evo trajectory (TUM or an MCAP topic, timed) or path (KITTI, untimed), with clear errors.
+    """An evo trajectory (TUM, EuRoC CSV or a log's pose topic, timed) or path (KITTI, untimed),
+    with clear errors.
 
-    An MCAP topic is named ``log.mcap:/topic``.
+    A topic of an MCAP log or a ROS 1 / ROS 2 bag is named ``LOG:TOPIC`` (``log.mcap:/gt``,
+    ``run.bag:/odom``, ``bag_folder:/tf_pose``).
     """
     from evo.tools import file_interface
 
-    log_name, sep, topic = str(path).partition(".mcap:")
-    if sep:
-        return _read_mcap_topic(Path(log_name + ".mcap"), topic)
+    log_name, sep, topic = str(path).rpartition(":")
+    if sep and not path.exists() and Path(log_name).exists():
+        return _read_log_topic(Path(log_name), topic)
     if not path.exists():
         raise BadDataError(f"{path}: no such trajectory file")
     if file_format == "auto":
-        with open(path) as f:
-            first = next((line for line in f if line.strip() and not line.startswith("#")), "")
+        with open(path, errors="replace") as f:
+            lines = (line for line in f if line.strip())
+            header = next(lines, "")
+            first = header if not header.startswith("#") else next((line for line in lines if not line.startswith("#")), "")
         columns = len(first.replace(",", " ").split())
-        file_format = {8: "tum", 12: "kitti"}.get(columns, "")
+        file_format = "euroc" if "p_RS_R_x" in header else {8: "tum", 12: "kitti"}.get(columns, "")
         if not file_format:
-            raise BadDataError(f"{path}: {columns} columns per line; TUM has 8, KITTI 12 (or pass --format)")
+            raise BadDataError(f"{path}: {columns} columns per line; TUM has 8, KITTI 12, EuRoC's CSV a header "
+                               "naming p_RS_R_x (or pass --format)")
     try:
         if file_format == "tum":
             return file_interface.read_tum_trajectory_file(str(path))
+        if file_format == "euroc":
+            return file_interface.read_euroc_csv_trajectory(str(path))
         return file_interface.read_kitti_poses_file(str(path))
     except Exception as exc:  # evo raises its own FileInterfaceException and numpy's errors
         raise BadDataError(f"{path}: not a valid {file_format.upper()} trajectory: {exc}") from exc

@@ -63,7 +63,7 @@ def test_clear_errors_for_no_overlap_and_bad_files(tmp_path: Path) -> None:
         evaluate(a, b)
     c = tmp_path / "c.txt"
     c.write_text("1 2 3\n")
-    with pytest.raises(BadDataError, match="3 columns per line; TUM has 8, KITTI 12"):
+    with pytest.raises(BadDataError, match="3 columns per line; TUM has 8, KITTI 12, EuRoC"):
         evaluate(c, a)
     with pytest.raises(BadDataError, match="no such trajectory file"):
         evaluate(tmp_path / "missing.tum", a)
@@ -89,3 +89,28 @@ def test_mcap_topics_equal_evo_on_the_real_turtlebot_log(tmp_path: Path) -> None
         evaluate(f"{log}:/tf", f"{log}:/amcl_pose")
     with pytest.raises(BadDataError, match="no messages on topic '/odm'; its topics are: /amcl_pose, /odom"):
         evaluate(f"{log}:/odm", f"{log}:/amcl_pose")
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize(("evo_mode", "reference", "estimate", "poses"), [
+    ("bag", "trajectories/ROS_example.bag:groundtruth", "trajectories/ROS_example.bag:ORB-SLAM", 2550),
+    ("euroc", "trajectories/V102_groundtruth.csv", "trajectories/V102.txt", 798),
+])
+def test_ros1_bag_topics_and_euroc_csv_equal_evo(evo_mode: str, reference: str, estimate: str, poses: int,
+                                                 tmp_path: Path) -> None:
+    """A ROS 1 bag's pose topics (``LOG:TOPIC``, as for an MCAP) and EuRoC's ground-truth CSV."""
+    def resolved(name: str) -> str:
+        log, _, topic = name.partition(":")
+        return f"{shared_file(log)}:{topic}" if topic else str(shared_file(log))
+
+    ours = evaluate(resolved(estimate), resolved(reference))
+    evo_args = ([str(shared_file(reference.partition(":")[0])), reference.partition(":")[2], estimate.partition(":")[2]]
+                if evo_mode == "bag" else [str(shared_file(reference)), str(shared_file(estimate))])
+    out = tmp_path / "ape.zip"
+    subprocess.run([str(EVO_BIN / "evo_ape"), evo_mode, *evo_args, "-a", "--save_results", str(out), "--no_warnings"],
+                   check=True, capture_output=True, timeout=300)
+    with zipfile.ZipFile(out) as z:
+        theirs = json.loads(z.read("stats.json"))
+    assert ours["matched_poses"] == poses
+    for key in ("rmse", "mean", "max"):
+        assert ours["ape_m"][key] == pytest.approx(theirs[key], abs=1e-9)
