@@ -34,9 +34,9 @@ def _as_noetic(message: object) -> object:
                   for f in dataclasses.fields(cls)})
 
 
-def sample_as_bag(target: Path, ros_version: int, damage_message: int | None = None) -> Path:
-    """data/sample.mcap rewritten as a bag; ``damage_message`` is written cut in half."""
-    with open(SAMPLE, "rb") as f:
+def sample_as_bag(target: Path, ros_version: int, damage_message: int | None = None, source: Path = SAMPLE) -> Path:
+    """An MCAP log (data/sample.mcap) rewritten as a bag; ``damage_message`` is written cut in half."""
+    with open(source, "rb") as f:
         messages = [(c.topic, s.name, m.log_time, m.data) for s, c, m in make_reader(f).iter_messages()]
     writer = Ros2Writer(target, version=8) if ros_version == 2 else Ros1Writer(target)
     connections: dict[str, object] = {}
@@ -87,3 +87,28 @@ def test_real_bags_are_read(name: str, topics: dict[str, int]) -> None:
     assert info.duration_s > 50 and info.library == "rosbags"
     result = run_cli("run", str(shared_file(name)))  # no sensor topic to run on: the log, not the arguments
     assert result.returncode == 3 and "no primary sensor topic" in result.stderr, result.stderr
+
+
+@pytest.mark.realdata
+def test_a_ros1_laser_bag_of_the_intel_log_gives_the_frames_of_its_mcap(tmp_path: Path) -> None:
+    """The raw Intel log's first 300 scans (with their wheel odometry) as an MCAP, and that MCAP
+    written as a ROS 1 bag (sensor_msgs/LaserScan, nav_msgs/Odometry): the same frames."""
+    from itertools import islice
+
+    from pipeline.ros2.writer import Ros2LogWriter
+    from pipeline.sources.carmen import CarmenSource
+    from pipeline.sources.config import SourceConfig
+    from pipeline.sources.mcap_source import McapSource
+
+    mcap = tmp_path / "intel.mcap"
+    with Ros2LogWriter(mcap) as writer:
+        for frame in islice(CarmenSource(shared_file("laser-2d/intel.clf.bz2")), 300):
+            for odometry in frame.wheel_odometry:
+                writer.write_odometry("/odom", odometry)
+            writer.write_scan("/scan", frame.data)
+    bag = sample_as_bag(tmp_path / "intel.bag", 1, source=mcap)
+    ours, theirs = (list(McapSource(log, SourceConfig())) for log in (bag, mcap))
+    assert len(ours) == len(theirs) == 300
+    for a, b in zip(ours, theirs):
+        assert a.stamp_ns == b.stamp_ns and np.array_equal(a.data.ranges, b.data.ranges)
+        assert a.data.angle_increment == b.data.angle_increment and len(a.wheel_odometry) == len(b.wheel_odometry)
