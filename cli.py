@@ -28,6 +28,7 @@ from pipeline.outputs import write_text
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
 from pipeline.sources.mcap_source import McapSource
+from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
 
 try:  # typer 0.2x vendors click; older releases raise the click package's exceptions
     from typer._click.exceptions import ClickException as _UsageError
@@ -156,9 +157,9 @@ def info(
     log_info = inspect_log(log, cfg.source)
     frame_summary = None
     if frames or topic is not None:
-        source = McapSource(log, cfg.source)
-        total = source.topics[source.primary_topic].message_count or None
-        frame_summary = summarize_frames(source, _progress(source, total, "reading"))
+        layout = folder_kind(log)
+        source = McapSource(log, cfg.source) if layout is None else ScanFolderSource(log, layout)
+        frame_summary = summarize_frames(source, _progress(source, source.frame_count, "reading"))
     if as_json:
         result = log_info.to_dict()
         if frame_summary is not None:

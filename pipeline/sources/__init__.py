@@ -1,7 +1,8 @@
 """Log sources: read a recording and yield frames in time order.
 
 ``open_source`` picks the reader by the file: CARMEN text logs by their suffix, GTSAM ``load2D``
-landmark logs (Victoria Park) by their first record, MCAP otherwise. Every source has
+landmark logs (Victoria Park) by their first record, folders of LiDAR scans by what they hold,
+MCAP and ROS 1 / ROS 2 bags otherwise (by their first bytes). Every source has
 ``primary_topic``, ``kind``, ``frame_count`` (None when unknown) and iterates SensorFrames, or
 LandmarkFrames for a landmark log.
 """
@@ -14,14 +15,18 @@ from pipeline.sources.carmen import CarmenSource, is_carmen
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
 from pipeline.sources.mcap_source import McapSource
+from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
 
 
-def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource | LandmarkLogSource:
-    """The source for a log file: CARMEN (``.clf``, ``.log``, optionally compressed), a landmark
-    log, or MCAP."""
+def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource | LandmarkLogSource | ScanFolderSource:
+    """The source for a log: CARMEN (``.clf``, ``.log``, optionally compressed), a landmark log, a
+    folder of scans (KITTI's velodyne/, .pcd/.ply), or MCAP and ROS bags."""
     path = Path(path)
     if is_carmen(path):
         return CarmenSource(path, config.carmen_stamp)
     if is_landmark_log(path):
         return LandmarkLogSource(path)
+    layout = folder_kind(path)
+    if layout is not None:
+        return ScanFolderSource(path, layout)
     return McapSource(path, config)

@@ -13,6 +13,8 @@ from pipeline.sources.bag_records import BagMessageStream, bag_kind
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import McapMessageStream, check_mcap_path, read_summary
 from pipeline.sources.mcap_source import McapSource, discover_topics, topics_from_records
+from pipeline.sources.roles import Role
+from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
 from pipeline.types import LaserScan, PointCloud, SensorFrame
 
 
@@ -66,6 +68,9 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
     bag = bag_kind(path)
     if bag is not None:
         return _inspect_bag(path, bag, config)
+    layout = folder_kind(path)
+    if layout is not None:
+        return _inspect_scan_folder(path, layout)
     check_mcap_path(path)
     profile, library = _header(path)
     summary = read_summary(path)
@@ -116,6 +121,21 @@ def _inspect_bag(path: Path, kind: str, config: SourceConfig) -> LogInfo:
                    sum(stream.counts.values()), topics)
 
 
+def _inspect_scan_folder(path: Path, layout: str) -> LogInfo:
+    """A folder of scans: its scans as one topic (and its poses as another), from the file list."""
+    source = ScanFolderSource(path, layout)
+    start, end = (source.stamps[0], source.stamps[-1]) if source.stamps else (0, 0)
+    duration_s = max(end - start, 0) / 1e9
+    count = len(source.files)
+    rate = count / duration_s if duration_s > 0 else 0.0
+    scans = "velodyne .bin scans" if layout == "kitti" else "point-cloud files"
+    topics = [TopicSummary(source.primary_topic, scans, count, rate, Role.LIDAR.value)]
+    if source.truth is not None:
+        topics.append(TopicSummary("poses.txt", "poses (KITTI rows)", count, rate, Role.GROUND_TRUTH.value))
+    size = sum(f.stat().st_size for f in source.files)
+    return LogInfo(str(path), size, f"{layout} folder", "slamkit", True, start, end, count, topics)
+
+
 @dataclass
 class FrameSummary:
     """What the SensorFrames of a log look like: counts and per-frame ranges (``info --frames``)."""
@@ -148,9 +168,9 @@ def _size_of(frame: SensorFrame) -> int:
     return int(data.pixels.shape[0] * data.pixels.shape[1])
 
 
-def summarize_frames(source: McapSource, frames: Iterable[SensorFrame]) -> FrameSummary:
+def summarize_frames(source: McapSource | ScanFolderSource, frames: Iterable[SensorFrame]) -> FrameSummary:
     """Count what ``frames`` (the iteration of ``source``, perhaps wrapped in a progress bar) carry."""
-    summary = FrameSummary(source.primary_topic, source.primary_role.value)
+    summary = FrameSummary(source.primary_topic, source.kind.value)
     sizes: list[int] = []
     for frame in frames:
         if not sizes:
@@ -166,5 +186,5 @@ def summarize_frames(source: McapSource, frames: Iterable[SensorFrame]) -> Frame
     summary.frames = len(sizes)
     if sizes:
         summary.points_min, summary.points_max, summary.points_mean = min(sizes), max(sizes), float(np.mean(sizes))
-    summary.source_stats = asdict(source.stats)
+    summary.source_stats = asdict(source.stats) if isinstance(source, McapSource) else {}
     return summary
