@@ -161,13 +161,15 @@ class LaserOdometry:
         previous = self._pose
         if self._index == 0:  # the odometry frame's origin: known exactly
             pose, covariance = np.zeros(3), np.zeros((3, 3))
-        elif len(points) < _MIN_MATCHED_POINTS:  # nothing to match: the prediction, with a wide covariance
+        elif len(points) < _MIN_MATCHED_POINTS or self._map.tree is None:
+            # nothing to match, or nothing to match against yet (every earlier scan had too few returns): the
+            # prediction, with a wide covariance
             pose, covariance = compose_motion(previous, delta), np.diag(_UNMATCHED_SIGMA) ** 2
             self.unmatched_scans += 1
             if self.unmatched_scans == 1:
-                log.warning("frame %d: %d valid returns (of %d beams) are too few to match; its pose is the %s prediction "
-                            "(counted in metrics.json as odometry.unmatched_scans)", frame.index, len(points),
-                            len(scan.ranges), guess)
+                log.warning("frame %d: %d valid returns (of %d beams), and a map needs a scan of %d first: its pose is "
+                            "the %s prediction (counted in metrics.json as odometry.unmatched_scans)", frame.index,
+                            len(points), len(scan.ranges), _MIN_MATCHED_POINTS, guess)
         else:
             match = match_to_lines(points, self._map, compose_motion(previous, delta), self.config)
             pose, covariance = match.pose, match.covariance * self.config.covariance_scale

@@ -92,5 +92,12 @@ def test_unusual_scans_run_with_warnings_not_errors(tmp_path: Path, caplog: pyte
                 result = run(log, load_config(None, [], backend=backend), tmp_path / "runs")
             assert result.exit_code == 0 and result.metrics["frames"] == 20
             assert result.metrics["odometry"]["unmatched_scans"] == 1
-            assert f"a FLASER of {beams} beams" in caplog.text and "too few to match" in caplog.text
+            assert f"a FLASER of {beams} beams" in caplog.text and "a map needs a scan of 10 first" in caplog.text
             caplog.clear()
+    # Fuzz case 3995 of 10,000: the first scan with every return invalid left no map to match the next against.
+    lines = [flaser(list(ray_cast(angles)), 0.0, 0.0, 0.0, 0.2 * k) for k in range(5)]
+    lines[0] = flaser([81.83] * len(angles), 0.0, 0.0, 0.0, 0.0)
+    log = tmp_path / "blind-start.clf"
+    log.write_text("".join(lines))
+    result = run(log, load_config(None, [], backend="graph"), tmp_path / "runs")
+    assert result.exit_code == 0 and result.metrics["frames"] == 5 and result.metrics["odometry"]["unmatched_scans"] == 1
