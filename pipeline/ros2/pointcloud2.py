@@ -69,15 +69,24 @@ def parse_pointcloud2_cdr(data: bytes | memoryview) -> SimpleNamespace | None:
     view = memoryview(data)
     if len(view) < 4 or view[1] & 1 == 0:
         return None
-    pos = 4
+    return _parse_pointcloud2(view, 4, aligned=True)
 
-    def align(n: int) -> None:
-        nonlocal pos
-        pos += (-(pos - 4)) % n
+
+def parse_pointcloud2_ros1(data: bytes | memoryview) -> SimpleNamespace:
+    """The same from a ROS 1 PointCloud2 (a bag's raw message: no alignment, a header with ``seq``,
+    strings without their terminating zero), so a ROS 1 bag's clouds are read without a copy too."""
+    return _parse_pointcloud2(memoryview(data), 0, aligned=False)
+
+
+def _parse_pointcloud2(view: memoryview, start: int, aligned: bool) -> SimpleNamespace:
+    """PointCloud2's fixed layout from ``start``: CDR aligns each number to its size (from the end of
+    the encapsulation header) and ends strings with a zero; ROS 1 packs them and has a ``seq``."""
+    pos = start
 
     def u32() -> int:
         nonlocal pos
-        align(4)
+        if aligned:
+            pos += (-(pos - start)) % 4
         (value,) = struct.unpack_from("<I", view, pos)
         pos += 4
         return value
@@ -91,10 +100,12 @@ def parse_pointcloud2_cdr(data: bytes | memoryview) -> SimpleNamespace | None:
     def string() -> str:
         nonlocal pos
         length = u32()
-        text = bytes(view[pos : pos + max(length - 1, 0)]).decode("utf-8")
+        text = bytes(view[pos : pos + (max(length - 1, 0) if aligned else length)]).decode("utf-8")
         pos += length
         return text
 
+    if not aligned:
+        u32()  # ROS 1's header.seq
     sec, nanosec = u32(), u32()
     frame_id = string()
     height, width = u32(), u32()

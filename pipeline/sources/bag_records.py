@@ -4,8 +4,10 @@ directly through the rosbags library, as the same stream of messages an MCAP log
 Every message comes out as ROS 2 CDR with a ROS 2 (Humble) schema, so the MCAP source's decoders
 and frame assembly read a bag unchanged: a ROS 2 bag's messages are CDR already; a ROS 1 message is
 deserialized by rosbags and serialized again as CDR of the ROS 2 type of the same name (ROS 1's
-header ``seq`` has no ROS 2 field and is dropped). A message rosbags cannot read (it fails on some
-real ROS 1 bags, e.g. ``assert size == count * 12``) is skipped and counted, not the whole log.
+header ``seq`` has no ROS 2 field and is dropped), except a ROS 1 PointCloud2, the bulk of a LiDAR
+bag, which keeps its bytes (channel encoding ``ros1``) for the source's own parser of its layout.
+A message rosbags cannot read (it fails on some real ROS 1 bags, e.g. ``assert size == count *
+12``) is skipped and counted, not the whole log.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from pipeline.sources.mcap_records import LogMessage, ReadReport
 
 log = logging.getLogger(__name__)
 _ROS1_MAGIC, _SQLITE_MAGIC = b"#ROSBAG V2.0", b"SQLite format 3\x00"
+_POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 
 
 def bag_kind(path: Path) -> str | None:
@@ -82,8 +85,10 @@ class BagMessageStream:
                     text, _ = self._ros2.generate_msgdef(connection.msgtype, ros_version=2)
                     self.schemas[schema_id] = Schema(id=schema_id, name=connection.msgtype, encoding="ros2msg",
                                                      data=text.encode())
+                # A ROS 1 cloud stays as recorded: the source parses its layout without a copy (ros1_pointcloud2).
+                encoding = "ros1" if kind == "ros1" and connection.msgtype == _POINTCLOUD2 else "cdr"
                 self.channels[connection.id] = Channel(id=connection.id, schema_id=schema_id, topic=connection.topic,
-                                                       message_encoding="cdr", metadata={})
+                                                       message_encoding=encoding, metadata={})
                 self.counts[connection.id] = connection.msgcount
         finally:
             reader.close()
@@ -95,7 +100,7 @@ class BagMessageStream:
                 channel = self.channels[connection.id]
                 schema = self.schemas.get(channel.schema_id)
                 data = raw
-                if self.kind == "ros1" and schema is not None:
+                if self.kind == "ros1" and schema is not None and channel.message_encoding == "cdr":
                     try:
                         message = reader.deserialize(raw, connection.msgtype)
                         data = self._ros2.serialize_cdr(message, connection.msgtype)

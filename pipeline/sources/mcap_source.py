@@ -24,7 +24,7 @@ from mcap_ros2.decoder import DecoderFactory
 from pipeline.errors import BadConfigError, BadDataError, BadLogError
 from pipeline.geometry import interpolate_pose
 from pipeline.ros2.convert import CONVERTERS, POSE_CONVERTERS, normalize_schema_name, stamp_ns
-from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr
+from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr, parse_pointcloud2_ros1
 from pipeline.sources.bag_records import BagMessageStream, bag_kind
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
@@ -296,7 +296,8 @@ class McapSource:
         try:
             name = normalize_schema_name(schema.name) if schema else ""
             if name == "sensor_msgs/msg/PointCloud2":
-                fast = parse_pointcloud2_cdr(message.data)
+                fast = (parse_pointcloud2_ros1(message.data) if message.channel.message_encoding == "ros1"
+                        else parse_pointcloud2_cdr(message.data))
                 if fast is not None:
                     return decode_pointcloud2(fast, stamp_ns(fast.header), topic)
             decoder = self._decoders.get(message.channel.id)

@@ -43,7 +43,8 @@ _ROLE_OF_TYPE: dict[str, Role] = {
 def role_of(topic: str, schema_name: str, message_encoding: str, ground_truth_topic: str) -> Role:
     """The role of one topic; ``ground_truth_topic`` is the topic configured to carry truth."""
     schema = normalize_schema_name(schema_name)
-    if message_encoding != "cdr" or schema not in _ROLE_OF_TYPE:
+    readable = message_encoding == "cdr" or (message_encoding == "ros1" and schema == "sensor_msgs/msg/PointCloud2")
+    if not readable or schema not in _ROLE_OF_TYPE:  # ROS 1 encoding: a bag's clouds, parsed as they are
         return Role.UNSUPPORTED
     if topic == ground_truth_topic and schema in POSE_CONVERTERS:
         return Role.GROUND_TRUTH

@@ -67,12 +67,23 @@ def test_bags_run_to_the_trajectory_of_the_mcap(tmp_path: Path) -> None:
 
 
 def test_a_message_rosbags_cannot_read_is_skipped_and_counted(tmp_path: Path) -> None:
+    """An odometry message cut in half: rosbags' deserializer fails, the message is skipped. A cloud
+    cut in half (parsed by slamkit itself) is the clear error an MCAP's would be, or skipped with
+    --skip-corrupt."""
     with open(SAMPLE, "rb") as f:
-        clouds = [i for i, (_, c, _) in enumerate(make_reader(f).iter_messages()) if c.topic == "/lidar/points"]
-    bag = sample_as_bag(tmp_path / "damaged.bag", 1, damage_message=clouds[4])
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    odometry = [i for i, t in enumerate(topics) if t == "/odom"]
+    clouds = [i for i, t in enumerate(topics) if t == "/lidar/points"]
+    bag = sample_as_bag(tmp_path / "damaged.bag", 1, damage_message=odometry[10])
     result = run_cli("run", str(bag), "--topic", "/lidar/points", "--out", str(tmp_path / "runs"))
     assert result.returncode == 0, result.stderr
     assert "rosbags cannot read a message" in result.stderr and "messages rosbags could not read" in result.stderr
+    assert json.loads((tmp_path / "runs" / "latest" / "metrics.json").read_text())["frames"] == 20
+    bag = sample_as_bag(tmp_path / "cut-cloud.bag", 1, damage_message=clouds[4])
+    result = run_cli("run", str(bag), "--topic", "/lidar/points", "--out", str(tmp_path / "runs"))
+    assert result.returncode == 3 and "cannot decode" in result.stderr and "--skip-corrupt" in result.stderr
+    result = run_cli("run", str(bag), "--topic", "/lidar/points", "--skip-corrupt", "--out", str(tmp_path / "runs"))
+    assert result.returncode == 0, result.stderr
     assert json.loads((tmp_path / "runs" / "latest" / "metrics.json").read_text())["frames"] == 19
 
 
