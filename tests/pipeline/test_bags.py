@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from rosbags.rosbag1 import Writer as Ros1Writer
+from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -34,11 +35,13 @@ def _as_noetic(message: object) -> object:
                   for f in dataclasses.fields(cls)})
 
 
-def sample_as_bag(target: Path, ros_version: int, damage_message: int | None = None, source: Path = SAMPLE) -> Path:
-    """An MCAP log (data/sample.mcap) rewritten as a bag; ``damage_message`` is written cut in half."""
+def sample_as_bag(target: Path, ros_version: int, damage_message: int | None = None, source: Path = SAMPLE,
+                  storage: StoragePlugin = StoragePlugin.SQLITE3) -> Path:
+    """An MCAP log (data/sample.mcap) rewritten as a bag (a ROS 2 one in ``storage``);
+    ``damage_message`` is written cut in half."""
     with open(source, "rb") as f:
         messages = [(c.topic, s.name, m.log_time, m.data) for s, c, m in make_reader(f).iter_messages()]
-    writer = Ros2Writer(target, version=8) if ros_version == 2 else Ros1Writer(target)
+    writer = Ros2Writer(target, version=8, storage_plugin=storage) if ros_version == 2 else Ros1Writer(target)
     connections: dict[str, object] = {}
     with writer:
         for index, (topic, name, stamp, data) in enumerate(messages):
@@ -60,7 +63,8 @@ def _trajectory(out: Path, log: Path) -> np.ndarray:
 def test_bags_run_to_the_trajectory_of_the_mcap(tmp_path: Path) -> None:
     reference = _trajectory(tmp_path / "mcap", SAMPLE)
     folder = sample_as_bag(tmp_path / "sample-ros2", 2)
-    for log in (sample_as_bag(tmp_path / "sample.bag", 1), folder, next(folder.glob("*.db3"))):
+    mcap_folder = sample_as_bag(tmp_path / "sample-ros2-mcap", 2, storage=StoragePlugin.MCAP)
+    for log in (sample_as_bag(tmp_path / "sample.bag", 1), folder, next(folder.glob("*.db3")), mcap_folder):
         assert np.array_equal(_trajectory(tmp_path / f"runs-{log.name}", log), reference), log
     info = inspect_log(tmp_path / "sample.bag")
     assert info.profile == "ros1 bag" and {t.topic: t.message_count for t in info.topics}["/lidar/points"] == 20
