@@ -87,7 +87,7 @@ def test_bad_inputs_end_in_clear_errors(tmp_path: Path) -> None:
     (tmp_path / "empty.mcap").touch()
     assert_clean_error(run_cli("info", str(tmp_path / "empty.mcap")), 3, "the file is empty")
     (tmp_path / "text.mcap").write_text("hello")
-    assert_clean_error(run_cli("info", str(tmp_path / "text.mcap")), 3, "not an MCAP file")
+    assert_clean_error(run_cli("info", str(tmp_path / "text.mcap")), 3, "not a log slamkit reads")
     (tmp_path / "a-file").touch()
     assert_clean_error(run_cli("run", str(SAMPLE), "--topic", "/scan", "--out", str(tmp_path / "a-file")), 2, "is a file")
     assert_clean_error(run_cli("run", str(SAMPLE), "-c", str(tmp_path)), 2, "is a folder")
