@@ -22,6 +22,7 @@ import lz4.frame
 import zstandard
 from isal.isal_zlib import crc32  # the zlib CRC-32 at about 7x zlib's speed (SIMD)
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Schema, Statistics
@@ -69,6 +70,11 @@ class _Batch:
 
     start_time: int | None
     messages: list[LogMessage]
+
+
+def _reason(exc: Exception) -> str:
+    """What went wrong, also for the mcap library's exceptions without a message (EndOfFile)."""
+    return str(exc) or f"a record in it ends early ({type(exc).__name__})"
 
 
 def check_mcap_path(path: Path) -> None:
@@ -196,12 +202,12 @@ class McapMessageStream:
         with ``skip_corrupt``, skipped and counted like a damaged chunk)."""
         try:
             return self._inner_record(opcode, body, offset)
-        except (ValueError, struct.error, UnicodeDecodeError) as exc:
+        except (ValueError, struct.error, UnicodeDecodeError, McapError) as exc:  # McapError: a record cut short
             what = "schema" if opcode == Opcode.SCHEMA else "channel" if opcode == Opcode.CHANNEL else "message"
             if not self.skip_corrupt:
-                raise BadLogError(f"{self.path}: corrupt {what} record at byte offset {offset}: {exc}; pass "
+                raise BadLogError(f"{self.path}: corrupt {what} record at byte offset {offset}: {_reason(exc)}; pass "
                                   "--skip-corrupt to skip damaged records and read the rest") from exc
-            self.report.skipped_chunks.append((offset, f"{what} record: {exc}"))
+            self.report.skipped_chunks.append((offset, f"{what} record: {_reason(exc)}"))
             return None
 
     def _ends_with_magic(self, f: io.BufferedReader, size: int) -> bool:
@@ -241,15 +247,15 @@ class McapMessageStream:
                 if crc != uncompressed_crc:
                     raise ValueError(f"CRC mismatch (stored 0x{uncompressed_crc:08x}, computed 0x{crc:08x})")
             messages = list(self._chunk_records(memoryview(data), offset))
-        except (ValueError, struct.error, zstandard.ZstdError, RuntimeError, UnicodeDecodeError) as exc:
+        except (ValueError, struct.error, zstandard.ZstdError, RuntimeError, UnicodeDecodeError, McapError) as exc:
             if not self.skip_corrupt:
                 raise BadLogError(
-                    f"{self.path}: corrupt chunk at byte offset {offset}: {exc}; pass --skip-corrupt to skip "
+                    f"{self.path}: corrupt chunk at byte offset {offset}: {_reason(exc)}; pass --skip-corrupt to skip "
                     "damaged chunks and read the rest"
                 ) from exc
-            self.report.skipped_chunks.append((offset, str(exc)))
+            self.report.skipped_chunks.append((offset, _reason(exc)))
             if self.warn:
-                log.warning("%s: skipped corrupt chunk at byte offset %d: %s", self.path, offset, exc)
+                log.warning("%s: skipped corrupt chunk at byte offset %d: %s", self.path, offset, _reason(exc))
             return None
         return _Batch(start_time, messages)
 

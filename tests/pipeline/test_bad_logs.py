@@ -208,3 +208,21 @@ def test_copy_of_a_good_log_reads_cleanly(make_log: Callable[..., Path], tmp_pat
     shutil.copy(full, copy)
     stream = McapMessageStream(copy)
     assert len(list(stream)) > 0 and stream.report.truncated_at is None and not stream.report.skipped_chunks
+
+
+def test_a_record_cut_short_inside_a_chunk_is_a_corrupt_chunk(make_log: Callable[..., Path]) -> None:
+    """Fuzz case 4224 of 10,000: a channel record whose length leaves its fields unread made the
+    mcap library raise EndOfFile, a bare internal error (exit 70)."""
+    import struct
+
+    full = make_log(compression=CompressionType.NONE)
+    data = bytearray(full.read_bytes())
+    start = chunk_layout(full)[0][0]
+    pos = start + 9 + 8 + 8 + 8 + 4 + 4 + 8  # the chunk's record header, times, sizes, CRC, no compression name
+    while data[pos] != 0x04:  # the first channel record
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    struct.pack_into("<Q", data, pos + 1, 10)  # its ids and the topic's length, not the topic
+    cut_short = full.with_name("cut-short.mcap")
+    cut_short.write_bytes(bytes(data))
+    with pytest.raises(BadLogError, match=rf"corrupt chunk at byte offset {start}: a record in it ends early"):
+        list(McapMessageStream(cut_short, validate_crcs=False))
