@@ -111,8 +111,9 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     streamed = _Streamed()
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         streamed.scans = ScanStore(config.mapping.frame_voxel_m)
-    return _go(folder, _Checkpoint(log_path, config, stages.odometry, stages.features, stages.estimator, truth,
-                                   streamed), source, progress)
+    # The log's absolute path: a resume from another folder still finds it.
+    return _go(folder, _Checkpoint(log_path.resolve(), config, stages.odometry, stages.features, stages.estimator,
+                                   truth, streamed), source, progress)
 
 
 def resume(folder: Path, progress: Progress | None = None) -> RunResult:
