@@ -23,10 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.ingest import OUSTER_LIKE, write_log  # noqa: E402
+from benchmarks.ingest import OUSTER_LIKE, slamkit_source, write_log  # noqa: E402
 from benchmarks.results import recorded  # noqa: E402
-from pipeline.sources.config import SourceConfig  # noqa: E402
-from pipeline.sources.mcap_source import McapSource  # noqa: E402
 from tests.pipeline.test_bags import sample_as_bag  # noqa: E402
 
 
@@ -37,14 +35,6 @@ def rosbags_raw(path: Path) -> int:
     with AnyReader([path]) as reader:
         for _connection, _stamp, raw in reader.messages():
             total += len(raw)
-    return total
-
-
-def slamkit_source(path: Path) -> int:
-    total = 0
-    for frame in McapSource(path, SourceConfig()):
-        assert frame.data.times is not None
-        total += len(frame.data) * OUSTER_LIKE.itemsize
     return total
 
 
