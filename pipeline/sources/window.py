@@ -19,6 +19,7 @@ Frame = SensorFrame | LandmarkFrame
 
 
 def takes_everything(config: SourceConfig) -> bool:
+    """Whether the run takes the whole log (no window set)."""
     return config.start_s == 0 and config.duration_s is None and config.max_frames is None and config.every == 1
 
 
