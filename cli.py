@@ -144,7 +144,7 @@ def _print_frames(summary: FrameSummary) -> None:
 
 @app.command()
 def info(
-    log: Annotated[Path, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, CARMEN or landmark log")],
+    log: Annotated[Path, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, or a folder of scans")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables")] = False,
     frames: Annotated[bool, typer.Option("--frames", help="Also stream the log into SensorFrames and summarise them")] = False,
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic for --frames")] = None,
@@ -188,7 +188,8 @@ def show_config(
 
 @app.command("run")
 def run_log(
-    log: Annotated[Path | None, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, CARMEN or landmark log")] = None,
+    log: Annotated[Path | None, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, folder of scans, CARMEN or "
+                                                    "landmark log")] = None,
     backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf or graph "
                                                 "(sets backend.kind; default none)")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
@@ -216,7 +217,7 @@ def run_log(
         given = [flag for flag, value in (("LOG", log), ("--backend", backend), ("--topic", topic), ("-c", config),
                                           ("--set", overrides), ("--skip-corrupt", skip_corrupt), ("--start", start),
                                           ("--duration", duration), ("--max-frames", max_frames), ("--every", every))
-                 if value is not None and value is not False]
+                 if value not in (None, False, [])]
         if given:
             raise BadConfigError(f"--resume goes on with the run's own log and config: drop {', '.join(given)}")
         result = resume(resume_folder, progress)
