@@ -60,6 +60,34 @@ class RobustnessConfig(BaseModel):
         0.5, gt=0, description="Standard deviation (RMS displacement of the points) given to a step along an unconstrained "
         "motion; a lost frame's step gets it in translation and a tenth of it in radians")
 
+class FusionConfig(BaseModel):
+    """How each LiDAR step is checked against, and fused with, the wheel odometry and gyroscope that measured it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(True, description="Fuse each registered step with the measured prediction by covariance "
+                          "(where the log has wheel odometry or an IMU)")
+    gate_probability: float = Field(
+        0.99, gt=0, lt=1, description="A registration farther from the prediction than this chi-square quantile of "
+        "their stated noise is down-weighted by gate / distance^2")
+    wheel_translation_fraction: float = Field(
+        0.05, ge=0, description="Wheels' translation standard deviation as a share of the distance, where their "
+        "messages state no twist covariance")
+    wheel_translation_floor_m: float = Field(0.005, gt=0, description="Added to that, per step (m)")
+    wheel_rotation_fraction: float = Field(
+        0.05, ge=0, description="Wheels' yaw standard deviation as a share of the turn, where no covariance is stated")
+    wheel_rotation_per_m_rad: float = Field(0.01, ge=0, description="Added to that per metre driven (rad)")
+    gyro_sigma_rad_per_s: float = Field(
+        0.005, gt=0, description="Error of the gyroscope's rate over a step (rad/s): its noise and an uncorrected "
+        "bias; times the step's duration gives its rotation's standard deviation")
+    innovation_window: int = Field(
+        5, ge=1, description="Fused steps whose mean normalized innovation, where above 1, scales the registration's "
+        "stated noise up")
+    max_noise_scale: float = Field(
+        10.0, ge=1, description="The most the registration's noise is scaled up: with wheels that are wrong, a scale "
+        "without bound would hand the pose to them; bounded, their bias stays a bounded offset")
+
+
 class OdometryConfig(BaseModel):
     """KISS-ICP's knobs for 3D clouds (per-point time, initial guess), and the 2D scan matcher's."""
 
@@ -91,6 +119,7 @@ class OdometryConfig(BaseModel):
     max_iterations: int = Field(500, ge=1, description="ICP iterations at most")
     convergence: float = Field(1e-4, gt=0, description="ICP stops when the update is smaller than this")
     robustness: RobustnessConfig = Field(default_factory=RobustnessConfig, description="Lost frames, recovery, degeneracy")
+    fusion: FusionConfig = Field(default_factory=FusionConfig, description="Wheel odometry and IMU fused with each step")
     laser: LaserMatcherConfig = Field(default_factory=LaserMatcherConfig, description="2D laser scan matching")
 
     @model_validator(mode="after")

@@ -25,6 +25,7 @@ from pipeline.geometry import invert_pose
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.covariance import StepCovariance
 from pipeline.odometry.deskew import Deskewer, TimeReport
+from pipeline.odometry.fusion import StepFusion
 from pipeline.odometry.health import Degeneracy, RobustnessReport
 from pipeline.odometry.prediction import Guess, Predictor
 from pipeline.odometry.tracking import Track, Tracker, transform, voxelized
@@ -77,6 +78,7 @@ class KissOdometry:
         self._T_base_scan = np.eye(4)  # the last deskewed sweep in its reported base frame
         self._deskewed = np.zeros((0, 3))  # the last sweep at full resolution, deskewed, in its sensor frame
         self._index = 0
+        self.fusion = StepFusion(config.fusion)
         self.last_points_base: np.ndarray | None = None  # the last frame, deskewed and thinned, in its base frame
         self.sensor_origin_base = np.zeros(3)
 
@@ -92,7 +94,7 @@ class KissOdometry:
         """How the sweeps were deskewed, and which frames were judged lost, recovered or degenerate."""
         return {"deskewed_frames": self.times.deskewed, "imu_deskewed_frames": self.times.imu_deskewed,
                 "continuous_time_frames": self.times.continuous, "deskew_skipped": self.times.skipped,
-                "robustness": self.robustness.metrics()}
+                "robustness": self.robustness.metrics(), "fusion": self.fusion.report.metrics()}
 
     def deskewed_points_base(self) -> np.ndarray:
         """The last frame's points at full resolution, deskewed and range-limited, in its reported base frame."""
@@ -107,10 +109,13 @@ class KissOdometry:
         if self._T_base_sensor is None:
             self._T_base_sensor = T_bs
         self.predictor.add(frame)
+        self.fusion.observe(frame.wheel_odometry)
         times, start_ns, end_ns = self.deskewer.sweep_times(cloud, self.predictor.period_ns, self._index)
         predicted, guess = self.predictor.predict(start_ns, end_ns, T_bs, self._index)
         sweep = self._prepared(cloud, times, (start_ns, end_ns), predicted, guess, T_bs)
-        pose, state, information, degeneracy = self._registered(sweep, guess, cloud, times)
+        since_ns = self.predictor.last_end_ns if self.predictor.last_end_ns is not None else start_ns
+        prior = self.fusion.prior(guess, T_bs @ predicted @ invert_pose(T_bs), (end_ns - since_ns) / 1e9)
+        pose, state, information, degeneracy = self._registered(sweep, guess, cloud, times, prior, T_bs)
         self.predictor.advance(self._pose, pose, state in (Track.TRACKED, Track.FIRST), start_ns, end_ns, guess, predicted)
         self._pose = pose
         return self._report(frame, sweep, pose, information, degeneracy, state is Track.LOST, (start_ns, end_ns), guess)
@@ -140,10 +145,11 @@ class KissOdometry:
                 frame_points, source = voxelized(points, self.voxel_size, self._index)
         return _Sweep(points, frame_points, source, initial, deskew, searched is not None)
 
-    def _registered(self, sweep: _Sweep, guess: Guess, cloud: PointCloud, times: np.ndarray | None
-                    ) -> tuple[np.ndarray, Track, np.ndarray, Degeneracy]:
+    def _registered(self, sweep: _Sweep, guess: Guess, cloud: PointCloud, times: np.ndarray | None,
+                    prior: np.ndarray | None, T_bs: np.ndarray) -> tuple[np.ndarray, Track, np.ndarray, Degeneracy]:
         """The sweep registered to the map (checked, recovered, fitted in continuous time where it is
-        bent), its information and degeneracy; the map updated with it unless it is lost."""
+        bent) and, where ``prior`` gives the measured prediction's information, fused with it; its
+        information and degeneracy; the map updated with it unless it is lost."""
         self.times.deskewed += int(sweep.deskewed)
         information = self.covariance.information(sweep.source, sweep.deskewed and guess.gyro)
         # For the degeneracy check, then as the next frame's overlap reference. Without median splits
@@ -156,6 +162,11 @@ class KissOdometry:
         if self._index > 0:
             pose, state = self.tracker.register(sweep.source, sweep.frame_points, sweep.initial, degeneracy,
                                                 guess.measured, measured_sweep, self._index)
+        if prior is not None and state is Track.TRACKED:  # a lost or recovered frame's registration is no measurement
+            fused = self.fusion.fuse(self._index, self._pose, sweep.initial, pose, information, prior, T_bs)
+            pose, information = fused.pose, fused.information
+        elif state is not Track.FIRST:
+            self.fusion.placed(information)
         fitted = self.tracker.fitted
         if fitted is not None:  # deskewed by its fitted begin and end poses: the map takes it so
             sweep.points, sweep.frame_points, sweep.deskewed = fitted.points, fitted.frame_points, True
