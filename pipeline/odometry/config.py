@@ -60,6 +60,7 @@ class RobustnessConfig(BaseModel):
         0.5, gt=0, description="Standard deviation (RMS displacement of the points) given to a step along an unconstrained "
         "motion; a lost frame's step gets it in translation and a tenth of it in radians")
 
+
 class FusionConfig(BaseModel):
     """How each LiDAR step is checked against, and fused with, the wheel odometry and gyroscope that measured it."""
 
