@@ -102,7 +102,7 @@ class EkfConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf or graph (--backend)")
+    kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf, graph or fastslam (--backend)")
     map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping "
         "(EKF localization)")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
@@ -168,7 +168,7 @@ class GraphConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf or graph (--backend)")
+    kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf, graph or fastslam (--backend)")
     loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="Loop closure of LiDAR logs")
     scan: ScanGraphConfig = Field(default_factory=ScanGraphConfig, description="The pose graph of 2D laser logs")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
@@ -177,18 +177,66 @@ class GraphConfig(BaseModel):
         "auto", description=_ASSOCIATION + "; a landmark log's graph needs known")
 
 
+class FastSlamConfig(BaseModel):
+    """FastSLAM 2.0 or 1.0 (``--backend fastslam``): a particle filter over paths with one EKF per landmark
+    and particle, and data association per particle."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["fastslam"] = Field("fastslam", description="The estimator: none, ekf, graph or fastslam (--backend)")
+    version: Literal[1, 2] = Field(
+        2, description="2: poses drawn from the proposal given the observations (Montemerlo et al. 2003); 1: from "
+        "the motion model alone")
+    particles: int = Field(100, ge=1, description="Particles")
+    resample_share: float = Field(
+        0.5, gt=0, le=1, description="Resample when the effective sample size falls below this share of the particles")
+    seed: int = Field(0, description="Seed of the particles' draws (the same seed gives the same run)")
+    chunk_landmarks: int = Field(
+        16, ge=1, description="Landmarks per shared chunk of the particles' maps (copied when a particle writes to a "
+        "chunk it shares)")
+    control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
+    observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
+    adaptive_noise: bool = Field(
+        True, description="Scale the control noise up online while the innovations of mapped landmarks exceed their "
+        "predicted spread (covariance matching; reported as noise_scales in the metrics)")
+    adaptive_rate: float = Field(0.02, gt=0, le=1, description="Each innovation moves the scale by (NIS / 2)^rate")
+    max_noise_scale: float = Field(1000.0, ge=1, description="The most the control noise is scaled up")
+    robust_probability: float | None = Field(
+        None, gt=0, lt=1, description="An innovation beyond this chi-square quantile of its prediction is weighed as if "
+        "its noise were proportionally larger (wrong ids, far loops); None: off (on the simulated loop it doubled the "
+        "path's error, docs/backends.md)")
+    association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
+    gate_probability: float = Field(0.999, gt=0, lt=1, description="Chi-square gate: an observation may pair with a "
+                                    "landmark of its particle inside this quantile")
+    new_landmark_probability: float = Field(
+        0.999999, gt=0, lt=1,
+        description="Beyond this chi-square quantile of every landmark of its particle an observation starts a new one")
+    candidate_radius_m: float = Field(
+        10.0, gt=0, description="Only landmarks this close to where some particle puts an observation are scored for it")
+    min_sightings: int = Field(2, ge=1, description="Sightings before a landmark counts as confirmed (and is never removed)")
+    existence_hit: float = Field(1.0, gt=0, description="Existence log-odds added per sighting")
+    existence_miss: float = Field(0.35, ge=0, description="Existence log-odds taken per scan where the landmark was "
+                                  "expected in view but not seen")
+    existence_max: float = Field(4.0, gt=0, description="Cap on the existence log-odds")
+    existence_remove: float = Field(-1.0, description="An unconfirmed landmark whose existence falls below this is removed")
+    view_range_m: float | None = Field(
+        None, gt=0, description="Range within which landmarks are expected to be seen; None: as for the EKF")
+    view_fov_deg: float | None = Field(
+        None, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected; None: as for the EKF")
+
+
 class NoBackendConfig(BaseModel):
     """No estimator: the odometry is the estimate (``--backend none``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["none"] = Field("none", description="The estimator: none, ekf or graph (--backend)")
+    kind: Literal["none"] = Field("none", description="The estimator: none, ekf, graph or fastslam (--backend)")
 
 
-BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig, Field(discriminator="kind")]
+BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig | FastSlamConfig, Field(discriminator="kind")]
 
 
-C = TypeVar("C", bound=EkfConfig | GraphConfig)
+C = TypeVar("C", bound=EkfConfig | GraphConfig | FastSlamConfig)
 _LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
 _LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
 
@@ -200,7 +248,7 @@ def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float) -
     changes: dict = {}
     if config.control_covariance_scale is None:
         changes["control_covariance_scale"] = _LIDAR_CONTROL_SCALE if spinning_lidar else 1.0
-    if isinstance(ekf := config, EkfConfig):
+    if isinstance(ekf := config, EkfConfig | FastSlamConfig):
         if ekf.view_fov_deg is None:
             changes["view_fov_deg"] = 360.0 if spinning_lidar else 160.0
         if ekf.view_range_m is None:

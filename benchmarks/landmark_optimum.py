@@ -31,7 +31,9 @@ L = gtsam.symbol_shorthand.L
 RUNS = {"graph": ["--backend", "graph"], "ekf": ["--backend", "ekf"],
         "ekf, hidden ids": ["--backend", "ekf", "--set", "backend.association=unknown"],
         "ekf, hidden ids, configs/victoria_park.yaml": ["--backend", "ekf", "--set", "backend.association=unknown",
-                                                        "-c", "configs/victoria_park.yaml"]}  # run from ROOT
+                                                        "-c", "configs/victoria_park.yaml"],
+        "fastslam": ["--backend", "fastslam"],
+        "fastslam, hidden ids": ["--backend", "fastslam", "--set", "backend.association=unknown"]}  # run from ROOT
 
 
 def file_values(folder: Path, pose_ids: list[int]) -> gtsam.Values:

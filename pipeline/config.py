@@ -13,7 +13,7 @@ from typing import Any, TypeVar, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from backends.config import BackendConfig, EkfConfig, GraphConfig, NoBackendConfig, with_sensor_defaults
+from backends.config import BackendConfig, EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig, with_sensor_defaults
 from features.config import FeaturesConfig
 from pipeline.errors import BadConfigError
 from pipeline.mapping.config import MappingConfig
@@ -34,7 +34,7 @@ class SlamkitConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
     features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="Landmark extraction")
     backend: BackendConfig = Field(default_factory=NoBackendConfig,
-                                   description="The estimator, by kind: none, ekf or graph (--backend KIND)")
+                                   description="The estimator, by kind: none, ekf, graph or fastslam (--backend KIND)")
     mapping: MappingConfig = Field(default_factory=MappingConfig, description="Point-cloud map and occupancy grid")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Which files the run folder gets")
 
@@ -66,11 +66,11 @@ def _describe(error: Mapping[str, Any], model: type[BaseModel]) -> str:
     if error["type"] == "extra_forbidden" and isinstance(parent, type) and issubclass(parent, BaseModel):
         kind = parent.model_fields.get("kind")
         where = "" if kind is None else f" of backend {kind.default}" + (
-            " (choose a backend first: --backend ekf or graph)" if kind.default == "none" else "")
+            " (choose a backend first: --backend ekf, graph or fastslam)" if kind.default == "none" else "")
         return f"unknown key '{key}'{where} (valid keys here: {', '.join(parent.model_fields)})"
     if error["type"] == "union_tag_invalid":
         tag = error.get("ctx", {}).get("tag", "?")
-        return f"'{key}.kind' is {tag!r}: available backends: none, ekf, graph (--backend)"
+        return f"'{key}.kind' is {tag!r}: available backends: none, ekf, graph, fastslam (--backend)"
     return f"'{key}': {error['msg']}"
 
 
@@ -144,7 +144,7 @@ def resolve(config: SlamkitConfig, kind: SensorKind) -> SlamkitConfig:
     voxel size (max_range / 100 unless given).
     """
     backend = config.backend
-    if isinstance(backend, EkfConfig | GraphConfig):
+    if isinstance(backend, EkfConfig | GraphConfig | FastSlamConfig):
         if backend.association == "auto":
             backend = backend.model_copy(update={"association": "known" if kind is SensorKind.LANDMARKS else "unknown"})
         backend = with_sensor_defaults(backend, kind is SensorKind.LIDAR, config.features.poles.max_range_m)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from backends.config import EkfConfig, GraphConfig, NoBackendConfig
+from backends.config import EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError
 from pipeline.feature_stage import FeatureStage
@@ -61,6 +61,14 @@ def _graph(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     return GraphSlamBackend(backend, known_correspondence=backend.association == "known")
 
 
+def _fastslam(config: SlamkitConfig, kind: SensorKind) -> Estimator:
+    backend = config.backend
+    assert isinstance(backend, FastSlamConfig)
+    from backends.fastslam import FastSlamBackend
+
+    return FastSlamBackend(backend, known_correspondence=backend.association == "known")
+
+
 @dataclass(frozen=True)
 class BackendRow:
     """One estimator: how to build it, its config model, the logs it runs on and why not others."""
@@ -76,6 +84,9 @@ BACKENDS: dict[str, BackendRow] = {
     "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                       "the EKF needs landmark observations, which are extracted from LiDAR and 2D laser logs or given "
                       "by a landmark log such as victoria_park.txt: use --backend none"),
+    "fastslam": BackendRow(_fastslam, FastSlamConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
+                           "FastSLAM needs landmark observations (a landmark log, or poles and corners extracted "
+                           "from LiDAR and 2D laser logs): use --backend none"),
     "graph": BackendRow(_graph, GraphConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                         "the graph runs landmark logs (victoria_park.txt), LiDAR and 2D laser logs: use --backend none"),
 }
@@ -105,6 +116,6 @@ def build_stages(config: SlamkitConfig, source: Source) -> Stages:
     odometry_class, _, section = ODOMETRY[kind]
     odometry = odometry_class(section(config))
     estimator = None if row.build is None else row.build(config, kind)
-    observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, EkfConfig)) or (
+    observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, EkfConfig | FastSlamConfig)) or (
         kind is SensorKind.LIDAR and isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks)
     return Stages(source, odometry, FeatureStage(config.features) if observes else None, estimator)

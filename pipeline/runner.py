@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from backends.config import EkfConfig, GraphConfig
+from backends.config import EkfConfig, FastSlamConfig, GraphConfig
 from pipeline.config import SlamkitConfig, config_as_yaml, resolve
 from pipeline.checkpoint import CheckpointSchedule, TumAppender, load_checkpoint, remove_checkpoint, save_checkpoint
 from pipeline.errors import BadConfigError, SlamkitError
@@ -162,7 +162,7 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
     is whole), False when a frame was cut short."""
     out, config, truth = state.streamed, state.config, state.truth
     planar = stages.source.kind is SensorKind.SCAN
-    hidden = isinstance(config.backend, EkfConfig | GraphConfig) and config.backend.association == "unknown"
+    hidden = isinstance(config.backend, EkfConfig | GraphConfig | FastSlamConfig) and config.backend.association == "unknown"
     done = len(out.steps)
     frames: Iterator = itertools.islice(window(iter(stages.source), config.source), done, None)
     if progress is not None:
