@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, TypeVar
+from typing import TYPE_CHECKING, Annotated, TypeVar
 
 import typer
 from rich.console import Console
@@ -24,11 +24,10 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.config import SlamkitConfig, config_as_yaml, load_config
-from pipeline.outputs import write_text
 from pipeline.errors import BadConfigError, SlamkitError
-from pipeline.sources.inspect import FrameSummary, LogInfo, inspect_log, summarize_frames
-from pipeline.sources.mcap_source import McapSource
-from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+
+if TYPE_CHECKING:  # the commands import what they use: `slamkit --help` should not load scipy or mcap
+    from pipeline.sources.inspect import FrameSummary, LogInfo
 
 try:  # typer 0.2x vendors click; older releases raise the click package's exceptions
     from typer._click.exceptions import ClickException as _UsageError
@@ -153,6 +152,10 @@ def info(
     overrides: SetOption = None,
 ) -> None:
     """Print the duration, start, end and every topic of a log with its type, count, rate and role."""
+    from pipeline.sources.inspect import inspect_log, summarize_frames
+    from pipeline.sources.mcap_source import McapSource
+    from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+
     cfg = _config(config, overrides, topic, skip_corrupt)
     log_info = inspect_log(log, cfg.source)
     frame_summary = None
@@ -324,6 +327,8 @@ def optimize_graph(
         upper = np.triu_indices(dim)
         lines = ["key," + ",".join(f"c{i}{j}" for i, j in zip(*upper))]
         lines += [f"{key}," + ",".join(f"{v:.9e}" for v in cov[upper]) for key, cov in sorted(covariances.items())]
+        from pipeline.outputs import write_text
+
         write_text(marginals, "\n".join(lines) + "\n")
         console.print(f"marginal covariances: {marginals}", highlight=False)
     console.print(f"wrote {out}", highlight=False)

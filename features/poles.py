@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial import cKDTree
 
 from features.base import ExtractorDefaults
 from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
@@ -170,6 +169,8 @@ class PoleExtractor(ExtractorDefaults):
         np.maximum.at(z_max, column_label[column_label >= 0], column[inside][column_label >= 0, 2])
         slices = ndimage.find_objects(labels)
         observations = []
+        from scipy.spatial import cKDTree  # here: importing scipy.spatial costs a fifth of a second of start-up
+
         tree = None
         for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)):
             rows, cols = slices[k]

@@ -10,17 +10,26 @@ LandmarkFrames for a landmark log.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from pipeline.sources.carmen import CarmenSource, is_carmen
 from pipeline.sources.config import SourceConfig
-from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
-from pipeline.sources.mcap_source import McapSource
-from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+
+if TYPE_CHECKING:
+    from pipeline.sources.carmen import CarmenSource
+    from pipeline.sources.landmark_log import LandmarkLogSource
+    from pipeline.sources.mcap_source import McapSource
+    from pipeline.sources.scan_folder import ScanFolderSource
 
 
 def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource | LandmarkLogSource | ScanFolderSource:
     """The source for a log: CARMEN (``.clf``, ``.log``, optionally compressed), a landmark log, a
-    folder of scans (KITTI's velodyne/, .pcd/.ply), or MCAP and ROS bags."""
+    folder of scans (KITTI's velodyne/, .pcd/.ply), or MCAP and ROS bags. The readers are imported
+    here, not with the package: ``pipeline.sources.config`` is read by every command's start-up."""
+    from pipeline.sources.carmen import CarmenSource, is_carmen
+    from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
+    from pipeline.sources.mcap_source import McapSource
+    from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+
     path = Path(path)
     if is_carmen(path):
         return CarmenSource(path, config.carmen_stamp)

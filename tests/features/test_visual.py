@@ -12,7 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from features.config import FeaturesConfig
-from features.visual import (ImageFeatureExtractor, VisualConfig, back_project, best_matches, camera_info_from_k,
+from features.visual_config import VisualConfig
+from features.visual import (ImageFeatureExtractor, back_project, best_matches, camera_info_from_k,
                              descriptor_distances, rgbd_keypoints, stereo_keypoints)
 from features.visual_motion import relative_motion
 from pipeline.config import SlamkitConfig
