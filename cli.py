@@ -499,9 +499,27 @@ def _batch_progress(jobs: int) -> Iterator[Callable]:
 _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 
 
+def _simulate_landmark_world(out: Path, landmarks: int, duration: float | None, seed: int | None,
+                             config: Path | None, overrides: list[str] | None) -> None:
+    """``slamkit simulate --landmarks N``: the world's landmark log, its truth and landmarks beside it."""
+    from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
+
+    sets = [f"landmarks={landmarks}"] + ([] if seed is None else [f"seed={seed}"]) + \
+        ([] if duration is None else [f"steps={max(1, int(duration))}"])
+    cfg = load_config(config, sets + list(overrides or []), model=LandmarkWorldConfig)
+    if out.suffix.lower() != ".txt":
+        raise BadConfigError(f"--out {out}: a landmark world is a text log; name it world.txt")
+    if out.parent and not out.parent.exists():
+        out.parent.mkdir(parents=True)
+    world = simulate_landmark_world(cfg, out)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): {len(world.landmarks)} landmarks, "
+                  f"{len(world.poses)} frames, {world.sightings} sightings; truth in {out.with_suffix('.truth.tum')} "
+                  f"and {out.with_suffix('.landmarks.csv')}", highlight=False)
+
+
 @app.command()
 def simulate(
-    out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file to write")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="MCAP file or, with --landmarks, text log to write")],
     world: Annotated[str | None, typer.Option("--world", help="city, campus, park, corridor or hallway")] = None,
     duration: Annotated[float | None, typer.Option("--duration", help="Seconds to simulate")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the world and every noise")] = None,
@@ -511,10 +529,22 @@ def simulate(
     lidar_rate: Annotated[float | None, typer.Option(
         "--lidar-rate", help="LiDAR sweeps published per second (keyframe thinning; it still turns at lidar.rate_hz)")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="Also save a top-down PNG of the world and path")] = None,
+    landmarks: Annotated[int | None, typer.Option(
+        "--landmarks", help="Instead: a world of this many point landmarks as a landmark log (--out world.txt; "
+        "--duration: frames, one a second; keys: slamkit config does not list them, see docs/simulator.md)")] = None,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
-    """Write a simulated drive (LiDAR, laser, cameras, IMU, odometry, exact ground truth) as MCAP."""
+    """Write a simulated drive (LiDAR, laser, cameras, IMU, odometry, exact ground truth) as MCAP,
+    or with --landmarks a landmark world in Victoria Park's text format with its truth beside it."""
+    if landmarks is not None:
+        others = {"--world": world, "--sensors": sensors, "--trajectory": trajectory, "--lidar-beams": lidar_beams,
+                  "--lidar-rate": lidar_rate, "--plot": plot}
+        given = [name for name, value in others.items() if value is not None]
+        if given:
+            raise BadConfigError(f"--landmarks writes a landmark world; {', '.join(given)} belong to a simulated drive")
+        _simulate_landmark_world(out, landmarks, duration, seed, config, overrides)
+        return
     from pipeline.simulation.config import SimulationConfig
     from pipeline.simulation.simulate import simulate as run_simulation
 

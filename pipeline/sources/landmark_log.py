@@ -3,7 +3,8 @@
 ``ODOMETRY i j dx dy dtheta c11 c12 c13 c22 c23 c33`` is the motion from pose i to pose j in the
 frame of pose i with the upper triangle of its covariance; ``LANDMARK i l x y c11 c12 c22`` is
 landmark l seen from pose i at (x, y) in the robot frame with its covariance. Poses and landmarks
-share one id space. The file has no times: frame k is stamped k seconds. It has no scan marker
+share one id space. The file has no times: frame k is stamped k seconds. A ``<log>.truth.tum``
+beside it (as ``slamkit simulate --landmarks`` writes) gives each frame its true pose. It has no scan marker
 either, so a pose counts as scanned when something was seen from it (negative information is only
 applied there). Read line by line; a malformed line is an error naming the file and the line.
 """
@@ -44,6 +45,22 @@ def planar_control_covariance(c11: float, c12: float, c13: float, c22: float, c2
                      [0, 0, 0, f, 0, 0], [0, 0, 0, 0, f, 0], [c13, c23, 0, 0, 0, c33]])
 
 
+def read_truth_beside(path: Path) -> np.ndarray | None:
+    """The true planar pose of every frame from ``<log>.truth.tum`` beside the log (``slamkit
+    simulate --landmarks`` writes one; row k is frame k), or None where there is none."""
+    truth_path = path.with_suffix(".truth.tum")
+    if not truth_path.is_file():
+        return None
+    try:
+        rows = np.loadtxt(truth_path, ndmin=2)
+    except ValueError as exc:
+        raise BadLogError(f"{truth_path}: not a TUM trajectory ({exc}); remove it or write 8 numbers a line") from exc
+    if rows.shape[1] != 8:
+        raise BadLogError(f"{truth_path}: {rows.shape[1]} numbers a line; a TUM trajectory has 8 (t x y z qx qy qz qw)")
+    yaw = 2 * np.arctan2(rows[:, 6], rows[:, 7])  # planar: the rotation about z
+    return np.column_stack((rows[:, 1:3], np.arctan2(np.sin(yaw), np.cos(yaw))))
+
+
 class LandmarkLogSource:
     """LandmarkFrames of a ``load2D`` file: frame 0 is the first pose, then one per ODOMETRY line."""
 
@@ -55,6 +72,7 @@ class LandmarkLogSource:
         self.kind = SensorKind.LANDMARKS
         self.frame_count: int | None = None
         self.pose_ids: list[int] = []  # the file's pose id of each frame
+        self.truth = read_truth_beside(self.path)  # (K, 3) planar poses, or None
 
     def __iter__(self) -> Iterator[LandmarkFrame]:
         self.pose_ids = []
@@ -122,4 +140,6 @@ class LandmarkLogSource:
     def _frame(self, index: int, pose_id: int, control: OdometryStep,
                observations: list[LandmarkObservation]) -> LandmarkFrame:
         self.pose_ids.append(pose_id)
-        return LandmarkFrame(index, index * 1_000_000_000, control, tuple(observations), scanned=bool(observations))
+        truth = self.truth[index] if self.truth is not None and index < len(self.truth) else None
+        return LandmarkFrame(index, index * 1_000_000_000, control, tuple(observations), scanned=bool(observations),
+                             ground_truth=truth)
