@@ -157,7 +157,8 @@ class FastSlamBackend:
         """Each particle's landmark slot for the observation, or NEW, or DISCARD."""
         P = self.config.particles
         if self.known:
-            assert obs.landmark_id is not None
+            if obs.landmark_id is None:  # as the EKF does: an observation without an id cannot be placed
+                return np.full(P, DISCARD, dtype=np.int64)
             slot = self.slot_of_id.get(obs.landmark_id)
             return np.full(P, NEW if slot is None else slot, dtype=np.int64)
         if self.maps.slots() == 0:
