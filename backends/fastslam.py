@@ -49,14 +49,19 @@ def compose(poses: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return moved, V
 
 
+def _rotations(headings: np.ndarray) -> np.ndarray:
+    """R(theta) (P, 2, 2) of each heading: base-frame vectors into the world."""
+    c, s = np.cos(headings), np.sin(headings)
+    R = np.empty((len(headings), 2, 2))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
+    return R
+
+
 def observe(poses: np.ndarray, landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each landmark (P, 2) as seen from its particle's pose (P, 3) in the base frame, with the
     Jacobians with respect to the pose (P, 2, 3) and to the landmark (P, 2, 2)."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    dx, dy = landmarks[:, 0] - poses[:, 0], landmarks[:, 1] - poses[:, 1]
-    z = np.column_stack((c * dx + s * dy, -s * dx + c * dy))
-    H_m = np.empty((len(poses), 2, 2))
-    H_m[:, 0, 0], H_m[:, 0, 1], H_m[:, 1, 0], H_m[:, 1, 1] = c, s, -s, c
+    H_m = np.transpose(_rotations(poses[:, 2]), (0, 2, 1))  # R(theta)': world vectors into the base
+    z = np.einsum("pij,pj->pi", H_m, landmarks - poses[:, :2])
     H_x = np.empty((len(poses), 2, 3))
     H_x[:, :, :2] = -H_m
     H_x[:, 0, 2], H_x[:, 1, 2] = z[:, 1], -z[:, 0]
@@ -257,8 +262,7 @@ class FastSlamBackend:
         m = m + np.einsum("pij,pj->pi", K, nu)
         Sigma = Sigma - np.einsum("pij,pjk,pkl->pil", K, H_m, Sigma)
         Sigma = 0.5 * (Sigma + np.transpose(Sigma, (0, 2, 1)))
-        c, s = slots[rows] // self.maps.chunk, slots[rows] % self.maps.chunk
-        sightings = self.maps.sightings[self.maps.table[rows, c], s] + 1
+        sightings = self.maps.sightings_at(rows, slots[rows]) + 1
         self.maps.write(rows, slots[rows], m, Sigma, np.minimum(existence + self.config.existence_hit,
                                                                  self.config.existence_max), sightings)
         return nis
@@ -268,9 +272,7 @@ class FastSlamBackend:
         rows = np.flatnonzero(slots == NEW)
         if len(rows) == 0:
             return slots
-        c, s = np.cos(poses[rows, 2]), np.sin(poses[rows, 2])
-        R_world = np.empty((len(rows), 2, 2))
-        R_world[:, 0, 0], R_world[:, 0, 1], R_world[:, 1, 0], R_world[:, 1, 1] = c, -s, s, c
+        R_world = _rotations(poses[rows, 2])
         means = poses[rows, :2] + np.einsum("pij,j->pi", R_world, obs.z)
         covariances = _sandwich(R_world, np.broadcast_to(obs.R, (len(rows), 2, 2)))
         taken = self.maps.add(rows, means, covariances, self.config.existence_hit)
@@ -296,8 +298,7 @@ class FastSlamBackend:
         if len(particles) == 0:
             return
         lowered = existence[particles, slots] - self.config.existence_miss
-        chunk_ids = self.maps.table[particles, slots // self.maps.chunk]
-        unconfirmed = self.maps.sightings[chunk_ids, slots % self.maps.chunk] < self.config.min_sightings
+        unconfirmed = self.maps.sightings_at(particles, slots) < self.config.min_sightings
         lowered = np.where(unconfirmed & (lowered < self.config.existence_remove), DEAD, lowered)
         self.maps.write(particles, slots, existence=lowered)
 

@@ -58,6 +58,10 @@ class ParticleMaps:
     def sightings_of(self, particle: int) -> np.ndarray:
         return self.sightings[self.table[particle]].reshape(-1)[: self.counts[particle]]
 
+    def sightings_at(self, particles: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """The sightings of one slot of each listed particle."""
+        return self.sightings[self.table[particles, slots // self.chunk], slots % self.chunk]
+
     def write(self, particles: np.ndarray, slots: np.ndarray, means: np.ndarray | None = None,
               covariances: np.ndarray | None = None, existence: np.ndarray | None = None,
               sightings: np.ndarray | None = None) -> None:

@@ -113,8 +113,8 @@ class KissOdometry:
         times, start_ns, end_ns = self.deskewer.sweep_times(cloud, self.predictor.period_ns, self._index)
         predicted, guess = self.predictor.predict(start_ns, end_ns, T_bs, self._index)
         sweep = self._prepared(cloud, times, (start_ns, end_ns), predicted, guess, T_bs)
-        since_ns = self.predictor.last_end_ns if self.predictor.last_end_ns is not None else start_ns
-        prior = self.fusion.prior(guess, T_bs @ predicted @ invert_pose(T_bs), (end_ns - since_ns) / 1e9)
+        prior = self.fusion.prior(guess, T_bs @ predicted @ invert_pose(T_bs),
+                                  (end_ns - self.predictor.since(start_ns)) / 1e9)
         pose, state, information, degeneracy = self._registered(sweep, guess, cloud, times, prior, T_bs)
         self.predictor.advance(self._pose, pose, state in (Track.TRACKED, Track.FIRST), start_ns, end_ns, guess, predicted)
         self._pose = pose

@@ -151,9 +151,13 @@ class Predictor:
         self.wheels.add(frame.wheel_odometry)
         self.gyro.add(frame.imu, frame.T_base_imu)
 
+    def since(self, start_ns: int) -> int:
+        """Where the motion being predicted starts: the last sweep's end, or this sweep's start."""
+        return self.last_end_ns if self.last_end_ns is not None else start_ns
+
     def predict(self, start_ns: int, end_ns: int, T_base_sensor: np.ndarray, index: int) -> tuple[np.ndarray, Guess]:
         """The predicted sensor motion and its source (none before two sweeps give a velocity)."""
-        since = self.last_end_ns if self.last_end_ns is not None else start_ns
+        since = self.since(start_ns)
         delta_base = self.wheels.delta(since, end_ns) if self.choice in ("auto", "wheel_odometry") and self.wheels.stamps \
             else None
         R_base = self.gyro.rotation(since, end_ns) if self.choice in ("auto", "imu") else None
@@ -178,7 +182,7 @@ class Predictor:
 
     def over_sweep(self, predicted: np.ndarray, start_ns: int, end_ns: int, index: int) -> np.ndarray:
         """The predicted motion over the sweep itself (first to last point), for deskewing it."""
-        since = self.last_end_ns if self.last_end_ns is not None else start_ns
+        since = self.since(start_ns)
         return scale_motion(predicted, (end_ns - start_ns) / max(end_ns - since, 1)) if index else predicted
 
     def motion_to(self, reference_ns: int, end_ns: int, guess: Guess, T_base_sensor: np.ndarray) -> np.ndarray:
