@@ -21,9 +21,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from features.visual import camera_info_from_k, ImageFeatureExtractor  # noqa: E402
-from features.visual_config import VisualConfig  # noqa: E402
-from features.visual_motion import relative_motion  # noqa: E402
+from features.visual import ImageFeatureExtractor  # noqa: E402
+from pipeline.vision.keypoints import camera_info_from_k  # noqa: E402
+from pipeline.vision.config import VisualConfig  # noqa: E402
+from pipeline.vision.motion import relative_motion  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
 from pipeline.feature_stage import FeatureStage  # noqa: E402
 from pipeline.odometry.kiss import KissOdometry  # noqa: E402

@@ -7,7 +7,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from features.planes import PlaneConfig
 from features.poles import PoleConfig
 from features.scan2d import CornerConfig, LineConfig, MinimaConfig, SliceConfig
-from features.visual_config import VisualConfig
+from pipeline.vision.config import VisualConfig
 
 
 class FeaturesConfig(BaseModel):

@@ -11,7 +11,7 @@ from features.poles import PoleConfig, PoleExtractor
 from features.scan2d import (CornerConfig, CornerExtractor, LineConfig, LineExtractor, MinimaConfig, MinimaExtractor,
                              SliceConfig, SliceExtractor)
 from features.visual import OrbExtractor, SiftExtractor
-from features.visual_config import VisualConfig
+from pipeline.vision.config import VisualConfig
 from pipeline.errors import BadConfigError
 from pipeline.stages import FeatureExtractor
 

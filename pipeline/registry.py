@@ -17,10 +17,11 @@ from backends.config import EkfConfig, FastSlamConfig, GraphConfig, NoBackendCon
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError
 from pipeline.feature_stage import FeatureStage
-from pipeline.odometry.config import LaserMatcherConfig, OdometryConfig
+from pipeline.odometry.config import LaserMatcherConfig, OdometryConfig, VisualOdometryConfig
 from pipeline.odometry.controls import ControlIntegrator
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
+from pipeline.odometry.visual import VisualOdometry
 from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import SensorKind
 
@@ -29,6 +30,7 @@ ODOMETRY: dict[SensorKind, tuple[type, type[BaseModel] | None, Callable[[Slamkit
     SensorKind.LIDAR: (KissOdometry, OdometryConfig, lambda c: c.odometry),
     SensorKind.SCAN: (LaserOdometry, LaserMatcherConfig, lambda c: c.odometry.laser),
     SensorKind.LANDMARKS: (ControlIntegrator, None, lambda c: None),
+    SensorKind.CAMERA: (VisualOdometry, VisualOdometryConfig, lambda c: c.odometry.visual),
 }
 
 
@@ -107,9 +109,6 @@ def build_stages(config: SlamkitConfig, source: Source) -> Stages:
     """Every stage for ``source`` under a resolved ``config``; a combination that cannot run is a
     BadConfigError here, before anything is written."""
     kind, backend = source.kind, config.backend.kind
-    if kind not in ODOMETRY:
-        raise BadConfigError(f"primary topic {source.primary_topic} is a camera; visual odometry is not built yet: "
-                             "pick a PointCloud2 or LaserScan topic with --topic")
     row = BACKENDS[backend]
     if kind not in row.kinds:
         raise BadConfigError(f"--backend {backend}: {source.primary_topic} is a {kind.value} topic; {row.elsewhere}")

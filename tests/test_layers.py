@@ -17,7 +17,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("vocabulary", ("pipeline.types", "pipeline.errors", "pipeline.geometry", "pipeline.stages",
                     "pipeline.motion_models", "pipeline.output_config")),
     ("sources", ("pipeline.sources", "pipeline.ros2")),
-    ("odometry", ("pipeline.odometry",)),
+    ("odometry", ("pipeline.odometry", "pipeline.vision")),
     ("features", ("features", "pipeline.feature_stage")),
     ("backends", ("backends",)),
     ("outputs", ("pipeline.mapping", "pipeline.outputs", "pipeline.run_folder", "pipeline.g2o", "pipeline.report",

@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pipeline.vision.config import VisualConfig
+
 
 class LaserMatcherConfig(BaseModel):
     """The 2D scan matcher: point-to-line ICP against a map of recent keyframes."""
@@ -89,6 +91,41 @@ class FusionConfig(BaseModel):
         "without bound would hand the pose to them; bounded, their bias stays a bounded offset")
 
 
+class VisualOdometryConfig(BaseModel):
+    """Camera odometry: ORB or SIFT keypoints with depth tracked against a local map of keyframes' points."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    detector: Literal["orb", "sift"] = Field("orb", description="Keypoints tracked: ORB (fast, binary) or SIFT")
+    keypoints: VisualConfig = Field(default_factory=lambda: VisualConfig(max_features=1500),
+                                    description="Detection and depth of the keypoints")
+    local_keyframes: int = Field(6, ge=1, description="Keyframes whose points form the local map tracked against")
+    search_radius_px: float = Field(
+        40.0, gt=0, description="Guided search: a map point's match is sought this many pixels around where the "
+        "predicted pose projects it (the whole local map is matched when that finds too few)")
+    refine_radius_px: float = Field(
+        4.0, gt=0, description="After the first refinement, the final matches are sought this many keypoint sigmas "
+        "around where the refined pose projects each point")
+    match_ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio among a point's candidate keypoints")
+    ransac_px: float = Field(3.0, gt=0, description="PnP RANSAC's inlier threshold, pixels")
+    huber_sigmas: float = Field(1.5, gt=0, description="Residuals beyond this many sigmas weigh less (Huber kernel)")
+    min_inliers: int = Field(25, ge=6, description="A frame with fewer inliers has lost tracking")
+    keyframe_tracked_ratio: float = Field(
+        0.6, gt=0, le=1, description="A frame tracking fewer points than this share of what the last keyframe's first "
+        "tracked frame did becomes a keyframe")
+    keyframe_parallax: float = Field(
+        0.08, gt=0, description="A frame this far from the last keyframe, as a share of the scene's median depth, "
+        "becomes a keyframe")
+    keyframe_angle_deg: float = Field(10.0, gt=0, description="A frame turned this far from the last keyframe becomes one")
+    relocalization_keyframes: int = Field(
+        40, ge=1, description="Keyframes kept to relocalize a frame that lost tracking against (newest first)")
+    covariance_scale: float = Field(
+        4.0, gt=0, description="Multiply each pose's (J^T J)^-1 by this: the map points' own errors are not in it")
+    lost_sigma_m: float = Field(
+        0.5, gt=0, description="Standard deviation given to a lost frame's step (a tenth of it in radians)")
+    cloud_stride_px: int = Field(8, ge=1, description="Every n-th pixel of a depth image goes to the point-cloud map")
+
+
 class OdometryConfig(BaseModel):
     """KISS-ICP's knobs for 3D clouds (per-point time, initial guess), and the 2D scan matcher's."""
 
@@ -122,6 +159,7 @@ class OdometryConfig(BaseModel):
     robustness: RobustnessConfig = Field(default_factory=RobustnessConfig, description="Lost frames, recovery, degeneracy")
     fusion: FusionConfig = Field(default_factory=FusionConfig, description="Wheel odometry and IMU fused with each step")
     laser: LaserMatcherConfig = Field(default_factory=LaserMatcherConfig, description="2D laser scan matching")
+    visual: VisualOdometryConfig = Field(default_factory=VisualOdometryConfig, description="Camera odometry")
 
     @model_validator(mode="after")
     def _ranges_leave_points(self) -> OdometryConfig:

@@ -12,10 +12,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from features.config import FeaturesConfig
-from features.visual_config import VisualConfig
-from features.visual import (ImageFeatureExtractor, back_project, best_matches, camera_info_from_k,
-                             descriptor_distances, rgbd_keypoints, stereo_keypoints)
-from features.visual_motion import relative_motion
+from pipeline.vision.config import VisualConfig
+from features.visual import ImageFeatureExtractor
+from pipeline.vision.keypoints import (back_project, best_matches, camera_info_from_k, descriptor_distances,
+                                       rgbd_keypoints, stereo_keypoints)
+from pipeline.vision.motion import relative_motion
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadDataError
 from pipeline.feature_survey import survey

@@ -1,5 +1,5 @@
-"""The keypoint detectors' options, apart from ``features.visual``: the run's config reads them
-without importing OpenCV (a fifth of a second of every command's start-up)."""
+"""The keypoint detectors' options, apart from ``pipeline.vision.keypoints``: the run's config reads
+them without importing OpenCV (a fifth of a second of every command's start-up)."""
 
 from __future__ import annotations
 
