@@ -134,7 +134,7 @@ class PixelFormat(str, Enum):
     MONO8 = "mono8"
     RGB8 = "rgb8"
     BGR8 = "bgr8"
-    DEPTH_16UC1 = "16UC1"  # depth in millimetres
+    DEPTH_16UC1 = "16UC1"  # depth in Image.depth_units_per_m (millimetres by default)
     DEPTH_32FC1 = "32FC1"  # depth in metres
 
 
@@ -155,9 +155,12 @@ class Image:
     frame_id: str
     encoding: PixelFormat
     pixels: np.ndarray
+    depth_units_per_m: float = 1000.0  # a 16UC1 depth image's units: ROS's millimetres, TUM's folders 5000
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stamp_ns", _check_stamp("Image", self.stamp_ns))
+        if not self.depth_units_per_m > 0:
+            raise BadDataError(f"Image.depth_units_per_m: must be positive, got {self.depth_units_per_m}")
         encoding = PixelFormat(self.encoding)
         object.__setattr__(self, "encoding", encoding)
         dtype, channels = _PIXEL_LAYOUT[encoding]
@@ -174,7 +177,7 @@ class Image:
             raise BadDataError(f"Image.depth_m: image is {self.encoding.value}, not a depth image")
         depth = self.pixels.astype(np.float32)
         if self.encoding is PixelFormat.DEPTH_16UC1:
-            depth *= 1e-3
+            depth *= np.float32(1.0 / self.depth_units_per_m)
         depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
         return depth
 

@@ -97,7 +97,7 @@ class VisualOdometryConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     detector: Literal["orb", "sift"] = Field("orb", description="Keypoints tracked: ORB (fast, binary) or SIFT")
-    keypoints: VisualConfig = Field(default_factory=lambda: VisualConfig(max_features=1500),
+    keypoints: VisualConfig = Field(default_factory=lambda: VisualConfig(max_features=2000),
                                     description="Detection and depth of the keypoints")
     local_keyframes: int = Field(6, ge=1, description="Keyframes whose points form the local map tracked against")
     search_radius_px: float = Field(
@@ -108,6 +108,10 @@ class VisualOdometryConfig(BaseModel):
         "around where the refined pose projects each point")
     match_ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio among a point's candidate keypoints")
     ransac_px: float = Field(3.0, gt=0, description="PnP RANSAC's inlier threshold, pixels")
+    depth_residual_sigma_scale: float = Field(
+        3.0, gt=0, description="A tracked keypoint's depth error counts in this many of the depth noise model's sigmas: "
+        "keypoints sit on corners and edges, where depth errs most, and the map point is compared with has its own "
+        "error (1 pulls the real ch5 RGB-D frames' steps 2-7 cm off; 3 to 10 keep them within 1-4 cm)")
     huber_sigmas: float = Field(1.5, gt=0, description="Residuals beyond this many sigmas weigh less (Huber kernel)")
     min_inliers: int = Field(25, ge=6, description="A frame with fewer inliers has lost tracking")
     keyframe_tracked_ratio: float = Field(
@@ -119,6 +123,9 @@ class VisualOdometryConfig(BaseModel):
     keyframe_angle_deg: float = Field(10.0, gt=0, description="A frame turned this far from the last keyframe becomes one")
     relocalization_keyframes: int = Field(
         40, ge=1, description="Keyframes kept to relocalize a frame that lost tracking against (newest first)")
+    rejoin_keyframes: int = Field(
+        3, ge=0, description="After a tracking loss, each new keyframe is matched against this many of the newest "
+        "keyframes from before it; where one takes it, the odometry is back in its first frame")
     covariance_scale: float = Field(
         4.0, gt=0, description="Multiply each pose's (J^T J)^-1 by this: the map points' own errors are not in it")
     lost_sigma_m: float = Field(

@@ -37,9 +37,12 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class _Keyframe:
-    """A keyframe kept for relocalization: its pose and its keypoints with depth, in the world."""
+    """A keyframe kept for relocalization: its pose and its keypoints with depth, in the world.
+    ``segment`` counts the tracking losses before it: keyframes of one segment share a frame, and
+    only segment 0's is the odometry's own (a later one starts at a predicted pose)."""
 
     frame_index: int
+    segment: int
     T_world_cam: np.ndarray
     descriptors: np.ndarray
     points_world: np.ndarray
@@ -104,9 +107,10 @@ class VisualOdometry:
         self._map: LocalMap | None = None
         self._keyframes: list[_Keyframe] = []
         self._keyframe_count = 0
+        self._segment = 0  # the tracking losses so far: the current map's frame is segment 0's only while 0
         self._reference_inliers: int | None = None  # what the last keyframe's first tracked frame tracked
         self._cloud_cam: np.ndarray | None = None
-        self._counts = {"frames": 0, "keyframes": 0, "lost_frames": 0, "relocalized_frames": 0,
+        self._counts = {"frames": 0, "keyframes": 0, "lost_frames": 0, "relocalized_frames": 0, "rejoined_frames": 0,
                         "global_searches": 0, "frames_without_keypoints": 0}
         self._inliers: list[int] = []
         self._reprojection_px: list[float] = []
@@ -158,7 +162,8 @@ class VisualOdometry:
 
     def _located(self, frame: SensorFrame, keypoints: Keypoints,
                  predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """The frame's camera pose, its covariance, and whether it was tracked (else predicted)."""
+        """The frame's camera pose, its covariance, and whether it was measured from the last pose (not
+        predicted, nor taken back into the frame of the keyframes before a tracking loss)."""
         assert frame.camera_info is not None  # frame_keypoints refused a frame without it
         K = frame.camera_info.K
         enough_depth = keypoints.has_depth.sum() >= self.config.min_inliers
@@ -166,18 +171,29 @@ class VisualOdometry:
             if enough_depth:
                 self._start_map(keypoints, frame.index, predicted)
             return predicted, np.zeros((6, 6)), False
-        tracked = self._track(keypoints, predicted, K) or self._relocalize(keypoints, K)
+        segment = self._segment
+        tracked = self._track(keypoints, predicted, K)
         if tracked is None:
-            self._counts["lost_frames"] += 1
-            log.info("%s frame %d: tracking lost; pose predicted, map restarted", frame.topic, frame.index)
-            self._map = None
-            self._keyframes.clear()
-            if enough_depth:
-                self._start_map(keypoints, frame.index, predicted)
-            return predicted, self._lost_covariance(), False
+            tracked = self._relocalize(keypoints, K, self._keyframes)
+            if tracked is None:
+                self._counts["lost_frames"] += 1
+                log.info("%s frame %d: tracking lost; pose predicted, map restarted", frame.topic, frame.index)
+                self._segment += 1
+                self._map = None
+                if enough_depth:
+                    self._start_map(keypoints, frame.index, predicted)
+                return predicted, self._lost_covariance(), False
+            self._counts["relocalized_frames"] += 1
+        elif self._keep_keyframe_if_due(keypoints, tracked, frame.index) and self._segment > 0:
+            # A new keyframe after a loss: does it see what the keyframes before the loss saw?
+            earlier = [k for k in self._keyframes if k.segment < self._segment][-self.config.rejoin_keyframes:]
+            tracked = self._relocalize(keypoints, K, earlier) or tracked
         self._inliers.append(len(tracked.map_rows))
         self._reprojection_px.append(tracked.median_px)
-        self._keep_keyframe_if_due(keypoints, tracked, frame.index)
+        if self._segment < segment:
+            self._counts["rejoined_frames"] += 1
+            log.info("%s frame %d: back in the map of the frames before tracking was lost", frame.topic, frame.index)
+            return tracked.T_world_cam, self._lost_covariance(), False
         return tracked.T_world_cam, tracked.covariance, True
 
     def _lost_covariance(self) -> np.ndarray:
@@ -213,17 +229,16 @@ class VisualOdometry:
         new = ~matched[depth]
         self._map.add(world[new], keypoints.descriptors[depth][new], self._keyframe_count)
         self._map.keep_since(self._keyframe_count - self.config.local_keyframes + 1)
-        self._keyframes.append(_Keyframe(frame_index, T_world_cam, keypoints.descriptors[depth], world))
+        self._keyframes.append(_Keyframe(frame_index, self._segment, T_world_cam, keypoints.descriptors[depth], world))
         del self._keyframes[:-self.config.relocalization_keyframes]
         self._reference_inliers = None
 
-    def _keep_keyframe_if_due(self, keypoints: Keypoints, tracked: _Tracked, frame_index: int) -> None:
-        """A keyframe when the frame moved or turned far from the last one, or tracks too few points."""
+    def _keep_keyframe_if_due(self, keypoints: Keypoints, tracked: _Tracked, frame_index: int) -> bool:
+        """A keyframe when the frame moved or turned far from the last one, or tracks too few points (True)."""
         assert self._map is not None
         self._map.last_seen[tracked.map_rows] = self._keyframe_count
         if self._reference_inliers is None:
             self._reference_inliers = len(tracked.map_rows)
-            return
         relative = invert_pose(self._keyframes[-1].T_world_cam) @ tracked.T_world_cam
         depth = keypoints.points[keypoints.has_depth, 2]
         scene_depth = float(np.median(depth)) if len(depth) else 1.0
@@ -235,6 +250,7 @@ class VisualOdometry:
             matched = np.zeros(len(keypoints.pixels), bool)
             matched[tracked.keypoint_rows] = True
             self._add_keyframe(keypoints, matched, frame_index, tracked.T_world_cam)
+        return bool(due)
 
     def _track(self, keypoints: Keypoints, predicted: np.ndarray, K: np.ndarray) -> _Tracked | None:
         """The frame's pose against the local map, from the predicted pose, or None when it tracks too few points."""
@@ -251,33 +267,37 @@ class VisualOdometry:
             self._counts["global_searches"] += 1
             rows, cols = best_matches(descriptor_distances(descriptors, keypoints.descriptors, keypoints.norm),
                                       self.config.match_ratio)
-        tracked = self._solve(points, rows, cols, keypoints, K, predicted)
+        tracked = self._solve(points, rows, cols, keypoints, K)
         if tracked is None:
             return None
-        # The matches the refined pose finds, and the pose refined on them.
-        rows, cols = guided_pairs(project(invert_pose(tracked.T_world_cam), points, K), keypoints.pixels,
-                                  self.config.refine_radius_px * keypoints.sigma_px, distance, self.config.match_ratio)
-        if len(rows) < self.config.min_inliers:
-            return tracked
-        return self._refined(points, rows, cols, keypoints, K, tracked.T_world_cam) or tracked
+        # The matches the refined pose finds, and the pose refined on them: twice, the second time nearer.
+        for radius in (2.0 * self.config.refine_radius_px, self.config.refine_radius_px):
+            rows, cols = guided_pairs(project(invert_pose(tracked.T_world_cam), points, K), keypoints.pixels,
+                                      radius * keypoints.sigma_px, distance, self.config.match_ratio)
+            if len(rows) < self.config.min_inliers:
+                break
+            tracked = self._refined(points, rows, cols, keypoints, K, tracked.T_world_cam) or tracked
+        return tracked
 
-    def _relocalize(self, keypoints: Keypoints, K: np.ndarray) -> _Tracked | None:
-        """The frame's pose against the stored keyframes (newest first), each matched whole."""
-        for keyframe in reversed(self._keyframes):
+    def _relocalize(self, keypoints: Keypoints, K: np.ndarray, keyframes: list[_Keyframe]) -> _Tracked | None:
+        """The frame's pose against ``keyframes`` (newest first, each matched whole). The local map then
+        starts again around the keyframe that took the frame, in its segment's frame: the keyframes of
+        later segments, whose frame started at a predicted pose, are forgotten."""
+        for keyframe in reversed(keyframes):
             rows, cols = best_matches(descriptor_distances(keyframe.descriptors, keypoints.descriptors, keypoints.norm),
                                       self.config.match_ratio)
-            tracked = self._solve(keyframe.points_world, rows, cols, keypoints, K, keyframe.T_world_cam)
+            tracked = self._solve(keyframe.points_world, rows, cols, keypoints, K)
             if tracked is not None:
-                self._counts["relocalized_frames"] += 1
-                # The map starts again around the keyframe that took the frame back.
                 self._map = LocalMap(keypoints.descriptors.shape[1])
                 self._map.add(keyframe.points_world, keyframe.descriptors, self._keyframe_count)
                 self._reference_inliers = None
+                self._segment = keyframe.segment
+                self._keyframes = [k for k in self._keyframes if k.segment <= keyframe.segment]
                 return tracked
         return None
 
-    def _solve(self, points: np.ndarray, rows: np.ndarray, cols: np.ndarray, keypoints: Keypoints, K: np.ndarray,
-               guess: np.ndarray) -> _Tracked | None:
+    def _solve(self, points: np.ndarray, rows: np.ndarray, cols: np.ndarray, keypoints: Keypoints,
+               K: np.ndarray) -> _Tracked | None:
         """PnP RANSAC on the matches (world points, pixels), then the refinement on its inliers."""
         if len(rows) < self.config.min_inliers:
             return None
@@ -297,7 +317,7 @@ class VisualOdometry:
         """The pose refined on the matches' reprojection and depth errors; the matches within 3 sigmas are its inliers."""
         sigma = keypoints.sigma_px[cols]
         depth = keypoints.points[cols, 2]
-        depth_sigma = np.sqrt(np.abs(keypoints.covariances[cols, 2, 2]))
+        depth_sigma = 10 * np.sqrt(np.abs(keypoints.covariances[cols, 2, 2]))
         refined = refine_pose(T_world_cam, points[rows], keypoints.pixels[cols], sigma, depth, depth_sigma, K,
                               self.config.huber_sigmas)
         good = refined.pixel_error <= 3.0 * sigma

@@ -1,8 +1,9 @@
 """Log sources: read a recording and yield frames in time order.
 
 ``open_source`` picks the reader by the file: CARMEN text logs by their suffix, GTSAM ``load2D``
-landmark logs (Victoria Park) by their first record, folders of LiDAR scans by what they hold,
-MCAP and ROS 1 / ROS 2 bags otherwise (by their first bytes). Every source has
+landmark logs (Victoria Park) by their first record, folders of LiDAR scans or of camera images
+(TUM RGB-D, KITTI stereo) by what they hold, MCAP and ROS 1 / ROS 2 bags otherwise (by their
+first bytes). Every source has
 ``primary_topic``, ``kind``, ``frame_count`` (None when unknown) and iterates SensorFrames, or
 LandmarkFrames for a landmark log.
 """
@@ -16,16 +17,21 @@ from pipeline.sources.config import SourceConfig
 
 if TYPE_CHECKING:
     from pipeline.sources.carmen import CarmenSource
+    from pipeline.sources.image_folders import KittiStereoSource, TumRgbdSource
     from pipeline.sources.landmark_log import LandmarkLogSource
     from pipeline.sources.mcap_source import McapSource
     from pipeline.sources.scan_folder import ScanFolderSource
 
 
-def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSource | LandmarkLogSource | ScanFolderSource:
+def open_source(path: str | Path, config: SourceConfig) -> (McapSource | CarmenSource | LandmarkLogSource | ScanFolderSource
+                                                             | TumRgbdSource | KittiStereoSource):
     """The source for a log: CARMEN (``.clf``, ``.log``, optionally compressed), a landmark log, a
-    folder of scans (KITTI's velodyne/, .pcd/.ply), or MCAP and ROS bags. The readers are imported
-    here, not with the package: ``pipeline.sources.config`` is read by every command's start-up."""
+    folder of scans (KITTI's velodyne/, .pcd/.ply) or of images (a TUM RGB-D sequence, a KITTI
+    sequence's image_0/image_1: its LiDAR is read unless ``--topic image_0``), or MCAP and ROS bags.
+    The readers are imported here, not with the package: ``pipeline.sources.config`` is read by
+    every command's start-up."""
     from pipeline.sources.carmen import CarmenSource, is_carmen
+    from pipeline.sources.image_folders import KittiStereoSource, TumRgbdSource, image_folder_kind
     from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
     from pipeline.sources.mcap_source import McapSource
     from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
@@ -36,6 +42,9 @@ def open_source(path: str | Path, config: SourceConfig) -> McapSource | CarmenSo
     if is_landmark_log(path):
         return LandmarkLogSource(path)
     layout = folder_kind(path)
+    images = image_folder_kind(path)
+    if images is not None and (layout is None or config.primary_topic == "image_0"):
+        return TumRgbdSource(path, config) if images == "tum" else KittiStereoSource(path, config)
     if layout is not None:
         return ScanFolderSource(path, layout)
     return McapSource(path, config)

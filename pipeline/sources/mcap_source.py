@@ -13,7 +13,7 @@ import logging
 import struct
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -368,6 +368,8 @@ class McapSource:
         elif topic == self.ground_truth_topic:
             state.truth.append(item)
         elif topic == self.depth_topic:
+            if self.config.depth_units_per_m is not None:
+                item = replace(item, depth_units_per_m=self.config.depth_units_per_m)
             state.depth.append(item)
         elif topic == self.camera_info_topic:
             state.camera_info = item

@@ -33,7 +33,7 @@ def folder_kind(path: Path) -> str | None:
     return None
 
 
-def _numbers(path: Path, line: str, number: int, count: int | None = None) -> np.ndarray:
+def parse_numbers(path: Path, line: str, number: int, count: int | None = None) -> np.ndarray:
     try:
         values = np.array([float(v) for v in line.split()])
     except ValueError as exc:
@@ -45,13 +45,13 @@ def _numbers(path: Path, line: str, number: int, count: int | None = None) -> np
     return values
 
 
-def _pose_rows(path: Path) -> list[np.ndarray]:
+def read_kitti_poses(path: Path) -> list[np.ndarray]:
     """KITTI poses: 12 numbers a line, the first three rows of a 4x4 pose."""
     poses = []
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         if line.strip():
             T = np.eye(4)
-            T[:3] = _numbers(path, line, number, 12).reshape(3, 4)
+            T[:3] = parse_numbers(path, line, number, 12).reshape(3, 4)
             poses.append(T)
     return poses
 
@@ -64,7 +64,7 @@ def _calibration(path: Path) -> np.ndarray:
         key, _, rest = line.partition(":")
         if key.strip() == "Tr":
             T = np.eye(4)
-            T[:3] = _numbers(path, rest, number, 12).reshape(3, 4)
+            T[:3] = parse_numbers(path, rest, number, 12).reshape(3, 4)
             return T
     raise BadLogError(f"{path}: no 'Tr:' line (the velodyne-to-camera transform KITTI's odometry calib has)")
 
@@ -107,7 +107,7 @@ class ScanFolderSource:
         lines = [(n, line) for n, line in enumerate(times.read_text().splitlines(), start=1) if line.strip()]
         if len(lines) != len(self.files):
             raise BadLogError(f"{times}: {len(lines)} stamps for {len(self.files)} scans; one line per scan, in file order")
-        return [int(round(float(_numbers(times, line, n, 1)[0]) * 1e9)) for n, line in lines]
+        return [int(round(float(parse_numbers(times, line, n, 1)[0]) * 1e9)) for n, line in lines]
 
     def _truth(self) -> list[np.ndarray] | None:
         """The LiDAR's true poses in its first frame, when the folder (or KITTI's poses/) has them."""
@@ -115,7 +115,7 @@ class ScanFolderSource:
         found = next((p for p in candidates if p.is_file()), None)
         if found is None:
             return None
-        poses = _pose_rows(found)
+        poses = read_kitti_poses(found)
         if len(poses) != len(self.files):
             raise BadLogError(f"{found}: {len(poses)} poses for {len(self.files)} scans")
         if self.layout != "kitti":
