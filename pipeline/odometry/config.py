@@ -100,9 +100,10 @@ class VisualOdometryConfig(BaseModel):
     keypoints: VisualConfig = Field(default_factory=lambda: VisualConfig(max_features=2000),
                                     description="Detection and depth of the keypoints")
     local_keyframes: int = Field(6, ge=1, description="Keyframes whose points form the local map tracked against")
-    search_radius_px: float = Field(
-        40.0, gt=0, description="Guided search: a map point's match is sought this many pixels around where the "
-        "predicted pose projects it (the whole local map is matched when that finds too few)")
+    search_radii_px: tuple[float, ...] = Field(
+        (15.0, 50.0), min_length=1, description="Guided search: a map point's match is sought this many pixels around "
+        "where the predicted pose projects it, each radius tried in turn while too few are found; then the whole "
+        "local map is matched")
     refine_radius_px: float = Field(
         4.0, gt=0, description="After the first refinement, the final matches are sought this many keypoint sigmas "
         "around where the refined pose projects each point")

@@ -261,9 +261,12 @@ class VisualOdometry:
         def distance(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
             return pair_distances(descriptors[rows], keypoints.descriptors[cols], keypoints.norm)
 
-        search = np.full(len(keypoints.pixels), self.config.search_radius_px)
-        rows, cols = guided_pairs(landed, keypoints.pixels, search, distance, self.config.match_ratio)
-        if len(rows) < 2 * self.config.min_inliers:
+        for radius in self.config.search_radii_px:  # near the prediction first, then wider
+            search = np.full(len(keypoints.pixels), radius)
+            rows, cols = guided_pairs(landed, keypoints.pixels, search, distance, self.config.match_ratio)
+            if len(rows) >= 2 * self.config.min_inliers:
+                break
+        else:
             self._counts["global_searches"] += 1
             rows, cols = best_matches(descriptor_distances(descriptors, keypoints.descriptors, keypoints.norm),
                                       self.config.match_ratio)

@@ -145,6 +145,9 @@ def choose_primary(topics: dict[str, TopicInfo], chosen: str | None) -> str:
     if picked is not None:
         return picked
     candidates = sorted(t.topic for t in topics.values() if t.role in PRIMARY_ROLES)
+    lefts = [t for t in candidates if "left" in t and t.replace("left", "right") in candidates]
+    if len(lefts) == 1 and len(candidates) == 2:  # one stereo pair: its left image leads, the right is paired with it
+        return lefts[0]
     if candidates:
         raise BadConfigError(
             f"the log has several primary sensor topics: {', '.join(candidates)}; pick one with --topic TOPIC "

@@ -183,18 +183,32 @@ def stereo_keypoints(left: np.ndarray, right: np.ndarray, K: np.ndarray, baselin
         raise BadDataError(f"stereo baseline must be positive, got {baseline_m} m")
     pixels, descriptors, sigma_px, norm = detect(left, kind, config)
     right_pixels, right_descriptors, _, _ = detect(right, kind, config)
-    distances = descriptor_distances(descriptors, right_descriptors, norm)
-    disparity = pixels[:, None, 0] - right_pixels[None, :, 0]
-    same_row = np.abs(pixels[:, None, 1] - right_pixels[None, :, 1]) <= config.max_row_offset_px * sigma_px[:, None]
-    distances[~(same_row & (disparity > 0) & (disparity <= config.max_disparity_px))] = np.inf
-    rows, cols = best_matches(distances, config.match_ratio)
-    d = refine_disparity(left, right, pixels[rows], disparity[rows, cols])
+    rows, cols = _row_band_pairs(pixels, right_pixels, config.max_row_offset_px * sigma_px)
+    disparity = pixels[rows, 0] - right_pixels[cols, 0]
+    keep = (disparity > 0) & (disparity <= config.max_disparity_px)
+    rows, cols = rows[keep], cols[keep]
+    rows, cols = mutual_best_pairs(rows, cols, pair_distances(descriptors[rows], right_descriptors[cols], norm),
+                                   config.match_ratio)
+    d = refine_disparity(left, right, pixels[rows], pixels[rows, 0] - right_pixels[cols, 0])
     z = np.full(len(pixels), np.nan)
     z[rows] = np.where(d >= config.min_disparity_px, K[0, 0] * baseline_m / np.maximum(d, 1e-9), np.nan)
     z[z < config.min_depth_m] = np.nan
     sigma_z = z ** 2 / (K[0, 0] * baseline_m) * config.disparity_sigma_px
     points, covariances = back_project(pixels, z, sigma_px, sigma_z, K)
     return Keypoints(pixels, descriptors, sigma_px, points, covariances, norm)
+
+
+def _row_band_pairs(left: np.ndarray, right: np.ndarray, half_width: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (left, right) pair of keypoints whose rows differ by at most the left's ``half_width``:
+    the right keypoints sorted by row, each left one's band found by binary search."""
+    order = np.argsort(right[:, 1], kind="stable")
+    v = right[order, 1]
+    start = np.searchsorted(v, left[:, 1] - half_width, side="left")
+    stop = np.searchsorted(v, left[:, 1] + half_width, side="right")
+    counts = stop - start
+    rows = np.repeat(np.arange(len(left)), counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    return rows, order[np.repeat(start, counts) + offsets]
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, pixels: np.ndarray, disparity: np.ndarray,
@@ -254,12 +268,34 @@ def frame_keypoints(frame: SensorFrame, kind: Literal["orb", "sift"], config: Vi
                        "a stereo pair with each image (set source.depth_topic or source.stereo_right_topic)")
 
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
-
-
 def pair_distances(a: np.ndarray, b: np.ndarray, norm: int) -> np.ndarray:
     """Descriptor distances of row-paired descriptors a[i], b[i] (Hamming for binary ones, else Euclidean):
     for the few candidate pairs of a guided search, without the full matrix."""
     if norm == cv2.NORM_HAMMING:
-        return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.float32)
+        words = np.uint64 if a.shape[1] % 8 == 0 else np.uint8  # 64 bits a popcount where the width allows
+        xor = np.bitwise_xor(np.ascontiguousarray(a).view(words), np.ascontiguousarray(b).view(words))
+        return np.bitwise_count(xor).sum(axis=1, dtype=np.float32)
     return np.linalg.norm(a.astype(np.float32) - b.astype(np.float32), axis=1)
+
+
+def mutual_best_pairs(rows: np.ndarray, cols: np.ndarray, d: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Of candidate pairs (rows[k], cols[k]) at descriptor distance d[k], those best for their row and
+    for their column that pass the ratio test against the row's second-best candidate."""
+    if len(rows) == 0:
+        return rows, cols
+    # One argsort of (group, distance) folded into a float key: twice as fast as lexsort's two keys.
+    span = float(d.max()) + 1.0
+    by_row = np.argsort(rows * span + d)
+    first = np.ones(len(by_row), bool)
+    first[1:] = rows[by_row][1:] != rows[by_row][:-1]
+    best = by_row[first]
+    has_second = np.append(~first[1:], False)[first]  # the next pair in row order belongs to the same row
+    second_d = np.where(has_second, d[by_row[np.minimum(np.flatnonzero(first) + 1, len(by_row) - 1)]], np.inf)
+    best = best[d[best] < ratio * second_d]
+    by_col = np.argsort(cols * span + d)
+    col_first = np.ones(len(by_col), bool)
+    col_first[1:] = cols[by_col][1:] != cols[by_col][:-1]
+    mutual = np.zeros(len(rows), bool)
+    mutual[by_col[col_first]] = True
+    best = best[mutual[best]]
+    return rows[best], cols[best]

@@ -19,7 +19,7 @@ from scipy.optimize import least_squares
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from pipeline.vision.keypoints import Keypoints, best_matches, descriptor_distances
+from pipeline.vision.keypoints import Keypoints, best_matches, descriptor_distances, mutual_best_pairs
 from pipeline.errors import EstimationError
 from pipeline.geometry import invert_pose
 
@@ -86,21 +86,7 @@ def guided_pairs(landed: np.ndarray, pixels: np.ndarray, radii: np.ndarray,
     rows, cols = rows[near], cols[near]
     if len(rows) == 0:
         return rows, cols
-    d = distance(rows, cols)
-    by_row = np.lexsort((d, rows))
-    first = np.ones(len(by_row), bool)
-    first[1:] = rows[by_row][1:] != rows[by_row][:-1]
-    best = by_row[first]
-    has_second = np.append(~first[1:], False)[first]  # the next pair in row order belongs to the same row
-    second_d = np.where(has_second, d[by_row[np.minimum(np.flatnonzero(first) + 1, len(by_row) - 1)]], np.inf)
-    best = best[d[best] < ratio * second_d]
-    by_col = np.lexsort((d, cols))
-    col_first = np.ones(len(by_col), bool)
-    col_first[1:] = cols[by_col][1:] != cols[by_col][:-1]
-    mutual = np.zeros(len(rows), bool)
-    mutual[by_col[col_first]] = True
-    best = best[mutual[best]]
-    return rows[best], cols[best]
+    return mutual_best_pairs(rows, cols, distance(rows, cols), ratio)
 
 
 def _guided_matches(T_b_a: np.ndarray, a: Keypoints, b: Keypoints, distances: np.ndarray, K: np.ndarray,
