@@ -36,10 +36,10 @@ class SourceConfig(BaseModel):
         None, gt=0, description="Units per metre of 16-bit depth images; None: 1000 (ROS's millimetres), 5000 in a TUM "
         "RGB-D folder")
     camera_intrinsics: tuple[float, float, float, float] | None = Field(
-        None, description="fx, fy, cx, cy of an image folder's camera; None: a TUM folder's by its name (freiburg1/2/3), "
-        "a KITTI folder's from calib.txt")
+        None, description="fx, fy, cx, cy of the camera, in place of the log's CameraInfo; None: the log's, a TUM "
+        "folder's by its name (freiburg1/2/3), a KITTI folder's from calib.txt")
     camera_distortion: tuple[float, ...] | None = Field(
-        None, description="k1, k2, p1, p2[, k3] of an image folder's camera with camera_intrinsics (plumb bob)")
+        None, description="k1, k2, p1, p2[, k3] of the camera with camera_intrinsics (plumb bob); None: none")
     carmen_stamp: Literal["ipc", "logger"] = Field(
         "ipc", description="Which time stamps a CARMEN scan: ipc (the sensor's, as the Freiburg .relations files use) or "
         "logger (seconds since logging began, as the SLAM-corrected logs use)")

@@ -375,7 +375,7 @@ class McapSource:
                 item = replace(item, depth_units_per_m=self.config.depth_units_per_m)
             state.depth.append(item)
         elif topic == self.camera_info_topic:
-            state.camera_info = item
+            state.camera_info = self._with_intrinsics(item)
         elif topic == self.right_topic:
             state.right.append(item)
         elif topic == self.right_info_topic:
@@ -442,6 +442,17 @@ class McapSource:
         )
         self.stats.frames += 1
         return frame
+
+    def _with_intrinsics(self, info: CameraInfo) -> CameraInfo:
+        """The primary camera's CameraInfo, with the configured intrinsics in place of the log's where given."""
+        given = self.config.camera_intrinsics
+        if given is None:
+            return info
+        fx, fy, cx, cy = given
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        D = np.array(self.config.camera_distortion or (0.0,) * 5)
+        P = np.hstack((K, np.zeros((3, 1))))
+        return replace(info, K=K, D=D, P=P)
 
     def _truth_at(self, truth: deque[PoseStamped], stamp: int) -> PoseStamped | None:
         """Ground truth interpolated at ``stamp``, or the nearest sample within the sync window."""

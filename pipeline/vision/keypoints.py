@@ -259,6 +259,10 @@ def frame_keypoints(frame: SensorFrame, kind: Literal["orb", "sift"], config: Vi
     if info is None:
         raise BadDataError(f"{frame.topic} frame {frame.index}: {kind} keypoints need the camera's intrinsics "
                            "(set source.camera_info_topic)")
+    fx, fy = float(info.K[0, 0]), float(info.K[1, 1])
+    if not (np.isfinite(info.K).all() and fx != 0 and fy != 0):
+        raise BadDataError(f"{frame.topic} frame {frame.index}: its CameraInfo has fx={fx}, fy={fy} (an uncalibrated "
+                           "camera); calibrate it, or give the intrinsics with --set source.camera_intrinsics=[fx,fy,cx,cy]")
     if frame.depth is not None:
         return rgbd_keypoints(to_gray(image), frame.depth.depth_m(), info.K, kind, config, info.D)
     if frame.stereo_right is not None and frame.stereo_right_info is not None:
