@@ -26,3 +26,8 @@ class VisualConfig(BaseModel):
     max_row_offset_px: float = Field(2.0, ge=0, description="Stereo: a right keypoint may lie this far off the left's row")
     max_disparity_px: float = Field(160.0, gt=0, description="Stereo: the largest disparity searched")
     match_ratio: float = Field(0.8, gt=0, le=1, description="Lowe's ratio: best match distance below this times the second")
+    weak_texture_share: float = Field(
+        0.25, ge=0, le=1, description="ORB: an image yielding fewer keypoints than this share of max_features is "
+        "searched again at weak_fast_threshold (a blurred or weakly textured image)")
+    weak_fast_threshold: int = Field(7, ge=1, description="ORB: FAST's contrast threshold for that second search "
+                                     "(20 the first time)")

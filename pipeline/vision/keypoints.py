@@ -51,10 +51,10 @@ class Keypoints:
                          self.covariances[keep], self.norm)
 
 
-def make_detector(kind: Literal["orb", "sift"], max_features: int) -> tuple[cv2.Feature2D, int]:
+def make_detector(kind: Literal["orb", "sift"], max_features: int, fast_threshold: int = 20) -> tuple[cv2.Feature2D, int]:
     """The OpenCV detector-descriptor and the norm its descriptors are compared with."""
     if kind == "orb":
-        return cv2.ORB_create(nfeatures=max_features), cv2.NORM_HAMMING
+        return cv2.ORB_create(nfeatures=max_features, fastThreshold=fast_threshold), cv2.NORM_HAMMING
     return cv2.SIFT_create(nfeatures=max_features), cv2.NORM_L2
 
 
@@ -83,6 +83,10 @@ def detect(gray: np.ndarray, kind: Literal["orb", "sift"], config: VisualConfig,
     """Pixels (N, 2), descriptors, position sigmas (N,) and the descriptor norm of one grey image."""
     detector, norm = make_detector(kind, config.max_features)
     found, descriptors = detector.detectAndCompute(gray, mask)
+    if kind == "orb" and len(found) < config.weak_texture_share * config.max_features:
+        # A weakly textured or blurred image: FAST's corners again at a lower contrast, as ORB-SLAM does.
+        detector, norm = make_detector(kind, config.max_features, config.weak_fast_threshold)
+        found, descriptors = detector.detectAndCompute(gray, mask)
     if descriptors is None or not found:
         width = 32 if kind == "orb" else 128
         return (np.empty((0, 2)), np.empty((0, width), np.uint8 if kind == "orb" else np.float32),
