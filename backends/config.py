@@ -162,15 +162,42 @@ class EkfConfig(BaseModel):
             "the pose then")
 
 
+class VisualGraphConfig(BaseModel):
+    """Bundle adjustment of a camera log's keyframes and points, and its loop closures (``--backend graph``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_keyframes_per_point: int = Field(
+        2, ge=1, description="A map point joins the graph once this many keyframes observed it (one observation "
+        "with depth fixes a point but tells nothing of the poses)")
+    huber_sigmas: float = Field(
+        2.8, gt=0, description="Image residuals beyond this many sigmas weigh less (Huber; 2.8 is the 95% quantile of "
+        "a stereo observation's three coordinates, as ORB-SLAM's)")
+    depth_sigma_scale: float = Field(
+        3.0, gt=0, description="A keypoint's depth (its right-image coordinate) counts in this many of its stated "
+        "sigmas, as in the odometry's refinement (odometry.visual.depth_residual_sigma_scale): keypoints sit on edges "
+        "and corners, where depth and disparity err most")
+    virtual_baseline_m: float = Field(
+        0.08, gt=0, description="RGB-D: a keypoint's depth enters as the right image of a stereo pair of this baseline "
+        "(ORB-SLAM2's device for Kinect-like cameras)")
+    loop_closure: bool = Field(True, description="Search each keyframe for places seen before")
+    loop_min_keyframes_apart: int = Field(
+        30, ge=1, description="A loop closes only with a keyframe at least this many keyframes older")
+    loop_candidates: int = Field(3, ge=1, description="The places most alike by their descriptors that are verified by PnP")
+    loop_min_inliers: int = Field(40, ge=6, description="PnP inliers a place needs to close a loop")
+    loop_kernel_width: float = Field(1.0, gt=0, description="Cauchy kernel width of a loop factor (sigmas)")
+
+
 class GraphConfig(BaseModel):
     """Graph SLAM with GTSAM (``--backend graph``): landmark logs with their ids, LiDAR and 2D laser logs with
-    loop closure."""
+    loop closure, camera logs by bundle adjustment."""
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf, graph or fastslam (--backend)")
     loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="Loop closure of LiDAR logs")
     scan: ScanGraphConfig = Field(default_factory=ScanGraphConfig, description="The pose graph of 2D laser logs")
+    visual: VisualGraphConfig = Field(default_factory=VisualGraphConfig, description="Bundle adjustment of camera logs")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
     observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
     association: Literal["auto", "known", "unknown"] = Field(

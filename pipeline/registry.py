@@ -58,6 +58,10 @@ def _graph(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.laser_graph import LaserGraphBackend
 
         return LaserGraphBackend(backend)
+    if kind is SensorKind.CAMERA:
+        from backends.visual_graph import VisualGraphBackend
+
+        return VisualGraphBackend(backend)
     from backends.graph_backend import GraphSlamBackend
 
     return GraphSlamBackend(backend, known_correspondence=backend.association == "known")
@@ -89,8 +93,7 @@ BACKENDS: dict[str, BackendRow] = {
     "fastslam": BackendRow(_fastslam, FastSlamConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                            "FastSLAM needs landmark observations (a landmark log, or poles and corners extracted "
                            "from LiDAR and 2D laser logs): use --backend none"),
-    "graph": BackendRow(_graph, GraphConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
-                        "the graph runs landmark logs (victoria_park.txt), LiDAR and 2D laser logs: use --backend none"),
+    "graph": BackendRow(_graph, GraphConfig, tuple(SensorKind), ""),
 }
 
 

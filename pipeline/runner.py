@@ -236,7 +236,8 @@ def _estimator_input(frame: SensorFrame | LandmarkFrame, step: OdometryStep,
                      observations: tuple[LandmarkObservation, ...], stages: Stages) -> EstimatorInput:
     if isinstance(frame, LandmarkFrame):
         return EstimatorInput(frame.index, frame.stamp_ns, frame.control, observations, scanned=frame.scanned)
-    return EstimatorInput(step.index, step.stamp_ns, step, observations, stages.odometry.last_points_base)
+    return EstimatorInput(step.index, step.stamp_ns, step, observations, stages.odometry.last_points_base,
+                          keyframe=stages.odometry.last_keyframe)
 
 
 def _record(streamed: _Streamed, estimate: Estimate | None, truth: RunTruth, planar: bool) -> RunRecord:

@@ -12,7 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame,
-                            SensorKind)
+                            SensorKind, VisualKeyframe)
 
 
 class Source(Protocol):
@@ -37,6 +37,7 @@ class Odometry(Protocol):
 
     last_points_base: np.ndarray | None  # the last frame's points (deskewed, thinned) in its base frame, for the maps
     sensor_origin_base: np.ndarray  # where the sensor sits in the base frame (the rays of the occupancy grid)
+    last_keyframe: VisualKeyframe | None  # the last frame, when a visual odometry made it a keyframe
 
     def step(self, frame: SensorFrame | LandmarkFrame) -> OdometryStep: ...
 

@@ -462,6 +462,35 @@ class PoseRecord:
 
 
 @dataclass(frozen=True)
+class VisualKeyframe:
+    """A camera keyframe as the visual odometry made it, for a bundle-adjusting estimator.
+
+    ``point_ids`` name the map points the keyframe observed (the odometry's own association), at
+    ``pixels`` (N, 2, undistorted) with position sigma ``sigma_px``; ``depth`` (N,) is the keypoint's
+    own depth (RGB-D or stereo; NaN where it has none) with sigma ``depth_sigma``. ``points_odom``
+    (N, 3) are the points' positions in the odometry frame as the odometry knows them,
+    ``descriptors`` their descriptors (``norm`` an OpenCV norm) and ``colours`` (N, 3) RGB bytes.
+    ``T_base_cam`` is the camera in the base, ``K`` its intrinsics, ``baseline_m`` a stereo pair's
+    baseline (None for RGB-D).
+    """
+
+    frame_index: int
+    T_odom_cam: np.ndarray
+    T_base_cam: np.ndarray
+    K: np.ndarray
+    baseline_m: float | None
+    point_ids: np.ndarray
+    pixels: np.ndarray
+    sigma_px: np.ndarray
+    depth: np.ndarray
+    depth_sigma: np.ndarray
+    points_odom: np.ndarray
+    descriptors: np.ndarray
+    norm: int
+    colours: np.ndarray
+
+
+@dataclass(frozen=True)
 class EstimatorInput:
     """What an estimator is given for one frame, whatever the backend: the control, the landmark
     observations (in the base frame), and the frame's points in the base frame where it has them.
@@ -475,6 +504,7 @@ class EstimatorInput:
     observations: tuple[LandmarkObservation, ...] = ()
     points_base: np.ndarray | None = None
     scanned: bool = True
+    keyframe: VisualKeyframe | None = None  # a camera frame the visual odometry made a keyframe
 
 
 @dataclass
@@ -495,3 +525,5 @@ class Estimate:
     nis_dof: int = 2
     loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (old, new, T, 6x6 cov)
     metrics: dict = field(default_factory=dict)
+    sparse_points: np.ndarray | None = None  # (N, 3) a visual map's points in the map frame
+    sparse_colours: np.ndarray | None = None  # (N, 3) their RGB bytes

@@ -15,6 +15,7 @@ class ControlIntegrator:
         self.T = np.eye(4)
         self.last_points_base: np.ndarray | None = None  # a landmark log has no points
         self.sensor_origin_base = np.zeros(3)
+        self.last_keyframe = None  # keyframes with visual observations are a camera's
 
     def step(self, frame: LandmarkFrame) -> OdometryStep:
         self.T = self.T @ frame.control.T_delta

@@ -81,6 +81,7 @@ class KissOdometry:
         self.fusion = StepFusion(config.fusion)
         self.last_points_base: np.ndarray | None = None  # the last frame, deskewed and thinned, in its base frame
         self.sensor_origin_base = np.zeros(3)
+        self.last_keyframe = None  # keyframes with visual observations are a camera's
 
     @property
     def times(self) -> TimeReport:

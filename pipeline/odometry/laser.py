@@ -118,6 +118,7 @@ class LaserOdometry:
         self.implausible_wheel_steps = 0
         self.last_points_base: np.ndarray | None = None  # the last scan, deskewed, in its base frame (for the maps)
         self.sensor_origin_base = np.zeros(3)
+        self.last_keyframe = None  # keyframes with visual observations are a camera's
 
     def deskewed_points_base(self) -> np.ndarray | None:
         """The last scan's valid returns, deskewed, in its base frame (z = 0), in beam order."""

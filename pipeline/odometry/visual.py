@@ -27,7 +27,7 @@ from pipeline.errors import BadDataError
 from pipeline.geometry import adjoint, invert_pose
 from pipeline.odometry.config import VisualOdometryConfig
 from pipeline.odometry.covariance import base_covariance
-from pipeline.types import Image, OdometryStep, SensorFrame
+from pipeline.types import Image, OdometryStep, PixelFormat, SensorFrame, VisualKeyframe
 from pipeline.vision.keypoints import (Keypoints, back_project, best_matches, descriptor_distances, frame_keypoints,
                                        pair_distances)
 from pipeline.vision.motion import guided_pairs, project, refine_pose
@@ -46,6 +46,7 @@ class _Keyframe:
     T_world_cam: np.ndarray
     descriptors: np.ndarray
     points_world: np.ndarray
+    point_ids: np.ndarray
 
 
 @dataclass
@@ -69,26 +70,27 @@ def _perturbed(T: np.ndarray, xi: np.ndarray) -> np.ndarray:
 
 
 class LocalMap:
-    """The points of the last keyframes: world positions, descriptors, and the keyframe that last saw each."""
+    """The points of the last keyframes: world positions, descriptors, ids, and the keyframe that last saw each."""
 
-    def __init__(self, width: int) -> None:
+    def __init__(self) -> None:
         self.points = np.empty((0, 3))
         self.descriptors: np.ndarray | None = None
+        self.ids = np.empty(0, np.int64)
         self.last_seen = np.empty(0, np.int64)
-        self.width = width
 
     def __len__(self) -> int:
         return len(self.points)
 
-    def add(self, points: np.ndarray, descriptors: np.ndarray, keyframe: int) -> None:
+    def add(self, points: np.ndarray, descriptors: np.ndarray, ids: np.ndarray, keyframe: int) -> None:
         self.points = np.vstack((self.points, points))
         self.descriptors = descriptors.copy() if self.descriptors is None else np.vstack((self.descriptors, descriptors))
+        self.ids = np.concatenate((self.ids, ids))
         self.last_seen = np.concatenate((self.last_seen, np.full(len(points), keyframe, np.int64)))
 
     def keep_since(self, keyframe: int) -> None:
         """Forget the points no keyframe since ``keyframe`` saw."""
         keep = self.last_seen >= keyframe
-        self.points, self.last_seen = self.points[keep], self.last_seen[keep]
+        self.points, self.ids, self.last_seen = self.points[keep], self.ids[keep], self.last_seen[keep]
         if self.descriptors is not None:
             self.descriptors = self.descriptors[keep]
 
@@ -105,6 +107,9 @@ class VisualOdometry:
         self._covariance = np.zeros((6, 6))
         self._velocity = np.eye(4)
         self._map: LocalMap | None = None
+        self._next_point_id = 0
+        self.last_keyframe: VisualKeyframe | None = None
+        self._frame: SensorFrame | None = None  # the frame being stepped (its image colours the keyframe's points)
         self._keyframes: list[_Keyframe] = []
         self._keyframe_count = 0
         self._segment = 0  # the tracking losses so far: the current map's frame is segment 0's only while 0
@@ -128,7 +133,7 @@ class VisualOdometry:
         """The last frame's depth points in the base frame (a camera's image has no skew to remove)."""
         return self.last_points_base
 
-    def step(self, frame: SensorFrame) -> OdometryStep:  # type: ignore[override]
+    def step(self, frame: SensorFrame) -> OdometryStep:
         """Track the frame against the local map, relocalize it if that fails, and keep it as a keyframe if due."""
         if not isinstance(frame.data, Image):
             raise BadDataError(f"frame {frame.index}: visual odometry needs images, got {type(frame.data).__name__}")
@@ -140,6 +145,7 @@ class VisualOdometry:
                                f"frame's {self._last_stamp} ns; the images are out of order (sort the log by time)")
         keypoints = frame_keypoints(frame, self.config.detector, self.config.keypoints)
         self._counts["frames"] += 1
+        self.last_keyframe, self._frame = None, frame
         self._cloud(frame, keypoints)
         if len(keypoints.pixels) < self.config.min_inliers:
             self._counts["frames_without_keypoints"] += 1
@@ -154,7 +160,7 @@ class VisualOdometry:
         A = adjoint(invert_pose(T_delta))  # the previous pose's error, carried to the step's end
         step_covariance = covariance + A @ previous_cov @ A.T
         self._T_world_cam, self._covariance = pose, covariance
-        self._last_stamp = frame.stamp_ns
+        self._last_stamp, self._frame = frame.stamp_ns, None
         X = self._T_base_cam
         X_inv = invert_pose(X)
         return OdometryStep(index=frame.index, stamp_ns=frame.stamp_ns, T_odom_base=X @ pose @ X_inv,
@@ -216,22 +222,61 @@ class VisualOdometry:
         self.last_points_base = points @ X[:3, :3].T + X[:3, 3]
 
     def _start_map(self, keypoints: Keypoints, frame_index: int, T_world_cam: np.ndarray) -> None:
-        self._map = LocalMap(keypoints.descriptors.shape[1])
-        self._add_keyframe(keypoints, np.zeros(len(keypoints.pixels), bool), frame_index, T_world_cam)
+        self._map = LocalMap()
+        self._add_keyframe(keypoints, np.full(len(keypoints.pixels), -1), frame_index, T_world_cam)
 
-    def _add_keyframe(self, keypoints: Keypoints, matched: np.ndarray, frame_index: int, T_world_cam: np.ndarray) -> None:
-        """The frame's keypoints with depth that matched no map point join the map; the frame is kept for relocalization."""
+    def _add_keyframe(self, keypoints: Keypoints, map_row: np.ndarray, frame_index: int, T_world_cam: np.ndarray) -> None:
+        """The frame's keypoints with depth that matched no map point (``map_row`` -1) join the map; the
+        frame is kept for relocalization and handed on as ``last_keyframe``."""
         assert self._map is not None
         self._keyframe_count += 1
         self._counts["keyframes"] += 1
-        depth = keypoints.has_depth
-        world = keypoints.points[depth] @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-        new = ~matched[depth]
-        self._map.add(world[new], keypoints.descriptors[depth][new], self._keyframe_count)
+        new = np.flatnonzero((map_row < 0) & keypoints.has_depth)
+        world = keypoints.points[new] @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        ids = np.arange(self._next_point_id, self._next_point_id + len(new))
+        self._next_point_id += len(new)
+        matched = np.flatnonzero(map_row >= 0)
+        observed = np.concatenate((matched, new))
+        observed_ids = np.concatenate((self._map.ids[map_row[matched]], ids))
+        observed_world = np.vstack((self._map.points[map_row[matched]], world))
+        self._map.add(world, keypoints.descriptors[new], ids, self._keyframe_count)
         self._map.keep_since(self._keyframe_count - self.config.local_keyframes + 1)
-        self._keyframes.append(_Keyframe(frame_index, self._segment, T_world_cam, keypoints.descriptors[depth], world))
+        depth = np.flatnonzero(keypoints.has_depth)
+        depth_ids = np.full(len(keypoints.pixels), -1)
+        depth_ids[observed] = observed_ids
+        self._keyframes.append(_Keyframe(frame_index, self._segment, T_world_cam, keypoints.descriptors[depth],
+                                         keypoints.points[depth] @ T_world_cam[:3, :3].T + T_world_cam[:3, 3],
+                                         depth_ids[depth]))
         del self._keyframes[:-self.config.relocalization_keyframes]
         self._reference_inliers = None
+        self.last_keyframe = self._keyframe_record(keypoints, observed, observed_ids, observed_world, frame_index,
+                                                   T_world_cam)
+
+    def _keyframe_record(self, keypoints: Keypoints, rows: np.ndarray, ids: np.ndarray, world: np.ndarray,
+                         frame_index: int, T_world_cam: np.ndarray) -> VisualKeyframe:
+        """The keyframe's observations in the odometry frame (the first frame's base), with their colours."""
+        frame = self._frame
+        assert frame is not None and frame.camera_info is not None and self._T_base_cam is not None
+        X = self._T_base_cam
+        pixels = keypoints.pixels[rows]
+        image = frame.data.pixels  # type: ignore[union-attr]  # a camera frame's data is an Image
+        h, w = image.shape[:2]
+        u = np.clip(np.rint(pixels[:, 0]).astype(np.int64), 0, w - 1)
+        v = np.clip(np.rint(pixels[:, 1]).astype(np.int64), 0, h - 1)
+        sampled = image[v, u]
+        if sampled.ndim == 1:
+            colours = np.repeat(sampled[:, None], 3, axis=1)
+        else:
+            colours = sampled[:, ::-1] if frame.data.encoding is PixelFormat.BGR8 else sampled  # type: ignore[union-attr]
+        baseline = None
+        if frame.depth is None and frame.stereo_right_info is not None:
+            baseline = frame.stereo_right_info.stereo_baseline_m
+        return VisualKeyframe(
+            frame_index=frame_index, T_odom_cam=X @ T_world_cam, T_base_cam=X.copy(), K=frame.camera_info.K.copy(),
+            baseline_m=baseline, point_ids=ids.astype(np.int64), pixels=pixels, sigma_px=keypoints.sigma_px[rows],
+            depth=keypoints.points[rows, 2], depth_sigma=np.sqrt(np.abs(keypoints.covariances[rows, 2, 2])),
+            points_odom=world @ X[:3, :3].T + X[:3, 3], descriptors=keypoints.descriptors[rows], norm=keypoints.norm,
+            colours=np.asarray(colours, np.uint8))
 
     def _keep_keyframe_if_due(self, keypoints: Keypoints, tracked: _Tracked, frame_index: int) -> bool:
         """A keyframe when the frame moved or turned far from the last one, or tracks too few points (True)."""
@@ -247,9 +292,9 @@ class VisualOdometry:
                or np.linalg.norm(relative[:3, 3]) > self.config.keyframe_parallax * scene_depth
                or turned > self.config.keyframe_angle_deg)
         if due:
-            matched = np.zeros(len(keypoints.pixels), bool)
-            matched[tracked.keypoint_rows] = True
-            self._add_keyframe(keypoints, matched, frame_index, tracked.T_world_cam)
+            map_row = np.full(len(keypoints.pixels), -1)
+            map_row[tracked.keypoint_rows] = tracked.map_rows
+            self._add_keyframe(keypoints, map_row, frame_index, tracked.T_world_cam)
         return bool(due)
 
     def _track(self, keypoints: Keypoints, predicted: np.ndarray, K: np.ndarray) -> _Tracked | None:
@@ -291,8 +336,10 @@ class VisualOdometry:
                                       self.config.match_ratio)
             tracked = self._solve(keyframe.points_world, rows, cols, keypoints, K)
             if tracked is not None:
-                self._map = LocalMap(keypoints.descriptors.shape[1])
-                self._map.add(keyframe.points_world, keyframe.descriptors, self._keyframe_count)
+                self._map = LocalMap()
+                known = keyframe.point_ids >= 0
+                self._map.add(keyframe.points_world[known], keyframe.descriptors[known], keyframe.point_ids[known],
+                              self._keyframe_count)
                 self._reference_inliers = None
                 self._segment = keyframe.segment
                 self._keyframes = [k for k in self._keyframes if k.segment <= keyframe.segment]
