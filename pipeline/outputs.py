@@ -127,6 +127,19 @@ def write_landmarks(folder: Path, landmarks: list[dict[str, Any]], stem: str = "
             atomic_write(folder / f"{stem}.ply", write_ply)]
 
 
+def write_coloured_points(path: Path, points: np.ndarray, colours: np.ndarray) -> Path:
+    """Points with their RGB colours as a binary PLY (a visual map's sparse points, an RGB-D log's dense map):
+    one structured array written whole, which an ASCII loop takes seconds for at a dense map's size."""
+    vertex = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex["x"], vertex["y"], vertex["z"] = points[:, 0], points[:, 1], points[:, 2]
+    vertex["red"], vertex["green"], vertex["blue"] = colours[:, 0], colours[:, 1], colours[:, 2]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment slamkit coloured points\n"
+              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    return atomic_write_bytes(path, header.encode() + vertex.tobytes())
+
+
 def write_json(path: Path, data: dict[str, Any]) -> Path:
     """Strict JSON (NaN and infinities written as null, which every parser reads)."""
     return atomic_write(path, lambda f: json.dump(_finite(data), f, indent=2, default=_jsonable, allow_nan=False))

@@ -23,11 +23,12 @@ from pipeline.errors import BadConfigError
 from pipeline.g2o import write_planar_graph, write_se3_graph
 from pipeline.geometry import invert_pose, planar_from_pose
 from pipeline.mapping.config import MappingConfig
+from pipeline.mapping.dense import KeyframeImages
 from pipeline.mapping.occupancy import OccupancyGrid, build_grid, write_map_server
 from pipeline.mapping.results_mcap import write_results_mcap
 from pipeline.mapping.scan_store import KeptScan, ScanStore
 from pipeline.output_config import FORMATS
-from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_text,
+from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_coloured_points, write_text,
                               write_trajectory_csv, write_tum)
 from pipeline.types import LandmarkObservation, OdometryStep, Trajectory
 
@@ -48,6 +49,9 @@ class RunRecord:
     scans: ScanStore | None = None
     metrics: dict = field(default_factory=dict)
     loop_closures: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (old, new, T, 6x6 cov)
+    sparse_points: np.ndarray | None = None  # (N, 3) a visual map's points, with their RGB colours
+    sparse_colours: np.ndarray | None = None
+    images: KeyframeImages | None = None  # an RGB-D log's keyframes for the dense map
 
     @property
     def stamps(self) -> np.ndarray:
@@ -97,6 +101,14 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
         grid = build_grid(record.scans, poses, mapping)
         if grid is not None and "occupancy" in formats:
             written += write_map_server(folder, grid)
+    if "ply" in formats and record.sparse_points is not None and len(record.sparse_points):
+        colours = record.sparse_colours if record.sparse_colours is not None else np.zeros_like(record.sparse_points)
+        written.append(write_coloured_points(folder / "sparse_map.ply", record.sparse_points, colours.astype(np.uint8)))
+    if "ply" in formats and mapping.dense and record.images is not None and record.images.kept:
+        from pipeline.mapping.dense import fuse
+
+        dense = fuse(record.images, poses, mapping)
+        written.append(write_coloured_points(folder / "dense_map.ply", dense[:, :3], dense[:, 3:].round().astype(np.uint8)))
     if "g2o" in formats:
         written.append(_write_graph(folder / "pose_graph.g2o", record, estimate))
     if "mcap" in formats:
@@ -189,6 +201,10 @@ def save_record(folder: Path, record: RunRecord) -> list[Path]:
         "loop_T": np.array([T for _, _, T, _ in record.loop_closures]).reshape(-1, 4, 4),
         "loop_covariance": np.array([C for _, _, _, C in record.loop_closures]).reshape(-1, 6, 6),
     }
+    if record.sparse_points is not None:
+        arrays["sparse_points"] = record.sparse_points
+        arrays["sparse_colours"] = (record.sparse_colours if record.sparse_colours is not None
+                                    else np.zeros_like(record.sparse_points, np.uint8))
     if record.estimate_poses is not None:
         arrays["estimate_poses"] = record.estimate_poses
     if record.estimate_covariances is not None:
@@ -203,6 +219,9 @@ def save_record(folder: Path, record: RunRecord) -> list[Path]:
             "points": np.concatenate([s.points for s in scans]), "origins": np.stack([s.origin for s in scans]),
             "planar": np.array([s.planar for s in scans]), "voxel_m": np.array(record.scans.voxel_m)}))
     return paths
+
+
+KEYFRAME_IMAGES = "keyframes"  # the run folder's RGB-D keyframes, for the dense map
 
 
 def load_record(folder: Path) -> RunRecord:
@@ -222,6 +241,10 @@ def load_record(folder: Path) -> RunRecord:
         if "loop_frames" in data:
             record.loop_closures = [(int(a), int(b), T, C) for (a, b), T, C in
                                     zip(data["loop_frames"], data["loop_T"], data["loop_covariance"])]
+        if "sparse_points" in data:
+            record.sparse_points, record.sparse_colours = data["sparse_points"], data["sparse_colours"]
+    if (folder / KEYFRAME_IMAGES).is_dir():
+        record.images = KeyframeImages.read(folder / KEYFRAME_IMAGES)
     if (folder / "landmarks.json").is_file():
         record.landmarks = json.loads((folder / "landmarks.json").read_text())["landmarks"]
     if (folder / "metrics.json").is_file():

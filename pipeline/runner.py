@@ -29,11 +29,12 @@ from pipeline.evaluation import RunTruth, accuracy, folder_ape, hide_ids
 from pipeline.feature_stage import FeatureStage
 from pipeline.geometry import with_planar_state
 from pipeline.interrupts import InterruptGuard
+from pipeline.mapping.dense import KeyframeImages
 from pipeline.mapping.scan_store import ScanStore
 from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.registry import Stages, build_stages
 from pipeline.report import write_report
-from pipeline.run_folder import RunRecord, save_record, write_outputs
+from pipeline.run_folder import KEYFRAME_IMAGES, RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
 from pipeline.sources.window import check_window, takes_everything, window
@@ -72,6 +73,7 @@ class _Streamed:
 
     steps: list[OdometryStep] = field(default_factory=list)
     scans: ScanStore | None = None
+    images: KeyframeImages | None = None  # an RGB-D log's keyframes, for the dense map
     interrupted: str | None = None
     exit_code: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"odometry": 0.0, "features": 0.0, "estimator": 0.0})
@@ -111,6 +113,8 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     streamed = _Streamed()
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
         streamed.scans = ScanStore(config.mapping.frame_voxel_m)
+    if config.mapping.enabled and config.mapping.dense and source.kind is SensorKind.CAMERA:
+        streamed.images = KeyframeImages(folder / KEYFRAME_IMAGES)
     # The log's absolute path: a resume from another folder still finds it.
     return _go(folder, _Checkpoint(log_path.resolve(), config, stages.odometry, stages.features, stages.estimator,
                                    truth, streamed), source, progress)
@@ -183,6 +187,9 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
                        _estimator_input(frame, step, hide_ids(observations) if hidden else observations, stages))
             if out.scans is not None and points is not None:
                 out.scans.add(len(out.steps), points, stages.odometry.sensor_origin_base, planar)
+            keyframe = stages.odometry.last_keyframe
+            if out.images is not None and keyframe is not None and isinstance(frame, SensorFrame):
+                out.images.add(len(out.steps), frame, keyframe.T_base_cam)
             out.steps.append(step)
             truth.add(frame, step, observations)
             appender.append(step)
@@ -242,7 +249,7 @@ def _estimator_input(frame: SensorFrame | LandmarkFrame, step: OdometryStep,
 
 def _record(streamed: _Streamed, estimate: Estimate | None, truth: RunTruth, planar: bool) -> RunRecord:
     """What the run folder's outputs are made from."""
-    record = RunRecord(streamed.steps, planar, truth=truth.poses, scans=streamed.scans)
+    record = RunRecord(streamed.steps, planar, truth=truth.poses, scans=streamed.scans, images=streamed.images)
     if estimate is not None and streamed.steps and len(estimate.trajectory) == len(streamed.steps):
         # A planar estimator's poses keep the odometry's height, roll and pitch (flat on a 3D log otherwise).
         record.estimate_poses = np.stack([r.T if r.T is not None else with_planar_state(step.T_odom_base, *r.pose)
@@ -252,6 +259,7 @@ def _record(streamed: _Streamed, estimate: Estimate | None, truth: RunTruth, pla
         record.observations = estimate.associations
         record.nis = estimate.nis
         record.loop_closures = estimate.loop_closures
+        record.sparse_points, record.sparse_colours = estimate.sparse_points, estimate.sparse_colours
     return record
 
 

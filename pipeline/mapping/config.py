@@ -17,3 +17,9 @@ class MappingConfig(BaseModel):
     grid_min_height_m: float = Field(0.3, description="Points of a 3D scan at least this high above the base are obstacles")
     grid_max_height_m: float = Field(2.0, description="... and at most this high")
     grid_max_cells: int = Field(25_000_000, gt=0, description="Largest grid (cells); a bigger extent coarsens the resolution")
+    dense: bool = Field(True, description="RGB-D logs: keep the keyframes' images (run folder's keyframes/) and fuse "
+                        "their points at the final poses into a dense coloured map, dense_map.ply")
+    dense_voxel_m: float = Field(0.02, gt=0, description="Voxel size of the dense map (colours averaged per voxel)")
+    dense_stride_px: int = Field(2, ge=1, description="Every n-th pixel of each keyframe's depth image is fused")
+    dense_max_depth_m: float = Field(4.0, gt=0, description="Depths farther than this are left out of the dense map "
+                                     "(a Kinect's error at 4 m is already about 3 cm)")

@@ -259,3 +259,56 @@ def test_the_ch12_views_that_overlap_are_relocalized_and_the_others_reported_los
     assert visual["lost_frames"] >= 1 and visual["rejoined_frames"] >= 1
     metres, degrees = _errors(result.folder, relative=False)[2]
     assert metres <= 0.02 and degrees <= 1.0, (metres, degrees)
+
+
+def test_place_index_finds_a_keyframe_by_its_descriptors_among_others() -> None:
+    from backends.place_recognition import PlaceIndex
+
+    rng = np.random.default_rng(5)
+    for norm, make in ((6, lambda n: rng.integers(0, 256, (n, 32), dtype=np.uint8)),
+                       (4, lambda n: rng.random((n, 128)).astype(np.float32))):
+        index = PlaceIndex()
+        keyframes = [make(500) for _ in range(20)]
+        for descriptors in keyframes:
+            index.add(descriptors, norm)
+        seen_again = keyframes[7].copy()
+        if norm == 6:  # 8 of 256 bits flipped in every descriptor: a close ORB match
+            flips = rng.integers(0, 256, (500, 8))
+            bits = np.unpackbits(seen_again, axis=1)
+            np.put_along_axis(bits, flips, 1 - np.take_along_axis(bits, flips, axis=1), axis=1)
+            seen_again = np.packbits(bits, axis=1)
+        else:
+            seen_again += rng.normal(0, 0.02, seen_again.shape).astype(np.float32)
+        found = index.most_alike(seen_again, norm, before=20, count=3)
+        assert found[0][0] == 7 and found[0][1] > 3 * found[1][1], (norm, found)
+        assert index.most_alike(seen_again, norm, before=7, count=3)[0][0] != 7  # only the keyframes before
+
+
+def test_walking_there_and_back_closes_loops_and_the_graph_undoes_the_drift(tmp_path: Path) -> None:
+    """A camera carried 6 m down the hallway and backed up to the start, facing forward: on the way
+    back each keyframe sees what one on the way out saw; the bundle adjustment with those loops
+    brings the end back to the start better than the odometry does, and writes the sparse and the
+    dense map."""
+    times = np.arange(0.0, 12.05, 0.1)
+    x = 150.0 + np.minimum(times, 12.0 - times)
+    trajectory = tmp_path / "there_and_back.tum"
+    np.savetxt(trajectory, np.column_stack((times, x, np.zeros((len(times), 5)), np.ones(len(times)))), fmt="%.6f")
+    simulation = SimulationConfig(world="hallway", duration_s=12.0, seed=0)
+    simulation.motion.trajectory_file = trajectory
+    simulation.lidar.enabled = False
+    simulation.rgbd.enabled, simulation.rgbd.rate_hz = True, 10.0
+    log = tmp_path / "there_and_back.mcap"
+    simulate(simulation, log)
+    result = run(log, load_config(None, ["backend.visual.loop_min_keyframes_apart=8"], backend="graph"), tmp_path / "runs")
+    estimator, accuracy = result.metrics["estimator"], result.metrics["accuracy"]
+    assert estimator["loop_closures"] >= 3, estimator
+    assert accuracy["estimate"]["final_error_m"] <= 0.5 * accuracy["odometry"]["final_error_m"], accuracy
+    assert accuracy["estimate"]["rmse_m"] <= 0.01 * accuracy["odometry"]["truth_distance_m"], accuracy
+    import open3d as o3d
+
+    sparse = o3d.io.read_point_cloud(str(result.folder / "sparse_map.ply"))
+    dense = o3d.io.read_point_cloud(str(result.folder / "dense_map.ply"))
+    assert len(sparse.points) == estimator["map_points"] and sparse.has_colors()
+    assert len(dense.points) > 10_000 and dense.has_colors()
+    walls = np.abs(np.asarray(dense.points)[:, 1])  # the hallway's walls: the dense points lie within them
+    assert np.quantile(walls, 0.99) < 1.5, np.quantile(walls, 0.99)
