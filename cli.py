@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, TypeVar
+from typing import TYPE_CHECKING, Annotated, TypeVar, cast
 
 import typer
 from rich.console import Console
@@ -143,7 +143,7 @@ def _print_frames(summary: FrameSummary) -> None:
 
 @app.command()
 def info(
-    log: Annotated[Path, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, or a folder of scans")],
+    log: Annotated[Path, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, or a folder of scans or camera images")],
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of tables")] = False,
     frames: Annotated[bool, typer.Option("--frames", help="Also stream the log into SensorFrames and summarise them")] = False,
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic for --frames")] = None,
@@ -152,17 +152,19 @@ def info(
     overrides: SetOption = None,
 ) -> None:
     """Print the duration, start, end and every topic of a log with its type, count, rate and role."""
+    from pipeline.sources import open_source
     from pipeline.sources.inspect import inspect_log, summarize_frames
-    from pipeline.sources.mcap_source import McapSource
-    from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+    from pipeline.types import SensorFrame, SensorKind
 
     cfg = _config(config, overrides, topic, skip_corrupt)
     log_info = inspect_log(log, cfg.source)
     frame_summary = None
     if frames or topic is not None:
-        layout = folder_kind(log)
-        source = McapSource(log, cfg.source) if layout is None else ScanFolderSource(log, layout)
-        frame_summary = summarize_frames(source, _progress(source, source.frame_count, "reading"))
+        source = open_source(log, cfg.source)
+        if source.kind is SensorKind.LANDMARKS:
+            raise BadConfigError(f"{log}: --frames summarises sensor frames; a landmark log has none (slamkit run reads it)")
+        sensor_frames = cast(Iterable[SensorFrame], source)
+        frame_summary = summarize_frames(source, _progress(sensor_frames, source.frame_count, "reading"))
     if as_json:
         result = log_info.to_dict()
         if frame_summary is not None:

@@ -89,7 +89,8 @@ BACKENDS: dict[str, BackendRow] = {
     "none": BackendRow(None, NoBackendConfig, tuple(SensorKind)),
     "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                       "the EKF needs landmark observations, which are extracted from LiDAR and 2D laser logs or given "
-                      "by a landmark log such as victoria_park.txt: use --backend none"),
+                      "by a landmark log such as victoria_park.txt (a camera's points are mapped by --backend graph): "
+                      "use --backend graph or none"),
     "fastslam": BackendRow(_fastslam, FastSlamConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                            "FastSLAM needs landmark observations (a landmark log, or poles and corners extracted "
                            "from LiDAR and 2D laser logs): use --backend none"),

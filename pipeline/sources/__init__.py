@@ -31,20 +31,31 @@ def open_source(path: str | Path, config: SourceConfig) -> (McapSource | CarmenS
     The readers are imported here, not with the package: ``pipeline.sources.config`` is read by
     every command's start-up."""
     from pipeline.sources.carmen import CarmenSource, is_carmen
-    from pipeline.sources.image_folders import KittiStereoSource, TumRgbdSource, image_folder_kind
+    from pipeline.sources.image_folders import KittiStereoSource, TumRgbdSource
     from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
     from pipeline.sources.mcap_source import McapSource
-    from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+    from pipeline.sources.scan_folder import ScanFolderSource
 
     path = Path(path)
     if is_carmen(path):
         return CarmenSource(path, config.carmen_stamp)
     if is_landmark_log(path):
         return LandmarkLogSource(path)
-    layout = folder_kind(path)
-    images = image_folder_kind(path)
-    if images is not None and (layout is None or config.primary_topic == "image_0"):
-        return TumRgbdSource(path, config) if images == "tum" else KittiStereoSource(path, config)
-    if layout is not None:
-        return ScanFolderSource(path, layout)
+    folder = folder_layout(path, config)
+    if folder in ("tum", "kitti_stereo"):
+        return TumRgbdSource(path, config) if folder == "tum" else KittiStereoSource(path, config)
+    if folder is not None:
+        return ScanFolderSource(path, folder)
     return McapSource(path, config)
+
+
+def folder_layout(path: Path, config: SourceConfig) -> str | None:
+    """What a folder log holds: "kitti" or "scans" (LiDAR), "tum" or "kitti_stereo" (images), else None.
+    A KITTI sequence with both is read as LiDAR unless its left camera is asked for (``--topic image_0``)."""
+    from pipeline.sources.image_folders import image_folder_kind
+    from pipeline.sources.scan_folder import folder_kind
+
+    scans, images = folder_kind(path), image_folder_kind(path)
+    if images is not None and (scans is None or config.primary_topic == "image_0"):
+        return images
+    return scans

@@ -14,7 +14,9 @@ from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import McapMessageStream, check_mcap_path, read_summary
 from pipeline.sources.mcap_source import McapSource, discover_topics, topics_from_records
 from pipeline.sources.roles import Role
-from pipeline.sources.scan_folder import ScanFolderSource, folder_kind
+from pipeline.sources import folder_layout
+from pipeline.sources.scan_folder import ScanFolderSource
+from pipeline.stages import Source
 from pipeline.types import LaserScan, PointCloud, SensorFrame
 
 
@@ -68,7 +70,9 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
     bag = bag_kind(path)
     if bag is not None:
         return _inspect_bag(path, bag, config)
-    layout = folder_kind(path)
+    layout = folder_layout(path, config)
+    if layout in ("tum", "kitti_stereo"):
+        return _inspect_image_folder(path, layout, config)
     if layout is not None:
         return _inspect_scan_folder(path, layout)
     check_mcap_path(path)
@@ -136,6 +140,34 @@ def _inspect_scan_folder(path: Path, layout: str) -> LogInfo:
     return LogInfo(str(path), size, f"{layout} folder", "slamkit", True, start, end, count, topics)
 
 
+def _inspect_image_folder(path: Path, layout: str, config: SourceConfig) -> LogInfo:
+    """A TUM RGB-D or KITTI stereo folder: its images (and poses) as topics, from its lists."""
+    from pipeline.sources.image_folders import KittiStereoSource, TumRgbdSource
+
+    source: TumRgbdSource | KittiStereoSource
+    if layout == "tum":
+        source = TumRgbdSource(path, config)
+        stamps = [stamp for stamp, _, _ in source.pairs]
+        files = [f for _, colour, depth in source.pairs for f in (colour, depth)]
+        names = [(source.primary_topic, "colour images (rgb.txt)", Role.CAMERA), (f"{path.name}/depth",
+                  "depth images (depth.txt, paired)", Role.DEPTH)]
+        truth = source.truth is not None
+    else:
+        source = KittiStereoSource(path, config)
+        stamps, files = source.stamps, [*source.left, *source.right.values()]
+        names = [(source.primary_topic, "left grey images", Role.CAMERA), (f"{path.name}/image_1", "right grey images",
+                  Role.CAMERA)]
+        truth = source.truth is not None
+    start, end = (stamps[0], stamps[-1]) if stamps else (0, 0)
+    duration_s = max(end - start, 0) / 1e9
+    rate = len(stamps) / duration_s if duration_s > 0 else 0.0
+    topics = [TopicSummary(topic, what, len(stamps), rate, role.value) for topic, what, role in names]
+    if truth:
+        topics.append(TopicSummary("ground truth", "poses", len(stamps), rate, Role.GROUND_TRUTH.value))
+    size = sum(f.stat().st_size for f in files if f.is_file())
+    return LogInfo(str(path), size, f"{layout} folder", "slamkit", True, start, end, len(stamps) * len(names), topics)
+
+
 @dataclass
 class FrameSummary:
     """What the SensorFrames of a log look like: counts and per-frame ranges (``info --frames``)."""
@@ -168,7 +200,7 @@ def _size_of(frame: SensorFrame) -> int:
     return int(data.pixels.shape[0] * data.pixels.shape[1])
 
 
-def summarize_frames(source: McapSource | ScanFolderSource, frames: Iterable[SensorFrame]) -> FrameSummary:
+def summarize_frames(source: Source, frames: Iterable[SensorFrame]) -> FrameSummary:
     """Count what ``frames`` (the iteration of ``source``, perhaps wrapped in a progress bar) carry."""
     summary = FrameSummary(source.primary_topic, source.kind.value)
     sizes: list[int] = []
