@@ -129,6 +129,15 @@ class VisualOdometryConfig(BaseModel):
         "keyframes from before it; where one takes it, the odometry is back in its first frame")
     covariance_scale: float = Field(
         4.0, gt=0, description="Multiply each pose's (J^T J)^-1 by this: the map points' own errors are not in it")
+    dense_fallback: bool = Field(
+        True, description="RGB-D: a frame keypoints cannot track is aligned against the last frame by all its pixels "
+        "(Open3D's RGB-D odometry: photometric and geometric terms) before it is called lost")
+    dense_max_jump_m: float = Field(
+        0.25, gt=0, description="A dense alignment whose translation is farther than this from the constant-velocity "
+        "prediction is refused (a change of speed of 3.75 m/s between frames at 15 Hz)")
+    max_gyro_disagreement_deg: float = Field(
+        2.0, gt=0, description="A dense alignment that turned farther than this from the gyroscope's rotation since the "
+        "last frame is refused (where the log has an IMU)")
     lost_sigma_m: float = Field(
         0.5, gt=0, description="Standard deviation given to a lost frame's step (a tenth of it in radians)")
     cloud_stride_px: int = Field(8, ge=1, description="Every n-th pixel of a depth image goes to the point-cloud map")

@@ -27,9 +27,11 @@ from pipeline.errors import BadDataError
 from pipeline.geometry import adjoint, invert_pose
 from pipeline.odometry.config import VisualOdometryConfig
 from pipeline.odometry.covariance import base_covariance
+from pipeline.odometry.prediction import GyroHistory
+from pipeline.odometry.rgbd_alignment import RgbdFrame, dense_motion, rgbd_frame
 from pipeline.types import Image, OdometryStep, PixelFormat, SensorFrame, VisualKeyframe
 from pipeline.vision.keypoints import (Keypoints, back_project, best_matches, descriptor_distances, frame_keypoints,
-                                       pair_distances)
+                                       pair_distances, to_gray)
 from pipeline.vision.motion import guided_pairs, project, refine_pose
 
 log = logging.getLogger(__name__)
@@ -116,7 +118,11 @@ class VisualOdometry:
         self._reference_inliers: int | None = None  # what the last keyframe's first tracked frame tracked
         self._cloud_cam: np.ndarray | None = None
         self._counts = {"frames": 0, "keyframes": 0, "lost_frames": 0, "relocalized_frames": 0, "rejoined_frames": 0,
-                        "global_searches": 0, "frames_without_keypoints": 0}
+                        "global_searches": 0, "frames_without_keypoints": 0, "gyro_predictions": 0,
+                        "dense_frames": 0, "dense_rejected": 0}
+        self._gyro_turn: np.ndarray | None = None  # the camera's rotation since the last frame, as the gyroscope measured
+        self._rgbd: RgbdFrame | None = None  # the last RGB-D frame, for the dense alignment of one keypoints miss
+        self._gyro = GyroHistory()
         self._inliers: list[int] = []
         self._reprojection_px: list[float] = []
         self._last_stamp: int | None = None
@@ -153,7 +159,7 @@ class VisualOdometry:
                 log.warning("%s frame %d: %d keypoints (a black, blurred or blank image?): its pose is predicted; "
                             "odometry.visual.keypoints sets the detection", frame.topic, frame.index, len(keypoints.pixels))
         previous, previous_cov = self._T_world_cam, self._covariance
-        pose, covariance, tracked = self._located(frame, keypoints, previous @ self._velocity)
+        pose, covariance, tracked = self._located(frame, keypoints, previous @ self._predicted_motion(frame))
         T_delta = invert_pose(previous) @ pose
         if tracked:
             self._velocity = T_delta
@@ -166,6 +172,22 @@ class VisualOdometry:
         return OdometryStep(index=frame.index, stamp_ns=frame.stamp_ns, T_odom_base=X @ pose @ X_inv,
                             T_delta=X @ T_delta @ X_inv, covariance=base_covariance(step_covariance, X))
 
+    def _predicted_motion(self, frame: SensorFrame) -> np.ndarray:
+        """The camera's motion since the last frame: the last one's again (constant velocity), turned by
+        what the gyroscope measured where the log has one (a camera swung by hand turns faster than
+        any constant velocity predicts)."""
+        self._gyro.add(frame.imu, frame.T_base_imu)
+        motion = self._velocity.copy()
+        if self._last_stamp is None or self._T_base_cam is None:
+            return motion
+        R_base = self._gyro.rotation(self._last_stamp, frame.stamp_ns)
+        self._gyro_turn = None
+        if R_base is not None:
+            R_bc = self._T_base_cam[:3, :3]
+            motion[:3, :3] = self._gyro_turn = R_bc.T @ R_base @ R_bc
+            self._counts["gyro_predictions"] += 1
+        return motion
+
     def _located(self, frame: SensorFrame, keypoints: Keypoints,
                  predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """The frame's camera pose, its covariance, and whether it was measured from the last pose (not
@@ -173,13 +195,21 @@ class VisualOdometry:
         assert frame.camera_info is not None  # frame_keypoints refused a frame without it
         K = frame.camera_info.K
         enough_depth = keypoints.has_depth.sum() >= self.config.min_inliers
-        if self._map is None:  # the first frame, or every frame until one has enough keypoints with depth
+        previous_rgbd, self._rgbd = self._rgbd, self._rgbd_of(frame)
+        if self._map is None and self._counts["frames"] == 1:  # the first frame: the odometry's origin
             if enough_depth:
                 self._start_map(keypoints, frame.index, predicted)
             return predicted, np.zeros((6, 6)), False
         segment = self._segment
-        tracked = self._track(keypoints, predicted, K)
+        tracked = None if self._map is None else self._track(keypoints, predicted, K)
         if tracked is None:
+            aligned = self._aligned(previous_rgbd, K, predicted)
+            if aligned is not None:  # the pixels measured the motion from the last frame: the map goes on in its frame
+                self._counts["dense_frames"] += 1
+                self._map = None
+                if enough_depth:
+                    self._start_map(keypoints, frame.index, aligned[0])
+                return aligned[0], aligned[1], True
             tracked = self._relocalize(keypoints, K, self._keyframes)
             if tracked is None:
                 self._counts["lost_frames"] += 1
@@ -201,6 +231,35 @@ class VisualOdometry:
             log.info("%s frame %d: back in the map of the frames before tracking was lost", frame.topic, frame.index)
             return tracked.T_world_cam, self._lost_covariance(), False
         return tracked.T_world_cam, tracked.covariance, True
+
+    def _rgbd_of(self, frame: SensorFrame) -> RgbdFrame | None:
+        """The frame as the next one's dense alignment needs it (RGB-D frames only)."""
+        if frame.depth is None or not self.config.dense_fallback:
+            return None
+        return rgbd_frame(to_gray(frame.data), frame.depth.depth_m())  # type: ignore[arg-type]  # an Image
+
+    def _aligned(self, previous: RgbdFrame | None, K: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The pose and covariance of a frame keypoints could not track, aligned densely against the last one."""
+        if previous is None or self._rgbd is None:
+            return None
+        found = dense_motion(previous, self._rgbd, K, invert_pose(self._T_world_cam) @ predicted,
+                             self.config.keypoints.max_depth_m)
+        if found is None:
+            return None
+        T_prev_cur, information = found
+        expected = invert_pose(self._T_world_cam) @ predicted
+        jump = float(np.linalg.norm(T_prev_cur[:3, 3] - expected[:3, 3]))
+        turn = np.degrees(Rotation.from_matrix(expected[:3, :3].T @ T_prev_cur[:3, :3]).magnitude())
+        # An alignment that moved far from the prediction, or turned otherwise than the gyroscope measured, went astray.
+        if jump > self.config.dense_max_jump_m or (self._gyro_turn is not None
+                                                    and turn > self.config.max_gyro_disagreement_deg):
+            self._counts["dense_rejected"] += 1
+            return None
+        try:
+            covariance = self.config.covariance_scale * np.linalg.inv(information + 1e-9 * np.eye(6))
+        except np.linalg.LinAlgError:
+            return None
+        return self._T_world_cam @ T_prev_cur, 0.5 * (covariance + covariance.T)
 
     def _lost_covariance(self) -> np.ndarray:
         sigma = self.config.lost_sigma_m

@@ -312,3 +312,22 @@ def test_walking_there_and_back_closes_loops_and_the_graph_undoes_the_drift(tmp_
     assert len(dense.points) > 10_000 and dense.has_colors()
     walls = np.abs(np.asarray(dense.points)[:, 1])  # the hallway's walls: the dense points lie within them
     assert np.quantile(walls, 0.99) < 1.5, np.quantile(walls, 0.99)
+
+
+def test_a_camera_swung_by_hand_at_bare_walls_is_held_by_the_gyro_and_its_pixels(tmp_path: Path) -> None:
+    """A handheld RGB-D camera in the hallway (yaw swings of up to 60 degrees within a second, 15 Hz):
+    a third of its frames face a striped wall with too few corners to track. The gyroscope predicts
+    each turn and Open3D's dense RGB-D alignment measures the frames keypoints cannot; the walk stays
+    within 2% of its path."""
+    simulation = SimulationConfig(world="hallway", duration_s=5.0, seed=1)
+    simulation.motion.profile = "handheld"
+    simulation.lidar.enabled = False
+    simulation.rgbd.enabled, simulation.rgbd.rate_hz = True, 15.0
+    log = tmp_path / "handheld.mcap"
+    simulate(simulation, log)
+    result = run(log, load_config(backend="none"), tmp_path / "runs")
+    visual, accuracy = result.metrics["odometry"]["visual"], result.metrics["accuracy"]
+    assert visual["frames_without_keypoints"] >= 10 and visual["dense_frames"] >= 10, visual
+    assert visual["gyro_predictions"] == visual["frames"] - 1
+    path = accuracy["odometry"]["truth_distance_m"]
+    assert accuracy["ape"]["rmse_m"] <= 0.02 * path, (accuracy["ape"], path)
