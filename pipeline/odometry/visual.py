@@ -121,7 +121,7 @@ class VisualOdometry:
                         "global_searches": 0, "frames_without_keypoints": 0, "gyro_predictions": 0,
                         "dense_frames": 0, "dense_rejected": 0}
         self._gyro_turn: np.ndarray | None = None  # the camera's rotation since the last frame, as the gyroscope measured
-        self._rgbd: RgbdFrame | None = None  # the last RGB-D frame, for the dense alignment of one keypoints miss
+        self._rgbd: tuple[Image, Image] | None = None  # the last RGB-D frame, for the dense alignment of one keypoints miss
         self._gyro = GyroHistory()
         self._inliers: list[int] = []
         self._reprojection_px: list[float] = []
@@ -232,17 +232,22 @@ class VisualOdometry:
             return tracked.T_world_cam, self._lost_covariance(), False
         return tracked.T_world_cam, tracked.covariance, True
 
-    def _rgbd_of(self, frame: SensorFrame) -> RgbdFrame | None:
-        """The frame as the next one's dense alignment needs it (RGB-D frames only)."""
+    def _rgbd_of(self, frame: SensorFrame) -> tuple[Image, Image] | None:
+        """The frame's colour and depth images, for the next frame's dense alignment (RGB-D frames only)."""
         if frame.depth is None or not self.config.dense_fallback:
             return None
-        return rgbd_frame(to_gray(frame.data), frame.depth.depth_m())  # type: ignore[arg-type]  # an Image
+        return frame.data, frame.depth  # type: ignore[return-value]  # a camera frame's data is an Image
 
-    def _aligned(self, previous: RgbdFrame | None, K: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _aligned(self, previous: tuple[Image, Image] | None, K: np.ndarray,
+                 predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The pose and covariance of a frame keypoints could not track, aligned densely against the last one."""
         if previous is None or self._rgbd is None:
             return None
-        found = dense_motion(previous, self._rgbd, K, invert_pose(self._T_world_cam) @ predicted,
+
+        def prepared(images: tuple[Image, Image]) -> RgbdFrame:  # converted only for the frames that need it
+            return rgbd_frame(to_gray(images[0]), images[1].depth_m())
+
+        found = dense_motion(prepared(previous), prepared(self._rgbd), K, invert_pose(self._T_world_cam) @ predicted,
                              self.config.keypoints.max_depth_m)
         if found is None:
             return None
