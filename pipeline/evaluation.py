@@ -290,7 +290,7 @@ class RunTruth:
         self.poses.append((step.stamp_ns, frame.ground_truth.T))
         if self.T_start_world is None:  # odometry starts at identity at the first frame: the base there
             self.T_start_world = invert_pose(frame.ground_truth.T)
-        if self.true_landmarks is not None and observations:
+        if self.true_landmarks is not None and len(self.true_landmarks.ids) and observations:
             true_xy = self.true_landmarks.in_base(frame.ground_truth.T)[:, :2]
             for i, obs in enumerate(observations):
                 distance = np.linalg.norm(true_xy - obs.z, axis=1)

@@ -91,6 +91,15 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return np.block([[R, skew(T[:3, 3]) @ R], [np.zeros((3, 3)), R]])
 
 
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """T with its rotation projected back onto SO(3) (the nearest rotation, by SVD): a chain of poses
+    that each start from the last one's inverse (taken as a transpose) amplifies rounding otherwise."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = T.copy()
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """The inverse of a rigid transform, without a general matrix inverse."""
     out = np.eye(4)

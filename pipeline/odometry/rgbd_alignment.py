@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry import orthonormalized
+
 _FROM_OPEN3D = np.array([3, 4, 5, 0, 1, 2])  # Open3D's (rotation, translation) -> slamkit's (x, y, z, roll, pitch, yaw)
 
 
@@ -50,4 +52,6 @@ def dense_motion(previous: RgbdFrame, current: RgbdFrame, K: np.ndarray, predict
         option)
     if not found or not np.isfinite(T_prev_cur).all() or not np.isfinite(information).all():
         return None
-    return T_prev_cur, information[np.ix_(_FROM_OPEN3D, _FROM_OPEN3D)]
+    if np.allclose(T_prev_cur, predicted, rtol=0.0, atol=1e-12):  # Open3D found nothing to align and says so only thus
+        return None
+    return orthonormalized(T_prev_cur), information[np.ix_(_FROM_OPEN3D, _FROM_OPEN3D)]

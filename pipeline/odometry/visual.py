@@ -24,7 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import adjoint, invert_pose
+from pipeline.geometry import adjoint, invert_pose, orthonormalized
 from pipeline.odometry.config import VisualOdometryConfig
 from pipeline.odometry.covariance import base_covariance
 from pipeline.odometry.prediction import GyroHistory
@@ -165,7 +165,7 @@ class VisualOdometry:
             self._velocity = T_delta
         A = adjoint(invert_pose(T_delta))  # the previous pose's error, carried to the step's end
         step_covariance = covariance + A @ previous_cov @ A.T
-        self._T_world_cam, self._covariance = pose, covariance
+        self._T_world_cam, self._covariance = orthonormalized(pose), covariance
         self._last_stamp, self._frame = frame.stamp_ns, None
         X = self._T_base_cam
         X_inv = invert_pose(X)

@@ -79,3 +79,18 @@ def test_landmark_map_errors_count_duplicates_and_spurious() -> None:
     m = landmark_map_errors(mapped, true)
     assert m["mapped_true_landmarks"] == 2 and m["duplicates"] == 1 and m["spurious"] == 1
     assert m["landmark_rms_m"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.01) / 3))
+
+
+def test_a_simulated_world_without_landmarks_labels_nothing() -> None:
+    """A hallway's landmarks.json lists none: the observations of a frame are left unlabelled, not an error."""
+    from pipeline.evaluation import RunTruth
+    from pipeline.sources.truth_landmarks import TrueLandmarks
+    from pipeline.types import (Image, LandmarkObservation, OdometryStep, PixelFormat, PoseStamped, SensorFrame,
+                                SensorKind)
+
+    truth = RunTruth(TrueLandmarks(np.zeros(0, np.int64), [], np.zeros((0, 3)), np.zeros(0)))
+    frame = SensorFrame(0, 0, "/camera", SensorKind.CAMERA, Image(0, "camera", PixelFormat.MONO8, np.zeros((4, 4))),
+                        ground_truth=PoseStamped(0, "map", np.eye(4)))
+    step = OdometryStep(0, 0, np.eye(4), np.eye(4), np.zeros((6, 6)))
+    truth.add(frame, step, (LandmarkObservation(np.array([1.0, 2.0]), np.eye(2)),))
+    assert truth.labels == {} and len(truth.poses) == 1

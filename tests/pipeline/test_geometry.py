@@ -75,3 +75,20 @@ def test_a_quaternion_of_tiny_or_huge_entries_is_still_a_rotation() -> None:
     assert np.array_equal(pose_from_translation_quat(np.ones(3), np.zeros(4))[:3, :3], np.eye(3))
     with pytest.raises(BadDataError, match="NaN or Inf"):
         pose_from_translation_quat(np.zeros(3), np.array([np.inf, 0.0, 0.0, 1.0]))
+
+
+def test_orthonormalized_is_the_nearest_rotation_and_leaves_a_rotation_alone() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.geometry import orthonormalized
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
+    T[:3, 3] = [1.0, 2.0, 3.0]
+    assert np.allclose(orthonormalized(T), T, atol=1e-12)
+    skewed = T.copy()
+    skewed[:3, :3] *= 1.05
+    skewed[0, 1] += 0.01
+    fixed = orthonormalized(skewed)
+    assert np.allclose(fixed[:3, :3].T @ fixed[:3, :3], np.eye(3), atol=1e-12) and np.linalg.det(fixed[:3, :3]) > 0
+    assert np.allclose(fixed[:3, :3], T[:3, :3], atol=0.01) and np.allclose(fixed[:3, 3], T[:3, 3])

@@ -331,3 +331,21 @@ def test_a_camera_swung_by_hand_at_bare_walls_is_held_by_the_gyro_and_its_pixels
     assert visual["gyro_predictions"] == visual["frames"] - 1
     path = accuracy["odometry"]["truth_distance_m"]
     assert accuracy["ape"]["rmse_m"] <= 0.02 * path, (accuracy["ape"], path)
+
+
+def test_a_scene_beyond_the_depth_range_does_not_run_away(tmp_path: Path) -> None:
+    """The simulated park seen by an RGB-D camera: its trunks stand beyond the 8 m of depth used, so
+    keypoints with depth are few and most frames are aligned densely, one from the other. Such a chain
+    once amplified its rounding (rotations 1e-15 off SO(3) tripled a frame, until steps of 1e26 m);
+    each pose is now kept a rotation, and every step stays a step a vehicle could make."""
+    simulation = SimulationConfig(world="park", duration_s=4.0, seed=0)
+    simulation.lidar.enabled = False
+    simulation.rgbd.enabled, simulation.rgbd.rate_hz = True, 10.0
+    log = tmp_path / "park.mcap"
+    simulate(simulation, log)
+    odometry = VisualOdometry(VisualOdometryConfig())
+    steps = [odometry.step(frame) for frame in open_source(log, SourceConfig())]
+    assert odometry.metrics()["visual"]["dense_frames"] >= 10
+    assert max(np.linalg.norm(s.T_delta[:3, 3]) for s in steps) < 1.0  # 3 m/s at 10 Hz: 0.3 m a frame
+    R = steps[-1].T_odom_base[:3, :3]
+    assert np.allclose(R.T @ R, np.eye(3), atol=1e-9)
