@@ -47,6 +47,8 @@ bench: setup
 	$(PY) benchmarks/ekf.py
 	$(PY) benchmarks/graph.py
 	$(PY) benchmarks/laser_slam.py
+	$(PY) benchmarks/visual_odometry.py
+	$(PY) benchmarks/startup.py
 	$(PY) benchmarks/fuzz.py --cases 10000
 
 clean:

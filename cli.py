@@ -23,10 +23,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColum
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.config import SlamkitConfig, config_as_yaml, load_config
 from pipeline.errors import BadConfigError, SlamkitError
 
-if TYPE_CHECKING:  # the commands import what they use: `slamkit --help` should not load scipy or mcap
+if TYPE_CHECKING:  # the commands import what they use: `slamkit --help` should not load pydantic's models or numpy
+    from pipeline.config import SlamkitConfig
     from pipeline.sources.inspect import FrameSummary, LogInfo
 
 try:  # typer 0.2x vendors click; older releases raise the click package's exceptions
@@ -102,6 +102,8 @@ def _progress_seconds(total_s: float) -> Iterator[Callable[[float], None]]:
 def _config(config: Path | None, overrides: list[str] | None, topic: str | None = None,
             skip_corrupt: bool = False, backend: str | None = None) -> SlamkitConfig:
     """The run config from a file and overrides, then the shortcuts --backend, --topic and --skip-corrupt."""
+    from pipeline.config import load_config
+
     cfg: SlamkitConfig = load_config(config, overrides, backend=backend)
     if topic is not None:
         cfg.source.primary_topic = topic
@@ -185,6 +187,8 @@ def show_config(
     overrides: SetOption = None,
 ) -> None:
     """Print the config (the defaults, or a file with overrides applied) with each key's description."""
+    from pipeline.config import config_as_yaml
+
     cfg = _config(config, overrides, backend=backend)
     if as_json:
         console.print_json(cfg.model_dump_json())
@@ -504,6 +508,7 @@ _SENSORS = ("lidar", "laser", "rgbd", "stereo", "imu", "odometry")
 def _simulate_landmark_world(out: Path, landmarks: int, duration: float | None, seed: int | None,
                              config: Path | None, overrides: list[str] | None) -> None:
     """``slamkit simulate --landmarks N``: the world's landmark log, its truth and landmarks beside it."""
+    from pipeline.config import load_config
     from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
 
     sets = [f"landmarks={landmarks}"] + ([] if seed is None else [f"seed={seed}"]) + \
@@ -547,6 +552,7 @@ def simulate(
             raise BadConfigError(f"--landmarks writes a landmark world; {', '.join(given)} belong to a simulated drive")
         _simulate_landmark_world(out, landmarks, duration, seed, config, overrides)
         return
+    from pipeline.config import load_config
     from pipeline.simulation.config import SimulationConfig
     from pipeline.simulation.simulate import simulate as run_simulation
 
