@@ -10,9 +10,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import gtsam
 import numpy as np
+
+from pipeline.geometry import planar_from_pose
+from pipeline.types import PoseRecord
+
+X = gtsam.symbol_shorthand.X
 
 
 @dataclass(frozen=True)
@@ -81,3 +87,49 @@ def polish(isam: RecordedIsam2, graph: gtsam.NonlinearFactorGraph, max_iteration
     estimate = gtsam.LevenbergMarquardtOptimizer(graph, estimate, params).optimize()
     seconds = time.perf_counter() - started
     return BatchSolution(estimate, gtsam.Marginals(graph, estimate), incremental_cost, float(graph.error(estimate)), seconds)
+
+
+class Pose3Graph:
+    """A graph of one Pose3 per frame grown in iSAM2 and polished once when asked: what the LiDAR and
+    the camera graph share. ``_last`` is iSAM2's estimate of the newest pose."""
+
+    def __init__(self) -> None:
+        self.isam = RecordedIsam2()
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.stamps: list[int] = []
+        self.update_seconds: list[float] = []
+        self._last = gtsam.Pose3()
+
+    def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
+                extra_iterations: int = 0) -> None:
+        started = time.perf_counter()
+        grow(self.isam, self.graph, factors, values, extra_iterations)
+        self._last = self.isam.calculateEstimatePose3(X(newest))
+        self.update_seconds.append(time.perf_counter() - started)
+        self.__dict__.pop("_final", None)
+
+    @cached_property
+    def _final(self) -> BatchSolution:
+        """The graph's batch solution (until the next frame)."""
+        return polish(self.isam, self.graph, 100)
+
+    @property
+    def trajectory(self) -> list[PoseRecord]:
+        """Every pose of the final estimate; the covariance is the planar part of its marginal, in
+        the world frame (x, y, yaw)."""
+        solution = self._final
+        estimate, marginals = solution.estimate, solution.marginals
+        records = []
+        for k, stamp in enumerate(self.stamps):
+            T = estimate.atPose3(X(k)).matrix()
+            body = marginals.marginalCovariance(X(k))  # rotation then translation, in the body frame
+            planar = body[np.ix_([3, 4, 2], [3, 4, 2])]
+            R = np.eye(3)
+            R[:2, :2] = T[:2, :2]
+            records.append(PoseRecord(stamp, planar_from_pose(T), R @ planar @ R.T, T))
+        return records
+
+    def isam2_seconds(self) -> dict[str, float | None]:
+        seconds = np.array(self.update_seconds)
+        return {"isam2_ms_per_step_mean": float(1e3 * seconds.mean()) if seconds.size else None,
+                "isam2_ms_per_step_max": float(1e3 * seconds.max()) if seconds.size else None}

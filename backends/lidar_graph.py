@@ -14,18 +14,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, RecordedIsam2, grow, polish
+from backends.batch import X, Pose3Graph
 from backends.config import GraphConfig
 from backends.loop_closure import LoopClosure, LoopDetector
-from pipeline.geometry import planar_from_pose
-from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation
 
-X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+L = gtsam.symbol_shorthand.L
 _TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
 _PRIOR_SIGMA = 1e-6
 
@@ -61,25 +59,21 @@ def _noise(covariance: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Covariance(c)
 
 
-class LidarGraphBackend:
+class LidarGraphBackend(Pose3Graph):
     """iSAM2 over the sweeps of a LiDAR log with loop closures; the outputs of the other backends."""
 
     def __init__(self, config: GraphConfig) -> None:
+        super().__init__()
         loop = config.loop
         self.loop_config = loop
         self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
         self.detector = LoopDetector(loop)
-        self.isam = RecordedIsam2()
-        self.graph = gtsam.NonlinearFactorGraph()
-        self.stamps: list[int] = []
         self.closures: list[LoopClosure] = []
-        self.update_seconds: list[float] = []
         self.detect_seconds = 0.0
         self.observation_scale = config.observation_covariance_scale
         self.landmarks: list[_Landmark] = []  # confirmed ones and candidates on probation
         self._confirmed = 0
         self.associations: list[tuple[int, int, LandmarkObservation]] = []  # (frame, landmark, observation)
-        self._last = gtsam.Pose3()
         self._keyframe_odometry: np.ndarray | None = None
         self._odometry = np.eye(4)
         self._travelled = 0.0
@@ -203,35 +197,6 @@ class LidarGraphBackend:
         self.closures.append(closure)
         self._update(factors, gtsam.Values(), len(self.stamps) - 1, extra_iterations=2)
 
-    def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
-                extra_iterations: int = 0) -> None:
-        started = time.perf_counter()
-        grow(self.isam, self.graph, factors, values, extra_iterations)
-        self._last = self.isam.calculateEstimatePose3(X(newest))
-        self.update_seconds.append(time.perf_counter() - started)
-        self.__dict__.pop("_final", None)
-
-    @cached_property
-    def _final(self) -> BatchSolution:
-        """The graph's batch solution (until the next frame)."""
-        return polish(self.isam, self.graph, 100)
-
-    @property
-    def trajectory(self) -> list[PoseRecord]:
-        """Every pose of the final estimate; the covariance is the planar part of its marginal, in
-        the world frame (x, y, yaw)."""
-        solution = self._final
-        estimate, marginals = solution.estimate, solution.marginals
-        records = []
-        for k, stamp in enumerate(self.stamps):
-            T = estimate.atPose3(X(k)).matrix()
-            body = marginals.marginalCovariance(X(k))  # rotation then translation, in the body frame
-            planar = body[np.ix_([3, 4, 2], [3, 4, 2])]
-            R = np.eye(3)
-            R[:2, :2] = T[:2, :2]
-            records.append(PoseRecord(stamp, planar_from_pose(T), R @ planar @ R.T, T))
-        return records
-
     def landmark_table(self) -> list[dict]:
         """Every confirmed pole with its marginal covariance (x, y) and sightings."""
         solution = self._final
@@ -254,7 +219,6 @@ class LidarGraphBackend:
                         metrics=self.metrics())
 
     def metrics(self) -> dict:
-        seconds = np.array(self.update_seconds)
         solution = self._final
         by_source = {s: sum(1 for c in self.closures if c.source == s) for s in ("descriptor", "proximity", "landmark")}
         return {"mode": "graph", "poses": len(self.stamps), "keyframes": len(self.detector.frames),
@@ -268,5 +232,4 @@ class LidarGraphBackend:
                 "factors": int(self.graph.size()), "incremental_cost": solution.incremental_cost,
                 "final_cost": solution.final_cost,
                 "batch_seconds": solution.seconds, "loop_detection_seconds": self.detect_seconds,
-                "isam2_ms_per_step_mean": float(1e3 * seconds.mean()) if seconds.size else None,
-                "isam2_ms_per_step_max": float(1e3 * seconds.max()) if seconds.size else None}
+                **self.isam2_seconds()}

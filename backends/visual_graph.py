@@ -15,22 +15,21 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import cv2
 import gtsam
 import numpy as np
 
-from backends.batch import BatchSolution, RecordedIsam2, grow, polish
+from backends.batch import X, Pose3Graph
 from backends.config import GraphConfig
 from backends.place_recognition import PlaceIndex
-from pipeline.geometry import invert_pose, planar_from_pose
+from pipeline.geometry import invert_pose
 from pipeline.odometry.covariance import base_covariance
-from pipeline.types import Estimate, EstimatorInput, PoseRecord, VisualKeyframe
+from pipeline.types import Estimate, EstimatorInput, VisualKeyframe
 from pipeline.vision.keypoints import best_matches, descriptor_distances
 from pipeline.vision.motion import refine_pose
 
-X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+L = gtsam.symbol_shorthand.L
 _TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
 _PRIOR_SIGMA = 1e-6
 
@@ -74,23 +73,19 @@ class VisualLoop:
     inliers: int
 
 
-class VisualGraphBackend:
+class VisualGraphBackend(Pose3Graph):
     """iSAM2 over a camera log's frames, keyframe observations and loop closures; batch LM at the end."""
 
     def __init__(self, config: GraphConfig) -> None:
+        super().__init__()
         self.config = config.visual
         self.control_scale = 1.0 if config.control_covariance_scale is None else config.control_covariance_scale
-        self.isam = RecordedIsam2()
-        self.graph = gtsam.NonlinearFactorGraph()
-        self.stamps: list[int] = []
         self.points: dict[int, _Point] = {}
         self.places: list[_Place] = []
         self.index = PlaceIndex()
         self.loops: list[VisualLoop] = []
-        self.update_seconds: list[float] = []
         self.loop_seconds = 0.0
         self.candidates_tested = 0
-        self._last = gtsam.Pose3()
 
     def step(self, frame: EstimatorInput) -> None:
         """The frame's pose and odometry factor; a keyframe's observations, and its search for a loop."""
@@ -202,40 +197,17 @@ class VisualGraphBackend:
         self.loops.append(loop)
         self._update(factors, gtsam.Values(), loop.new, extra_iterations=2)
 
-    def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
-                extra_iterations: int = 0) -> None:
-        started = time.perf_counter()
-        grow(self.isam, self.graph, factors, values, extra_iterations)
-        self._last = self.isam.calculateEstimatePose3(X(newest))
-        self.update_seconds.append(time.perf_counter() - started)
-        self.__dict__.pop("_final", None)
-
-    @cached_property
-    def _final(self) -> BatchSolution:
-        """The graph's batch solution: the full bundle adjustment (until the next frame)."""
-        return polish(self.isam, self.graph, 100)
-
     def result(self) -> Estimate:
         """Every frame's pose with its planar marginal, the map's points, and the loop closures."""
-        solution = self._final
-        estimate, marginals = solution.estimate, solution.marginals
-        records = []
-        for k, stamp in enumerate(self.stamps):
-            T = estimate.atPose3(X(k)).matrix()
-            body = marginals.marginalCovariance(X(k))  # rotation then translation, in the body frame
-            planar = body[np.ix_([3, 4, 2], [3, 4, 2])]
-            R = np.eye(3)
-            R[:2, :2] = T[:2, :2]
-            records.append(PoseRecord(stamp, planar_from_pose(T), R @ planar @ R.T, T))
+        estimate = self._final.estimate
         mapped = [(i, p) for i, p in self.points.items() if p.in_graph]
         points = np.array([np.asarray(estimate.atPoint3(L(i))) for i, _ in mapped]).reshape(-1, 3)
         colours = np.array([p.colour for _, p in mapped], np.uint8).reshape(-1, 3)
         closures = [(c.old, c.new, c.T_old_new, c.covariance) for c in self.loops]
-        return Estimate(records, loop_closures=closures, metrics=self.metrics(), sparse_points=points,
+        return Estimate(self.trajectory, loop_closures=closures, metrics=self.metrics(), sparse_points=points,
                         sparse_colours=colours)
 
     def metrics(self) -> dict:
-        seconds = np.array(self.update_seconds)
         solution = self._final
         return {"mode": "visual bundle adjustment", "poses": len(self.stamps), "keyframes": len(self.places),
                 "map_points": sum(p.in_graph for p in self.points.values()),
@@ -244,6 +216,4 @@ class VisualGraphBackend:
                 "loop_closure_frames": [[c.old, c.new] for c in self.loops],
                 "loop_candidates_tested": self.candidates_tested, "loop_search_seconds": self.loop_seconds,
                 "incremental_cost": solution.incremental_cost, "final_cost": solution.final_cost,
-                "batch_seconds": solution.seconds,
-                "isam2_ms_per_step_mean": float(1e3 * seconds.mean()) if seconds.size else None,
-                "isam2_ms_per_step_max": float(1e3 * seconds.max()) if seconds.size else None}
+                "batch_seconds": solution.seconds, **self.isam2_seconds()}

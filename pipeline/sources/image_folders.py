@@ -23,7 +23,7 @@ import numpy as np
 from pipeline.errors import BadLogError
 from pipeline.geometry import interpolate_pose, pose_from_translation_quat
 from pipeline.sources.config import SourceConfig
-from pipeline.sources.scan_folder import parse_numbers, read_kitti_poses
+from pipeline.sources.scan_folder import find_kitti_poses, parse_numbers, read_times
 from pipeline.types import CameraInfo, Image, PixelFormat, PoseStamped, SensorFrame, SensorKind
 
 log = logging.getLogger(__name__)
@@ -210,28 +210,15 @@ class KittiStereoSource:
             raise BadLogError(f"{path / 'calib.txt'}: P1 is not to the right of P0 (baseline {self.baseline_m:.3f} m)")
         self.stamps = self._stamps()
         self.frame_count: int | None = len(self.left)
-        self.truth = self._truth()
+        self.truth = find_kitti_poses(path, len(self.left), "images")
         self.unreadable = 0
 
     def _stamps(self) -> list[int]:
-        times = self.path / "times.txt"
-        if not times.is_file():
+        stamps = read_times(self.path, len(self.left), "images")
+        if stamps is None:
             log.warning("%s: no times.txt; frames are stamped 0.1 s apart (KITTI's 10 Hz)", self.path)
             return [k * 100_000_000 for k in range(len(self.left))]
-        lines = [(n, line) for n, line in enumerate(times.read_text().splitlines(), start=1) if line.strip()]
-        if len(lines) != len(self.left):
-            raise BadLogError(f"{times}: {len(lines)} stamps for {len(self.left)} images; one line per image")
-        return [int(round(float(parse_numbers(times, line, n, 1)[0]) * 1e9)) for n, line in lines]
-
-    def _truth(self) -> list[np.ndarray] | None:
-        candidates = [self.path / "poses.txt", self.path.parent.parent / "poses" / f"{self.path.name}.txt"]
-        found = next((p for p in candidates if p.is_file()), None)
-        if found is None:
-            return None
-        poses = read_kitti_poses(found)
-        if len(poses) != len(self.left):
-            raise BadLogError(f"{found}: {len(poses)} poses for {len(self.left)} images")
-        return poses
+        return stamps
 
     def __iter__(self) -> Iterator[SensorFrame]:
         index = 0

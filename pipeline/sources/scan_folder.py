@@ -56,6 +56,30 @@ def read_kitti_poses(path: Path) -> list[np.ndarray]:
     return poses
 
 
+def read_times(folder: Path, count: int, what: str) -> list[int] | None:
+    """The stamps (ns) of a folder's ``times.txt`` (seconds, one line per file in order), or None without one."""
+    times = folder / "times.txt"
+    if not times.is_file():
+        return None
+    lines = [(n, line) for n, line in enumerate(times.read_text().splitlines(), start=1) if line.strip()]
+    if len(lines) != count:
+        raise BadLogError(f"{times}: {len(lines)} stamps for {count} {what}; one line per file, in file order")
+    return [int(round(float(parse_numbers(times, line, n, 1)[0]) * 1e9)) for n, line in lines]
+
+
+def find_kitti_poses(folder: Path, count: int, what: str) -> list[np.ndarray] | None:
+    """The poses in ``poses.txt`` beside the files or in KITTI's ``../../poses/<sequence>.txt``, one per
+    file, or None where there are none."""
+    candidates = [folder / "poses.txt", folder.parent.parent / "poses" / f"{folder.name}.txt"]
+    found = next((p for p in candidates if p.is_file()), None)
+    if found is None:
+        return None
+    poses = read_kitti_poses(found)
+    if len(poses) != count:
+        raise BadLogError(f"{found}: {len(poses)} poses for {count} {what}")
+    return poses
+
+
 def _calibration(path: Path) -> np.ndarray:
     """``Tr`` of a KITTI ``calib.txt``: the velodyne in camera 0's frame (identity without the file)."""
     if not path.is_file():
@@ -101,23 +125,14 @@ class ScanFolderSource:
         self.truth = self._truth()
 
     def _stamps(self) -> list[int]:
-        times = self.path / "times.txt"
-        if not times.is_file():
-            return _stamps_from_names(self.files)
-        lines = [(n, line) for n, line in enumerate(times.read_text().splitlines(), start=1) if line.strip()]
-        if len(lines) != len(self.files):
-            raise BadLogError(f"{times}: {len(lines)} stamps for {len(self.files)} scans; one line per scan, in file order")
-        return [int(round(float(parse_numbers(times, line, n, 1)[0]) * 1e9)) for n, line in lines]
+        stamps = read_times(self.path, len(self.files), "scans")
+        return _stamps_from_names(self.files) if stamps is None else stamps
 
     def _truth(self) -> list[np.ndarray] | None:
         """The LiDAR's true poses in its first frame, when the folder (or KITTI's poses/) has them."""
-        candidates = [self.path / "poses.txt", self.path.parent.parent / "poses" / f"{self.path.name}.txt"]
-        found = next((p for p in candidates if p.is_file()), None)
-        if found is None:
+        poses = find_kitti_poses(self.path, len(self.files), "scans")
+        if poses is None:
             return None
-        poses = read_kitti_poses(found)
-        if len(poses) != len(self.files):
-            raise BadLogError(f"{found}: {len(poses)} poses for {len(self.files)} scans")
         if self.layout != "kitti":
             return poses
         Tr = _calibration(self.path / "calib.txt")
