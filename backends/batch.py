@@ -16,9 +16,17 @@ import gtsam
 import numpy as np
 
 from pipeline.geometry import planar_from_pose
-from pipeline.types import PoseRecord
+from pipeline.types import OdometryStep, PoseRecord
 
 X = gtsam.symbol_shorthand.X
+_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
+_PRIOR_SIGMA = 1e-6
+
+
+def pose_noise(covariance: np.ndarray) -> gtsam.noiseModel.Base:
+    """A Gaussian model for a 6x6 covariance in slamkit's order (a floor keeps a zero one solvable)."""
+    c = covariance[np.ix_(_TO_GTSAM, _TO_GTSAM)]
+    return gtsam.noiseModel.Gaussian.Covariance(0.5 * (c + c.T) + np.eye(6) * 1e-9)
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,21 @@ class Pose3Graph:
         self.stamps: list[int] = []
         self.update_seconds: list[float] = []
         self._last = gtsam.Pose3()
+
+    def _next_pose(self, step: OdometryStep, control_scale: float) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The next frame's pose, from the last by the odometry's step (or at the origin, held by a prior,
+        for the first), with its factor; the frame's stamp joins ``stamps``."""
+        k = len(self.stamps)
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            factors.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, _PRIOR_SIGMA)))
+            values.insert(X(0), gtsam.Pose3())
+        else:
+            delta = gtsam.Pose3(step.T_delta)
+            factors.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), delta, pose_noise(step.covariance * control_scale)))
+            values.insert(X(k), self._last.compose(delta))
+        self.stamps.append(step.stamp_ns)
+        return factors, values
 
     def _update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, newest: int,
                 extra_iterations: int = 0) -> None:

@@ -18,14 +18,12 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from backends.batch import X, Pose3Graph
+from backends.batch import X, Pose3Graph, pose_noise
 from backends.config import GraphConfig
 from backends.loop_closure import LoopClosure, LoopDetector
 from pipeline.types import Estimate, EstimatorInput, LandmarkObservation
 
 L = gtsam.symbol_shorthand.L
-_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
-_PRIOR_SIGMA = 1e-6
 
 
 def bearing_range_3d(point: np.ndarray, covariance: np.ndarray) -> tuple[gtsam.Unit3, float, np.ndarray]:
@@ -52,13 +50,6 @@ class _Landmark:
     key: int | None = None  # its variable's index in the graph, once confirmed
 
 
-def _noise(covariance: np.ndarray) -> gtsam.noiseModel.Base:
-    """A Gaussian model for a 6x6 covariance in slamkit's order."""
-    c = covariance[np.ix_(_TO_GTSAM, _TO_GTSAM)]
-    c = 0.5 * (c + c.T) + np.eye(6) * 1e-9
-    return gtsam.noiseModel.Gaussian.Covariance(c)
-
-
 class LidarGraphBackend(Pose3Graph):
     """iSAM2 over the sweeps of a LiDAR log with loop closures; the outputs of the other backends."""
 
@@ -83,19 +74,12 @@ class LidarGraphBackend(Pose3Graph):
         for closures when it has travelled far enough."""
         stamp_ns, step, points_base, observations = frame.stamp_ns, frame.control, frame.points_base, frame.observations
         k = len(self.stamps)
-        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if k == 0:
-            factors.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, _PRIOR_SIGMA)))
-            pose = gtsam.Pose3()
-        else:
-            delta = gtsam.Pose3(step.T_delta)
-            factors.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), delta, _noise(step.covariance * self.control_scale)))
-            pose = self._last.compose(delta)
+        factors, values = self._next_pose(step, self.control_scale)
+        if k > 0:
             self._travelled += float(np.linalg.norm(step.T_delta[:3, 3]))
-        values.insert(X(k), pose)
+        pose = values.atPose3(X(k))
         revisited, seen = self._add_observations(k, stamp_ns, pose.matrix(), observations, factors, values)
         self._odometry = step.T_odom_base
-        self.stamps.append(stamp_ns)
         self._update(factors, values, k)
         self._refresh_landmarks(seen)
         if not self.loop_config.enabled or points_base is None or len(points_base) < 100:
@@ -187,7 +171,7 @@ class LidarGraphBackend(Pose3Graph):
     def add_closure(self, closure: LoopClosure) -> None:
         """Add a loop factor (robust) between two frames already in the graph."""
         cfg = self.loop_config
-        model = _noise(closure.covariance)
+        model = pose_noise(closure.covariance)
         if cfg.kernel != "none":
             kernel = (gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.kernel_width) if cfg.kernel == "cauchy"
                       else gtsam.noiseModel.mEstimator.Huber.Create(cfg.kernel_width))

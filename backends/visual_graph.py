@@ -20,7 +20,7 @@ import cv2
 import gtsam
 import numpy as np
 
-from backends.batch import X, Pose3Graph
+from backends.batch import X, Pose3Graph, pose_noise
 from backends.config import GraphConfig
 from backends.place_recognition import PlaceIndex
 from pipeline.geometry import invert_pose
@@ -30,14 +30,6 @@ from pipeline.vision.keypoints import best_matches, descriptor_distances
 from pipeline.vision.motion import refine_pose
 
 L = gtsam.symbol_shorthand.L
-_TO_GTSAM = np.array([3, 4, 5, 0, 1, 2])  # x, y, z, roll, pitch, yaw -> GTSAM's Pose3 tangent (rotation first)
-_PRIOR_SIGMA = 1e-6
-
-
-def _pose_noise(covariance: np.ndarray) -> gtsam.noiseModel.Base:
-    """A Gaussian model for a 6x6 covariance in slamkit's order (a floor keeps a zero step solvable)."""
-    c = covariance[np.ix_(_TO_GTSAM, _TO_GTSAM)]
-    return gtsam.noiseModel.Gaussian.Covariance(0.5 * (c + c.T) + np.eye(6) * 1e-8)
 
 
 @dataclass
@@ -90,17 +82,7 @@ class VisualGraphBackend(Pose3Graph):
     def step(self, frame: EstimatorInput) -> None:
         """The frame's pose and odometry factor; a keyframe's observations, and its search for a loop."""
         k = len(self.stamps)
-        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if k == 0:
-            factors.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, _PRIOR_SIGMA)))
-            pose = gtsam.Pose3()
-        else:
-            step = frame.control
-            delta = gtsam.Pose3(step.T_delta)
-            factors.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), delta, _pose_noise(step.covariance * self.control_scale)))
-            pose = self._last.compose(delta)
-        values.insert(X(k), pose)
-        self.stamps.append(frame.stamp_ns)
+        factors, values = self._next_pose(frame.control, self.control_scale)
         keyframe = frame.keyframe
         if keyframe is not None:
             self._observe(k, keyframe, factors, values)
@@ -193,7 +175,7 @@ class VisualGraphBackend(Pose3Graph):
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(self.config.loop_kernel_width)
         factors = gtsam.NonlinearFactorGraph()
         factors.add(gtsam.BetweenFactorPose3(X(loop.old), X(loop.new), gtsam.Pose3(loop.T_old_new),
-                                             gtsam.noiseModel.Robust.Create(kernel, _pose_noise(loop.covariance))))
+                                             gtsam.noiseModel.Robust.Create(kernel, pose_noise(loop.covariance))))
         self.loops.append(loop)
         self._update(factors, gtsam.Values(), loop.new, extra_iterations=2)
 
