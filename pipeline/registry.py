@@ -93,8 +93,9 @@ BACKENDS: dict[str, BackendRow] = {
                       "use --backend graph or none"),
     "fastslam": BackendRow(_fastslam, FastSlamConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                            "FastSLAM needs landmark observations (a landmark log, or poles and corners extracted "
-                           "from LiDAR and 2D laser logs): use --backend none"),
-    "graph": BackendRow(_graph, GraphConfig, tuple(SensorKind), ""),
+                           "from LiDAR and 2D laser logs; a camera's points are mapped by --backend graph): use "
+                           "--backend graph or none"),
+    "graph": BackendRow(_graph, GraphConfig, tuple(SensorKind)),
 }
 
 

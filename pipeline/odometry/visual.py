@@ -116,7 +116,6 @@ class VisualOdometry:
         self._keyframe_count = 0
         self._segment = 0  # the tracking losses so far: the current map's frame is segment 0's only while 0
         self._reference_inliers: int | None = None  # what the last keyframe's first tracked frame tracked
-        self._cloud_cam: np.ndarray | None = None
         self._counts = {"frames": 0, "keyframes": 0, "lost_frames": 0, "relocalized_frames": 0, "rejoined_frames": 0,
                         "global_searches": 0, "frames_without_keypoints": 0, "gyro_predictions": 0,
                         "dense_frames": 0, "dense_rejected": 0}
@@ -140,7 +139,8 @@ class VisualOdometry:
         return self.last_points_base
 
     def step(self, frame: SensorFrame) -> OdometryStep:
-        """Track the frame against the local map, relocalize it if that fails, and keep it as a keyframe if due."""
+        """Track the frame against the local map (else align it densely, relocalize it, or predict it), and keep
+        it as a keyframe if due."""
         if not isinstance(frame.data, Image):
             raise BadDataError(f"frame {frame.index}: visual odometry needs images, got {type(frame.data).__name__}")
         if self._T_base_cam is None:
@@ -156,16 +156,18 @@ class VisualOdometry:
         if len(keypoints.pixels) < self.config.min_inliers:
             self._counts["frames_without_keypoints"] += 1
             if self._counts["frames_without_keypoints"] == 1:
-                log.warning("%s frame %d: %d keypoints (a black, blurred or blank image?): its pose is predicted; "
-                            "odometry.visual.keypoints sets the detection", frame.topic, frame.index, len(keypoints.pixels))
+                log.warning("%s frame %d: %d keypoints (a black, blurred or blank image?): it is aligned by its depth "
+                            "or predicted; odometry.visual.keypoints sets the detection", frame.topic, frame.index,
+                            len(keypoints.pixels))
         previous, previous_cov = self._T_world_cam, self._covariance
         pose, covariance, tracked = self._located(frame, keypoints, previous @ self._predicted_motion(frame))
+        pose = orthonormalized(pose)
         T_delta = invert_pose(previous) @ pose
         if tracked:
             self._velocity = T_delta
         A = adjoint(invert_pose(T_delta))  # the previous pose's error, carried to the step's end
         step_covariance = covariance + A @ previous_cov @ A.T
-        self._T_world_cam, self._covariance = orthonormalized(pose), covariance
+        self._T_world_cam, self._covariance = pose, covariance
         self._last_stamp, self._frame = frame.stamp_ns, None
         X = self._T_base_cam
         X_inv = invert_pose(X)
@@ -247,12 +249,11 @@ class VisualOdometry:
         def prepared(images: tuple[Image, Image]) -> RgbdFrame:  # converted only for the frames that need it
             return rgbd_frame(to_gray(images[0]), images[1].depth_m())
 
-        found = dense_motion(prepared(previous), prepared(self._rgbd), K, invert_pose(self._T_world_cam) @ predicted,
-                             self.config.keypoints.max_depth_m)
+        expected = invert_pose(self._T_world_cam) @ predicted
+        found = dense_motion(prepared(previous), prepared(self._rgbd), K, expected, self.config.keypoints.max_depth_m)
         if found is None:
             return None
         T_prev_cur, information = found
-        expected = invert_pose(self._T_world_cam) @ predicted
         jump = float(np.linalg.norm(T_prev_cur[:3, 3] - expected[:3, 3]))
         turn = np.degrees(Rotation.from_matrix(expected[:3, :3].T @ T_prev_cur[:3, :3]).magnitude())
         # An alignment that moved far from the prediction, or turned otherwise than the gyroscope measured, went astray.
