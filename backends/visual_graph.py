@@ -150,6 +150,7 @@ class VisualGraphBackend(Pose3Graph):
         rows, cols = best_matches(descriptor_distances(place.descriptors, keyframe.descriptors, keyframe.norm), 0.8)
         if len(rows) < cfg.loop_min_inliers:
             return None
+        cv2.setRNGSeed(k)  # RANSAC's draws by the frame, not by the run's history (a resumed run draws the same)
         found, rvec, tvec, inliers = cv2.solvePnPRansac(place.points_odom[rows], keyframe.pixels[cols], keyframe.K, None,
                                                         reprojectionError=3.0, iterationsCount=300, confidence=0.999,
                                                         flags=cv2.SOLVEPNP_EPNP)

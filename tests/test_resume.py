@@ -131,3 +131,25 @@ def test_resume_says_what_it_cannot_resume(tmp_path: Path) -> None:
     (folder / "checkpoint" / "state.pkl").write_bytes(b"not a pickle")
     result = run_cli("run", "--resume", str(folder))
     assert result.returncode == 2 and "cannot read the checkpoint" in result.stderr, result.stderr
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_camera_graph_run_resumes_to_the_same_trajectory(tmp_path: Path) -> None:
+    """The visual odometry's local map and keyframes, the bundle adjustment's graph and the kept
+    keyframe images come back from the checkpoint (a simulated RGB-D walk, 30 frames)."""
+    cfg = SimulationConfig(world="hallway", duration_s=3.0, seed=0)
+    cfg.lidar.enabled = False
+    cfg.rgbd.enabled, cfg.rgbd.rate_hz = True, 10.0
+    log = tmp_path / "hallway.mcap"
+    simulate(cfg, log)
+    options = ["--backend", "graph", "--set", "output.checkpoint_every_frames=4"]
+    assert run_cli("run", str(log), "--out", str(tmp_path / "reference"), *options).returncode == 0
+    reference = (tmp_path / "reference" / "latest").resolve()
+    code, folder = _stopped_run(_command(log, tmp_path / "killed", *options), tmp_path / "killed",
+                                int(_RNG.integers(6, 24)), (signal.SIGKILL,))
+    assert code == -signal.SIGKILL and not (folder / "metrics.json").exists()
+    _resumed(folder)
+    _same_trajectory(folder, reference)
+    assert sorted(p.name for p in (folder / "keyframes").iterdir()) == sorted(
+        p.name for p in (reference / "keyframes").iterdir())
+    assert (folder / "dense_map.ply").stat().st_size == (reference / "dense_map.ply").stat().st_size

@@ -416,6 +416,9 @@ class VisualOdometry:
         """PnP RANSAC on the matches (world points, pixels), then the refinement on its inliers."""
         if len(rows) < self.config.min_inliers:
             return None
+        # RANSAC draws from OpenCV's global generator: seeded by the frame, a run resumed from a checkpoint
+        # draws what the uninterrupted run drew.
+        cv2.setRNGSeed(self._counts["frames"])
         found, rvec, tvec, inliers = cv2.solvePnPRansac(
             points[rows], keypoints.pixels[cols], K, None, reprojectionError=self.config.ransac_px, iterationsCount=200,
             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
