@@ -3,14 +3,17 @@
 Poses are Pose2 (x, y, theta), landmarks Point2; each control is a BetweenFactorPose2 with its own
 covariance, each observation a BearingRangeFactor2D. An observation comes as a point (x, y) in the
 robot frame with a 2x2 covariance; its bearing-range covariance is J R J^T with J the Jacobian of
-(atan2(y, x), hypot(x, y)), which for the isotropic R of Victoria Park is exactly the same model
-the EKF uses. Landmarks are keyed by the log's ids (known correspondence).
+(atan2(y, x), hypot(x, y)): for a covariance the landmark log's reader made from a bearing-range
+noise (load2D's reading, ``pipeline.sources.landmark_log``) that is that noise again, exactly
+GTSAM's factor. Landmarks are keyed by the log's ids (known correspondence).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -76,3 +79,18 @@ def solve_landmark_log(frames: Iterable[LandmarkFrame], initial_poses: np.ndarra
     landmarks = {int(gtsam.Symbol(key).index()): np.asarray(result.atPoint2(key))
                  for key in result.keys() if gtsam.Symbol(key).chr() == ord("l")}
     return GraphSolution(poses, landmarks, graph.error(initial), graph.error(result), optimizer.iterations())
+
+
+def run_folder_values(folder: Path, pose_ids: list[int]) -> gtsam.Values:
+    """A run folder's poses (``trajectory.tum``, frame k as the log's pose id ``pose_ids[k]``) and
+    landmarks (by the log's ids) as values of ``gtsam.load2D``'s graph of the same log, so GTSAM's
+    own reading of the file can score the run."""
+    values = gtsam.Values()
+    trajectory = np.loadtxt(folder / "trajectory.tum", ndmin=2)  # t x y z qx qy qz qw, planar: yaw from qz, qw
+    for pose_id, (_, x, y, _, _, _, qz, qw) in zip(pose_ids, trajectory):
+        values.insert(pose_id, gtsam.Pose2(x, y, 2 * np.arctan2(qz, qw)))
+    L = gtsam.symbol_shorthand.L
+    for lm in json.loads((folder / "landmarks.json").read_text())["landmarks"]:
+        if lm["log_id"] is not None and not values.exists(L(lm["log_id"])):
+            values.insert(L(lm["log_id"]), gtsam.Point2(lm["x"], lm["y"]))
+    return values

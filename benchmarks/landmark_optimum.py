@@ -23,29 +23,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.results import recorded  # noqa: E402
+from backends.landmark_graph import run_folder_values  # noqa: E402
 from pipeline.sources.landmark_log import LandmarkLogSource  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 VICTORIA = ROOT.parent / "shared" / "data" / "victoria-park" / "victoria_park.txt"
-L = gtsam.symbol_shorthand.L
 RUNS = {"graph": ["--backend", "graph"], "ekf": ["--backend", "ekf"],
         "ekf, hidden ids": ["--backend", "ekf", "--set", "backend.association=unknown"],
         "ekf, hidden ids, configs/victoria_park.yaml": ["--backend", "ekf", "--set", "backend.association=unknown",
                                                         "-c", "configs/victoria_park.yaml"],
         "fastslam": ["--backend", "fastslam"],
         "fastslam, hidden ids": ["--backend", "fastslam", "--set", "backend.association=unknown"]}  # run from ROOT
-
-
-def file_values(folder: Path, pose_ids: list[int]) -> gtsam.Values:
-    """A run folder's poses and (log-id) landmarks as values of the load2D graph."""
-    values = gtsam.Values()
-    trajectory = np.loadtxt(folder / "trajectory.tum", ndmin=2)  # t x y z qx qy qz qw, planar: yaw from qz, qw
-    for pose_id, (_, x, y, _, _, _, qz, qw) in zip(pose_ids, trajectory):
-        values.insert(pose_id, gtsam.Pose2(x, y, 2 * np.arctan2(qz, qw)))
-    for lm in json.loads((folder / "landmarks.json").read_text())["landmarks"]:
-        if lm["log_id"] is not None and not values.exists(L(lm["log_id"])):
-            values.insert(L(lm["log_id"]), gtsam.Point2(lm["x"], lm["y"]))
-    return values
 
 
 def main() -> None:
@@ -68,19 +56,19 @@ def main() -> None:
     params.setMaxIterations(200)
     params.setRelativeErrorTol(1e-10)
     params.setAbsoluteErrorTol(1e-10)
-    optimum = gtsam.LevenbergMarquardtOptimizer(graph, file_values(folders["graph"], source.pose_ids), params).optimize()
+    optimum = gtsam.LevenbergMarquardtOptimizer(graph, run_folder_values(folders["graph"], source.pose_ids), params).optimize()
     best = graph.error(optimum)
     print(f"the file's model (gtsam.load2D): {graph.size()} factors; its optimum, LM from the graph run: cost {best:.2f}")
     landmark_factor = next(graph.at(i) for i in range(graph.size()) if isinstance(graph.at(i), gtsam.BearingRangeFactor2D))
     sigmas = landmark_factor.noiseModel().sigmas()
     print(f"load2D reads a LANDMARK line's covariance (0.4 0 0.4 on every line) as bearing sigma {sigmas[0]:.3f} rad, "
-          f"range sigma {sigmas[1]:.3f} m; slamkit reads it as the x-y covariance it says it is")
+          f"range sigma {sigmas[1]:.3f} m, as slamkit does by default (source.landmark_noise=load2d)")
     for name, folder in folders.items():
         metrics = json.loads((folder / "metrics.json").read_text())
         estimator, association = metrics["estimator"], metrics["accuracy"].get("association", {})
         line = f"- {name}: {seconds[name]:.1f} s (the command, start-up included), {estimator['landmarks']} landmarks"
         if "unknown" not in " ".join(RUNS[name]):
-            values = file_values(folder, source.pose_ids)
+            values = run_folder_values(folder, source.pose_ids)
             errors = [np.linalg.norm(np.asarray(values.atPoint2(k)) - optimum.atPoint2(k)) for k in values.keys()
                       if gtsam.Symbol(k).chr() == ord("l")]
             if name == "graph":  # a filter's poses are not smoothed: a cost of them says nothing

@@ -10,6 +10,10 @@
 # a landmark counts from its first sighting and is never removed.
 # Control scales 5-7 with observation scales 0.15-0.35, and 10 with 0.15-0.25, give the same association
 # within 0.005 (10 with 0.35, and 14 with 0.25, fall apart: a second map again).
+# Found with the LANDMARK covariance read as the x-y covariance it says (source.landmark_noise=cartesian);
+# under load2D's reading (bearing sigma 0.2 rad) these scales give 232 landmarks, precision 0.936.
+source:
+  landmark_noise: cartesian
 backend:
   kind: ekf
   association: unknown

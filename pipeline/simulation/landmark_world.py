@@ -38,7 +38,9 @@ class LandmarkWorldConfig(BaseModel):
     view_fov_deg: float = Field(180.0, gt=0, le=360, description="Field of view, centred ahead")
     control_sigma: tuple[float, float, float] = Field(
         (0.02, 0.005, 0.002), description="Standard deviation of each step's dx, dy (m) and dtheta (rad)")
-    observation_sigma_m: float = Field(0.2, gt=0, description="Standard deviation of a sighting's x and y (m)")
+    observation_sigma_m: float = Field(
+        0.2, gt=0, description="Standard deviation of a sighting's range (m); its bearing's is this / sqrt(10) in radians, "
+        "as GTSAM's load2D reads the variance the log states")
     stated_noise_scale: float = Field(
         1.0, gt=0, description="The log states its noise's standard deviations times this (0.2: five times too small)")
 
@@ -88,6 +90,15 @@ def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], wrap_angle(b[:, 2] - a[:, 2])))
 
 
+def _sighted(z: np.ndarray, sigma_m: float, rng: np.random.Generator) -> np.ndarray:
+    """Robot-frame points ``z`` (K, 2) seen with noise as ``load2D`` reads a stated variance sigma^2: range
+    noise sigma (m) and bearing noise sigma / sqrt(10) (rad), so a log means what GTSAM and slamkit read."""
+    r, b = np.hypot(z[:, 0], z[:, 1]), np.arctan2(z[:, 1], z[:, 0])
+    r = r + rng.normal(0.0, sigma_m, len(z))
+    b = b + rng.normal(0.0, sigma_m / np.sqrt(10.0), len(z))
+    return np.column_stack((r * np.cos(b), r * np.sin(b)))
+
+
 def simulate_landmark_world(config: LandmarkWorldConfig, out: Path) -> LandmarkWorld:
     """Write the world's landmark log to ``out`` and its truth beside it."""
     from scipy.spatial import cKDTree
@@ -122,7 +133,7 @@ def simulate_landmark_world(config: LandmarkWorldConfig, out: Path) -> LandmarkW
         d = landmarks[near] - pose[:2]
         z = np.column_stack((c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]))
         seen = np.abs(np.arctan2(z[:, 1], z[:, 0])) <= half_fov
-        z = z[seen] + rng.normal(0.0, config.observation_sigma_m, (int(seen.sum()), 2))
+        z = _sighted(z[seen], config.observation_sigma_m, rng)
         for landmark, (x, y) in zip(near[seen], z):
             lines.append(f"LANDMARK {k} {landmark} {x:.5f} {y:.5f} {r:.6g} 0 {r:.6g}")
         sightings += len(z)

@@ -40,7 +40,7 @@ def open_source(path: str | Path, config: SourceConfig) -> (McapSource | CarmenS
     if is_carmen(path):
         return CarmenSource(path, config.carmen_stamp)
     if is_landmark_log(path):
-        return LandmarkLogSource(path)
+        return LandmarkLogSource(path, config.landmark_noise)
     folder = folder_layout(path, config)
     if folder in ("tum", "kitti_stereo"):
         return TumRgbdSource(path, config) if folder == "tum" else KittiStereoSource(path, config)

@@ -43,6 +43,9 @@ class SourceConfig(BaseModel):
     carmen_stamp: Literal["ipc", "logger"] = Field(
         "ipc", description="Which time stamps a CARMEN scan: ipc (the sensor's, as the Freiburg .relations files use) or "
         "logger (seconds since logging began, as the SLAM-corrected logs use)")
+    landmark_noise: Literal["load2d", "cartesian"] = Field(
+        "load2d", description="A landmark log's LANDMARK covariance: load2d reads an isotropic one as GTSAM's load2D does "
+        "(bearing variance c11/10, range variance c11), any other as x-y; cartesian reads every one as x-y")
     base_frame: str = Field("base_link", description="Robot body frame the sensor extrinsics are given in")
     skip_corrupt: bool = Field(False, description="Skip corrupt chunks and undecodable messages (counted) instead of stopping")
     validate_crcs: bool = Field(True, description="Check each chunk's CRC while reading")

@@ -2,8 +2,15 @@
 
 ``ODOMETRY i j dx dy dtheta c11 c12 c13 c22 c23 c33`` is the motion from pose i to pose j in the
 frame of pose i with the upper triangle of its covariance; ``LANDMARK i l x y c11 c12 c22`` is
-landmark l seen from pose i at (x, y) in the robot frame with its covariance. Poses and landmarks
-share one id space. The file has no times: frame k is stamped k seconds. A ``<log>.truth.tum``
+landmark l seen from pose i at (x, y) in the robot frame with a covariance. Poses and landmarks
+share one id space. The format is GTSAM's, and GTSAM's reader decides what a LANDMARK covariance
+means (``landmark_noise``): ``load2d``, the default, reads an isotropic one (c11 = c22, c12 = 0, as
+every line of Victoria Park) as load2D does, a bearing variance of c11 / 10 rad^2 and a range variance
+of c11 m^2, so a run optimizes the same model as GTSAM's own solution of the file; any other covariance
+(where load2D gives up and uses unit noise) is the x-y covariance it says it is. ``cartesian`` reads
+every one as x-y. The backends take the observation as a point with a Cartesian covariance; a
+bearing-range noise is given to them as its exact image at the point, which maps back to the same
+bearing-range factor. The file has no times: frame k is stamped k seconds. A ``<log>.truth.tum``
 beside it (as ``slamkit simulate --landmarks`` writes) gives each frame its true pose. It has no scan marker
 either, so a pose counts as scanned when something was seen from it (negative information is only
 applied there). Read line by line; a malformed line is an error naming the file and the line.
@@ -14,6 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -25,6 +33,9 @@ _KEYWORDS = ("ODOMETRY", "LANDMARK")
 _FIELDS = {"ODOMETRY": 11, "LANDMARK": 7}
 _FLAT_VARIANCE = 1e-12  # z, roll and pitch of a planar control: known, but kept positive definite
 _LARGEST_VALUE = 1e12  # beyond any pose, motion or variance in metres and radians: a corrupt number
+_LOAD2D_ISOTROPIC = 1e-4  # load2D's test of c11 = c22 (gtsam/slam/dataset.cpp)
+_LOAD2D_RANGE_PER_BEARING = 10.0  # load2D: bearing variance = c11 / 10 ("the uncertainty at a range of 10 m")
+LandmarkNoise = Literal["load2d", "cartesian"]
 
 
 def is_landmark_log(path: Path) -> bool:
@@ -43,6 +54,19 @@ def planar_control_covariance(c11: float, c12: float, c13: float, c22: float, c2
     f = _FLAT_VARIANCE
     return np.array([[c11, c12, 0, 0, 0, c13], [c12, c22, 0, 0, 0, c23], [0, 0, f, 0, 0, 0],
                      [0, 0, 0, f, 0, 0], [0, 0, 0, 0, f, 0], [c13, c23, 0, 0, 0, c33]])
+
+
+def observation_covariance(z: np.ndarray, c11: float, c12: float, c22: float, reading: LandmarkNoise) -> np.ndarray:
+    """The robot-frame x-y covariance of a LANDMARK line's point ``z`` under ``reading`` (see the module)."""
+    cartesian = np.array([[c11, c12], [c12, c22]])
+    if reading == "cartesian" or c12 != 0 or abs(c11 - c22) >= _LOAD2D_ISOTROPIC:
+        return cartesian
+    r, b = float(np.hypot(*z)), float(np.arctan2(z[1], z[0]))
+    if r == 0:
+        return cartesian
+    along, across = np.array([np.cos(b), np.sin(b)]), np.array([-np.sin(b), np.cos(b)])
+    # The bearing-range Gaussian pushed through z = r (cos b, sin b): bearing noise moves the point across the ray.
+    return c11 * np.outer(along, along) + (r * r * c11 / _LOAD2D_RANGE_PER_BEARING) * np.outer(across, across)
 
 
 def read_truth_beside(path: Path) -> np.ndarray | None:
@@ -64,8 +88,9 @@ def read_truth_beside(path: Path) -> np.ndarray | None:
 class LandmarkLogSource:
     """LandmarkFrames of a ``load2D`` file: frame 0 is the first pose, then one per ODOMETRY line."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, landmark_noise: LandmarkNoise = "load2d") -> None:
         self.path = Path(path)
+        self.landmark_noise: LandmarkNoise = landmark_noise
         if not self.path.is_file():
             raise BadLogError(f"{self.path}: no such file")
         self.primary_topic = "ODOMETRY+LANDMARK"
@@ -108,10 +133,11 @@ class LandmarkLogSource:
                     if i != pose_id:
                         raise BadLogError(f"{self.path}:{number}: LANDMARK seen from pose {i}, but the last ODOMETRY "
                                           f"reached pose {pose_id}; observations must follow the motion to their pose")
+                    z = np.array(values[2:4])
                     c11, c12, c22 = values[4:7]
+                    R = observation_covariance(z, c11, c12, c22, self.landmark_noise)
                     try:
-                        observations.append(LandmarkObservation(np.array(values[2:4]), np.array([[c11, c12], [c12, c22]]),
-                                                                landmark_id=landmark))
+                        observations.append(LandmarkObservation(z, R, landmark_id=landmark))
                     except BadDataError as exc:
                         raise BadLogError(f"{self.path}:{number}: {exc}") from exc
         if pose_id is None:
