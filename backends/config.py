@@ -97,12 +97,32 @@ class ScanGraphConfig(BaseModel):
     kernel_width: float = Field(1.0, gt=0, description="Width of the robust kernel, in sigmas")
 
 
+class AdaptiveNoiseConfig(BaseModel):
+    """Online estimates of how far the stated control and observation noise are off (``backend.adaptive.*``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["report", "apply", "none"] = Field(
+        "report", description="report: estimated and reported in metrics.json (noise_scales); apply: also applied to the "
+        "noise the filter uses (mends a log that understates white noise; shrinks the noise of temporally correlated "
+        "sightings such as Victoria Park's, docs/backends.md); none: not estimated")
+    window: int = Field(300, ge=10, description="Observations in the exponential window the scales are estimated over")
+    min_samples: int = Field(30, ge=1, description="Observations before the first estimate (the copies a misstated log "
+        "makes until then stay in the map)")
+    control_rate: float = Field(0.05, gt=0, le=1, description="Each frame moves the control scale by (mean NIS / 2)^rate")
+    control_scale_bounds: tuple[float, float] = Field((0.1, 1000.0), description="The control variance scale's range")
+    observation_scale_bounds: tuple[float, float] = Field(
+        (0.01, 100.0), description="The range of each observation variance scale (along and across the ray)")
+    nis_cap: float = Field(18.4, gt=0, description="An innovation's NIS counts at most this (the 0.9999 quantile of "
+                           "chi-square 2): a wrong pairing may not drive the control scale")
+
+
 class EkfConfig(BaseModel):
     """EKF-SLAM and EKF localization (``--backend ekf``, ``--set backend.KEY=VALUE``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf, graph or fastslam (--backend)")
+    kind: Literal["ekf"] = Field("ekf", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
     map: str | None = Field(None, description="A landmarks.json (from a run): localize on this fixed map instead of mapping "
         "(EKF localization)")
     control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
@@ -119,6 +139,8 @@ class EkfConfig(BaseModel):
         (1e-5, 1e-4), description="Random walk of the heading bias per square-root metre driven (the same two units)")
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ-EKF) so the filter stays "
         "consistent")
+    adaptive: AdaptiveNoiseConfig = Field(default_factory=AdaptiveNoiseConfig, description="Noise scales estimated "
+        "online from the innovations (backends.noise_adaptation)")
     association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
     known_gate_probability: float | None = Field(
         None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "
@@ -194,7 +216,7 @@ class GraphConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf, graph or fastslam (--backend)")
+    kind: Literal["graph"] = Field("graph", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
     loop: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="Loop closure of LiDAR logs")
     scan: ScanGraphConfig = Field(default_factory=ScanGraphConfig, description="The pose graph of 2D laser logs")
     visual: VisualGraphConfig = Field(default_factory=VisualGraphConfig, description="Bundle adjustment of camera logs")
@@ -210,7 +232,7 @@ class FastSlamConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["fastslam"] = Field("fastslam", description="The estimator: none, ekf, graph or fastslam (--backend)")
+    kind: Literal["fastslam"] = Field("fastslam", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
     version: Literal[1, 2] = Field(
         2, description="2: poses drawn from the proposal given the observations (Montemerlo et al. 2003); 1: from "
         "the motion model alone")
@@ -252,18 +274,48 @@ class FastSlamConfig(BaseModel):
         None, gt=0, le=360, description="Field of view, centred ahead, where landmarks are expected; None: as for the EKF")
 
 
+class SeifConfig(BaseModel):
+    """The sparse extended information filter (``--backend seif``, ``--set backend.KEY=VALUE``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["seif"] = Field("seif", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
+    max_active: int = Field(30, ge=1, description="Landmarks linked to the pose at most; beyond, the least recently seen "
+                            "are deactivated (sparsification): the cost of every update depends on this, not on the map")
+    relax_per_frame: int = Field(20, ge=0, description="Passive landmarks whose mean is relaxed each frame (Gauss-Seidel, "
+                                 "round robin): the amortized mean recovery")
+    first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ), as the EKF does: "
+                                           "linearized at the mean, Victoria Park's map is 25 m off for either filter")
+    final_solve: bool = Field(True, description="At the end, solve the information form for its exact mean (one sparse "
+                              "solve) before the map is written")
+    marginal_covariance_limit: int = Field(
+        2000, ge=0, description="Up to this many landmarks their marginal covariances come from Omega's inverse; beyond, "
+        "each landmark's conditional covariance (its own block's inverse: smaller than the marginal)")
+    control_covariance_scale: float | None = Field(None, gt=0, description=_CONTROL_SCALE)
+    observation_covariance_scale: float = Field(1.0, gt=0, description=_OBSERVATION_SCALE)
+    association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
+    gate_probability: float = Field(0.999, gt=0, lt=1, description="Chi-square gate: an observation may pair with a "
+                                    "landmark inside this quantile (of the Markov blanket's covariance)")
+    new_landmark_probability: float = Field(
+        0.999999, gt=0, lt=1,
+        description="Beyond this chi-square quantile of every landmark an observation starts a new one")
+    candidate_radius_m: float = Field(
+        10.0, gt=0, description="Only landmarks whose mean is this close to where the observation puts it are scored")
+
+
 class NoBackendConfig(BaseModel):
     """No estimator: the odometry is the estimate (``--backend none``)."""
 
     model_config = ConfigDict(extra="forbid")
 
-    kind: Literal["none"] = Field("none", description="The estimator: none, ekf, graph or fastslam (--backend)")
+    kind: Literal["none"] = Field("none", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
 
 
-BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig | FastSlamConfig, Field(discriminator="kind")]
+BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig | FastSlamConfig | SeifConfig,
+                          Field(discriminator="kind")]
 
 
-C = TypeVar("C", bound=EkfConfig | GraphConfig | FastSlamConfig)
+C = TypeVar("C", bound=EkfConfig | GraphConfig | FastSlamConfig | SeifConfig)
 _LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
 _LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
 

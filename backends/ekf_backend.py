@@ -28,6 +28,7 @@ from backends import bearing, odometry_bias, point_landmark
 from backends.candidates import Candidate, CandidateBuffer
 from backends.config import EkfConfig, with_sensor_defaults
 from backends.ekf_slam import EkfSlam, joint_innovation
+from backends.noise_adaptation import NoiseAdaptation
 from pipeline.motion_models import OdometryNoise, compose_jacobians, compose_motion, odometry_control, odometry_jacobians
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_covariance, planar_from_pose
@@ -81,6 +82,9 @@ class EkfSlamBackend:
         self._signature_gate = assoc.chi2_threshold(config.gate_probability, 1)
         self.candidates = CandidateBuffer(self._gate, config.candidate_sightings, config.candidate_max_age)
         self._bearing_gate = assoc.chi2_threshold(config.gate_probability, 1)
+        adaptive = config.adaptive.mode
+        self.noise = None if adaptive == "none" else NoiseAdaptation(config.adaptive, applied=adaptive == "apply")
+        self._ambiguous: set[int] = set()  # this frame's observations with more than one landmark in their gate
         self._known_gate = (np.inf if config.known_gate_probability is None
                             else assoc.chi2_threshold(config.known_gate_probability, 2))
 
@@ -91,6 +95,8 @@ class EkfSlamBackend:
         if self.config.observation_covariance_scale != 1.0:
             scale = self.config.observation_covariance_scale
             observations = tuple(replace(o, R=o.R * scale) for o in observations)
+        if self.noise is not None and self.noise.applied:
+            observations = tuple(replace(o, R=self.noise.observation_covariance(o.z, o.R)) for o in observations)
         if observations and self.config.bearing_only:
             seen = self._correct_bearings(index, observations)
         elif observations:
@@ -100,6 +106,8 @@ class EkfSlamBackend:
             seen = set()
         if frame.scanned and not self.known:
             self._probation(seen)
+        if self.noise is not None:
+            self.noise.end_frame()
         self.trajectory.append(PoseRecord(frame.stamp_ns, self.filter.pose, self.filter.pose_covariance))
 
     def _predict(self, control: OdometryStep) -> None:
@@ -109,6 +117,8 @@ class EkfSlamBackend:
             u, J_bias = odometry_bias.corrected_step(u, self.filter.calibration)
             walk = odometry_bias.random_walk(u, self.config.odometry_bias_walk)
         Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
+        if self.noise is not None:
+            Q = self.noise.control_covariance(Q)
         if self._odometry_noise is not None:  # the odometry motion model's noise, mapped to (dx, dy, dtheta)
             delta = odometry_control(np.zeros(3), u)
             _, V_delta = odometry_jacobians(np.zeros(3), delta)
@@ -129,6 +139,8 @@ class EkfSlamBackend:
         for i, obs in enumerate(observations):
             d2[i], log_det[i] = self.filter.gate_all(obs.z, obs.R)
             self._add_signature_distance(obs, d2[i], signatures)
+        # An observation with a second landmark inside its gate says little about the noise: which one it is may be wrong.
+        self._ambiguous = set(np.flatnonzero((d2 < self._gate).sum(axis=1) > 1).tolist()) if N else set()
         if self.config.joint_compatibility:
             def joint_d2(pairs: list[tuple[int, int]]) -> float:
                 nu, S = joint_innovation(self.filter, [(j, observations[i].z, observations[i].R) for i, j in pairs])
@@ -173,6 +185,8 @@ class EkfSlamBackend:
             if j >= 0:
                 nu, S = self.filter.update(j, obs.z, obs.R)
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
+                if self.noise is not None and i not in self._ambiguous:
+                    self.noise.record(obs.z, nu, S, obs.R)
                 self._sighted(self.records[j], obs, ref)
                 self.associations.append((index, self.records[j].key, obs))
                 seen.add(j)
@@ -350,6 +364,8 @@ class EkfSlamBackend:
                      "rejected_by_gate": self.rejected,
                      "association": "known" if self.known else
                      ("joint_compatibility" if self.config.joint_compatibility else "maximum_likelihood")}
+        if self.noise is not None:
+            out["noise_scales"] = self.noise.metrics()
         if self.config.odometry_bias:
             (a, b), (sa, sb) = self.filter.calibration, np.sqrt(np.diag(self.filter.calibration_covariance))
             out.update({"odometry_bias_rad_per_m": float(a), "odometry_bias_rad_per_m_sigma": float(sa),
