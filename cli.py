@@ -182,7 +182,7 @@ def info(
 def show_config(
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of commented YAML")] = False,
     backend: Annotated[str | None, typer.Option("--backend",
-                                                help="Show this estimator's keys: none, ekf, graph or fastslam")] = None,
+                                                help="Show this estimator's keys: none, ekf, graph, fastslam or seif")] = None,
     config: ConfigOption = None,
     overrides: SetOption = None,
 ) -> None:
@@ -200,7 +200,7 @@ def show_config(
 def run_log(
     log: Annotated[Path | None, typer.Argument(help="MCAP log, ROS 1 or ROS 2 bag, folder of scans, CARMEN or "
                                                     "landmark log")] = None,
-    backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf, graph or fastslam "
+    backend: Annotated[str | None, typer.Option("--backend", help="Estimator after odometry: none, ekf, graph, fastslam or seif "
                                                 "(sets backend.kind; default none)")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder the run folder is made in")] = Path("runs"),
     topic: Annotated[str | None, typer.Option("--topic", help="Primary sensor topic")] = None,

@@ -7,8 +7,10 @@ runs them, with the same range limits and voxel size; each is timed from start t
 reading, deskewing and writing results all count. kiss_icp_pipeline reads no per-point time from
 .bin files, so it does not deskew, and it writes poses only: slamkit runs without deskew writing its
 KITTI and TUM poses (like for like: ``mapping.enabled=false``, ``output.formats=[tum,kitti]``), then
-with its maps, grid, results MCAP and plots, then with deskew too.
-Target: ratio of at least 1.0.
+with its maps, grid, results MCAP and plots, then with deskew too; and first the lean profile
+(``odometry.profile=lean``: KISS-ICP's own step and nothing else) writing poses only.
+Targets (issue 26): the lean profile at least 0.95 of the peer, the default with every output and
+deskew at least 0.8.
 Each command runs ``--repeat`` times, interleaved, and its fastest run counts. Each also runs on the
 log's first sweeps alone (0.2 s), to split its time into starting up (imports, opening the log, writing
 the run folder) and the frames after: the per-frame ratio is what a long log tends to.
@@ -58,10 +60,12 @@ def write_logs(log: Path, scans: Path, duration_s: float) -> int:
 
 
 def commands(bin_dir: Path, log: Path, scans: Path, runs: Path) -> dict[str, list[str]]:
-    """The peer's command and slamkit's three, on ``log`` (slamkit) and ``scans`` (the peer)."""
+    """The peer's command and slamkit's four, on ``log`` (slamkit) and ``scans`` (the peer)."""
     out = {"peer": [str(bin_dir / "kiss_icp_pipeline"), "--dataloader", "generic", "--config", "kiss.yaml", str(scans)]}
     poses_only = ["--set", "mapping.enabled=false", "--set", "output.formats=[tum,kitti]"]
-    for label, deskew, outputs in (("no deskew, poses only", "false", poses_only), ("no deskew, all outputs", "false", []),
+    lean = ["--set", "odometry.profile=lean", *poses_only]
+    for label, deskew, outputs in (("lean, no deskew, poses only", "false", lean),
+                                   ("no deskew, poses only", "false", poses_only), ("no deskew, all outputs", "false", []),
                                    ("deskew, all outputs", "true", [])):
         out[label] = [str(bin_dir / "slamkit"), "run", str(log), "--out", str(runs),
                       "--set", "odometry.voxel_size_m=1.0", "--set", "odometry.initial_guess=constant_velocity",
@@ -98,7 +102,7 @@ def main() -> None:
           f"start {peer_start:.2f} s, {1e3 * peer_frame:.1f} ms per frame)")
     for label, elapsed in best.items():
         per_frame = (elapsed - best_start[label]) / (frames - start_frames)
-        print(f"slamkit run --backend none (MCAP, {label + '):':24s} {frames / elapsed:6.2f} frames/s ({elapsed:.1f} s; "
+        print(f"slamkit run --backend none (MCAP, {label + '):':30s} {frames / elapsed:6.2f} frames/s ({elapsed:.1f} s; "
               f"start {best_start[label]:.2f} s, {1e3 * per_frame:.1f} ms per frame)  ratio to kiss_icp_pipeline "
               f"{peer / elapsed:.2f}, per frame {peer_frame / per_frame:.2f}")
 

@@ -13,7 +13,8 @@ from typing import Any, TypeVar, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from backends.config import BackendConfig, EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig, with_sensor_defaults
+from backends.config import (BackendConfig, EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig, SeifConfig,
+                             with_sensor_defaults)
 from features.config import FeaturesConfig
 from pipeline.errors import BadConfigError
 from pipeline.mapping.config import MappingConfig
@@ -34,7 +35,7 @@ class SlamkitConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig, description="Scan-matching odometry")
     features: FeaturesConfig = Field(default_factory=FeaturesConfig, description="Landmark extraction")
     backend: BackendConfig = Field(default_factory=NoBackendConfig,
-                                   description="The estimator, by kind: none, ekf, graph or fastslam (--backend KIND)")
+                                   description="The estimator, by kind: none, ekf, graph, fastslam or seif (--backend KIND)")
     mapping: MappingConfig = Field(default_factory=MappingConfig, description="Point-cloud map and occupancy grid")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Which files the run folder gets")
 
@@ -144,7 +145,7 @@ def resolve(config: SlamkitConfig, kind: SensorKind) -> SlamkitConfig:
     voxel size (max_range / 100 unless given).
     """
     backend = config.backend
-    if isinstance(backend, EkfConfig | GraphConfig | FastSlamConfig):
+    if isinstance(backend, EkfConfig | GraphConfig | FastSlamConfig | SeifConfig):
         if backend.association == "auto":
             backend = backend.model_copy(update={"association": "known" if kind is SensorKind.LANDMARKS else "unknown"})
         backend = with_sensor_defaults(backend, kind is SensorKind.LIDAR, config.features.poles.max_range_m)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-from backends.config import EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig
+from backends.config import EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig, SeifConfig
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError
 from pipeline.feature_stage import FeatureStage
@@ -21,6 +21,7 @@ from pipeline.odometry.config import LaserMatcherConfig, OdometryConfig, VisualO
 from pipeline.odometry.controls import ControlIntegrator
 from pipeline.odometry.kiss import KissOdometry
 from pipeline.odometry.laser import LaserOdometry
+from pipeline.odometry.lean import LeanKissOdometry
 from pipeline.odometry.visual import VisualOdometry
 from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import SensorKind
@@ -75,6 +76,14 @@ def _fastslam(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     return FastSlamBackend(backend, known_correspondence=backend.association == "known")
 
 
+def _seif(config: SlamkitConfig, kind: SensorKind) -> Estimator:
+    backend = config.backend
+    assert isinstance(backend, SeifConfig)
+    from backends.seif import SeifBackend
+
+    return SeifBackend(backend, known_correspondence=backend.association == "known")
+
+
 @dataclass(frozen=True)
 class BackendRow:
     """One estimator: how to build it, its config model, the logs it runs on and why not others."""
@@ -96,6 +105,9 @@ BACKENDS: dict[str, BackendRow] = {
                            "from LiDAR and 2D laser logs; a camera's points are mapped by --backend graph): use "
                            "--backend graph or none"),
     "graph": BackendRow(_graph, GraphConfig, tuple(SensorKind)),
+    "seif": BackendRow(_seif, SeifConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
+                       "the SEIF needs landmark observations (a landmark log, or poles and corners extracted from LiDAR "
+                       "and 2D laser logs; a camera's points are mapped by --backend graph): use --backend graph or none"),
 }
 
 
@@ -118,8 +130,14 @@ def build_stages(config: SlamkitConfig, source: Source) -> Stages:
     if kind not in row.kinds:
         raise BadConfigError(f"--backend {backend}: {source.primary_topic} is a {kind.value} topic; {row.elsewhere}")
     odometry_class, _, section = ODOMETRY[kind]
+    if kind is SensorKind.LIDAR and config.odometry.profile == "lean":
+        if row.build is not None:
+            raise BadConfigError(f"odometry.profile=lean reports poses without the step covariance --backend {backend} "
+                                 "weighs: use --backend none with it, or the robust profile (the default)")
+        odometry_class = LeanKissOdometry
     odometry = odometry_class(section(config))
     estimator = None if row.build is None else row.build(config, kind)
-    observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, EkfConfig | FastSlamConfig)) or (
+    filters = EkfConfig | FastSlamConfig | SeifConfig
+    observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, filters)) or (
         kind is SensorKind.LIDAR and isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks)
     return Stages(source, odometry, FeatureStage(config.features) if observes else None, estimator)

@@ -148,6 +148,9 @@ class OdometryConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    profile: Literal["robust", "lean"] = Field(
+        "robust", description="LiDAR odometry: robust (checks, recovery, gyro and wheel prediction, step covariance) or "
+        "lean (KISS-ICP's own pipeline step and nothing else: poses only, for --backend none)")
     min_range_m: float = Field(1.0, ge=0, allow_inf_nan=False,
                                description="Points closer to the sensor are dropped (the robot itself)")
     max_range_m: float = Field(100.0, gt=0, allow_inf_nan=False, description="Points farther from the sensor are dropped")

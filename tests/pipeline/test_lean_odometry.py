@@ -1,0 +1,55 @@
+"""The lean LiDAR profile: KISS-ICP's own poses, in slamkit's run, surviving a checkpoint."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.odometry.config import OdometryConfig
+from pipeline.odometry.lean import LeanKissOdometry
+from pipeline.odometry.peer import plain_kiss_icp
+from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.simulate import simulate
+from pipeline.sources.config import SourceConfig
+from pipeline.sources.mcap_source import McapSource
+from tests.conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    log = tmp_path_factory.mktemp("lean") / "city.mcap"
+    config = SimulationConfig(world="city", duration_s=1.5)
+    config.lidar.beams = 32
+    simulate(config, log)
+    return log
+
+
+def test_its_poses_are_kiss_icps_own(city: Path) -> None:
+    frames = list(McapSource(city, SourceConfig()))
+    odometry = LeanKissOdometry(OdometryConfig())
+    poses = np.stack([odometry.step(f).T_odom_base for f in frames])
+    np.testing.assert_allclose(poses, plain_kiss_icp(frames), atol=1e-9)
+    assert np.linalg.norm(poses[-1][:3, 3]) > 5.0  # it moved: the comparison is not of identities
+
+
+def test_a_checkpointed_odometry_goes_on_as_the_uninterrupted_one(city: Path) -> None:
+    frames = list(McapSource(city, SourceConfig()))
+    whole = LeanKissOdometry(OdometryConfig())
+    expected = [whole.step(f).T_odom_base for f in frames]
+    first = LeanKissOdometry(OdometryConfig())
+    half = len(frames) // 2
+    for f in frames[:half]:
+        first.step(f)
+    resumed: LeanKissOdometry = pickle.loads(pickle.dumps(first))
+    np.testing.assert_allclose([resumed.step(f).T_odom_base for f in frames[half:]], expected[half:], atol=1e-6)
+
+
+def test_the_run_takes_it_with_no_estimator_only(city: Path, tmp_path: Path) -> None:
+    done = run_cli("run", str(city), "--backend", "none", "--set", "odometry.profile=lean", "--out", str(tmp_path))
+    assert done.returncode == 0, done.stderr
+    assert len(np.loadtxt(tmp_path / "latest" / "trajectory.tum", ndmin=2)) == 15
+    refused = run_cli("run", str(city), "--backend", "ekf", "--set", "odometry.profile=lean", "--out", str(tmp_path))
+    assert refused.returncode == 2 and "--backend none" in refused.stderr, refused.stderr
