@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.results import recorded  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-BACKENDS = ("ekf", "graph", "fastslam")
+BACKENDS = ("ekf", "graph", "fastslam", "seif")
 
 
 def cli(*args: str) -> None:

@@ -1,0 +1,144 @@
+"""SEIF-SLAM as a pipeline stage (``--backend seif``): the sparse extended information filter over
+controls and landmark observations, with the EKF backend's outputs.
+
+Per frame: the motion update, the observations folded in (the log's ids, or maximum likelihood
+against the landmarks near the observation, each gated by the covariance of the pose and the
+landmark over their Markov blanket, the book's local covariance), sparsification to
+``max_active`` landmarks, and the mean recovered for the pose and the active landmarks, with a few
+passive ones relaxed. At the end the information form is solved once for its exact mean
+(``final_solve``), and the map is written with each landmark's covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from backends import association as assoc
+from backends.config import SeifConfig, with_sensor_defaults
+from backends.seif_filter import SparseInformationFilter
+from pipeline.geometry import planar_covariance, planar_from_pose, wrap_angle
+from pipeline.motion_models import compose_jacobians
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
+
+
+@dataclass
+class _Landmark:
+    log_id: int | None
+    sightings: int = 0
+
+
+class SeifBackend:
+    """Drives a SparseInformationFilter over frames and keeps the map's bookkeeping."""
+
+    def __init__(self, config: SeifConfig, known_correspondence: bool) -> None:
+        self.config = config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)
+        self.known = known_correspondence
+        self.filter = SparseInformationFilter(config.max_active, config.first_estimate_jacobians)
+        self.landmarks: list[_Landmark] = []
+        self.by_log_id: dict[int, int] = {}
+        self.trajectory: list[PoseRecord] = []
+        self.decisions: list[tuple[int, int, int | None]] = []
+        self.associations: list[tuple[int, int, LandmarkObservation]] = []
+        self.deactivated = 0
+        self._gate = assoc.chi2_threshold(config.gate_probability, 2)
+        self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
+        self._solved = False
+
+    def step(self, frame: EstimatorInput) -> None:
+        """Motion, observations, sparsification, mean recovery."""
+        self._predict(frame)
+        scale = self.config.observation_covariance_scale
+        observations = frame.observations
+        pairing = self._associate(observations, scale)
+        for i, (obs, j) in enumerate(zip(observations, pairing)):
+            if j == assoc.DISCARD:
+                self.decisions.append((frame.index, i, None))
+                continue
+            if j == assoc.NEW:
+                j = self.filter.add_landmark(obs.z)
+                self.landmarks.append(_Landmark(obs.landmark_id if self.known else None))
+                if self.known and obs.landmark_id is not None:
+                    self.by_log_id[obs.landmark_id] = j
+            self.filter.update(j, obs.z, obs.R * scale)
+            self.landmarks[j].sightings += 1
+            self.decisions.append((frame.index, i, j))
+            self.associations.append((frame.index, j, obs))
+        self.deactivated += self.filter.sparsify()
+        self.filter.recover(self.config.relax_per_frame)
+        self._solved = False
+        pose = self.filter.mu_x.copy()
+        pose[2] = wrap_angle(pose[2])
+        self.trajectory.append(PoseRecord(frame.stamp_ns, pose, self.filter.pose_covariance.copy()))
+
+    def _predict(self, frame: EstimatorInput) -> None:
+        if not self.trajectory:  # the first frame is the origin
+            return
+        u = planar_from_pose(frame.control.T_delta)
+        assert self.config.control_covariance_scale is not None
+        Q = planar_covariance(frame.control.covariance) * self.config.control_covariance_scale
+        G, V = compose_jacobians(self.filter.mu_x, u)
+        c, s = np.cos(self.filter.mu_x[2]), np.sin(self.filter.mu_x[2])
+        delta = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1], u[2]])  # the heading unwrapped
+        self.filter.predict(delta, G, V @ Q @ V.T)
+
+    def _associate(self, observations: tuple[LandmarkObservation, ...], scale: float) -> list[int]:
+        if self.known:
+            return [assoc.DISCARD if o.landmark_id is None else self.by_log_id.get(o.landmark_id, assoc.NEW)
+                    for o in observations]
+        N = self.filter.n_landmarks
+        d2 = np.full((len(observations), N), np.inf)
+        log_det = np.zeros((len(observations), N))
+        pose = self.filter.mu_x
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        for i, obs in enumerate(observations):
+            if N == 0:
+                break
+            where = pose[:2] + (c * obs.z[0] - s * obs.z[1], s * obs.z[0] + c * obs.z[1])
+            near = np.flatnonzero(np.hypot(*(self.filter.mu - where).T) < self.config.candidate_radius_m)
+            for j in near:
+                h, H_x, H_m = self.filter.predicted(int(j))
+                H = np.hstack((H_x, H_m))
+                S = H @ self.filter.local_covariance(int(j)) @ H.T + obs.R * scale
+                nu = obs.z - h
+                d2[i, j] = float(nu @ np.linalg.solve(S, nu))
+                log_det[i, j] = float(np.log(np.linalg.det(S)))
+        return assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+
+    def _final(self) -> None:
+        if self.config.final_solve and not self._solved and self.filter.n_landmarks:
+            self.filter.solve_mean()
+            self._solved = True
+
+    def _landmark_covariances(self) -> tuple[np.ndarray, str]:
+        N = self.filter.n_landmarks
+        if N <= self.config.marginal_covariance_limit:
+            covariance = np.linalg.inv(self.filter.sparse_information().toarray())
+            rows = 3 + 2 * np.arange(N)
+            blocks = np.stack((np.stack((covariance[rows, rows], covariance[rows, rows + 1]), -1),
+                               np.stack((covariance[rows + 1, rows], covariance[rows + 1, rows + 1]), -1)), -2)
+            return blocks, "marginal"
+        return np.linalg.inv(self.filter.omega), "conditional"
+
+    def landmark_table(self) -> list[dict]:
+        """The map with each landmark's covariance."""
+        self._final()
+        covariances, _ = self._landmark_covariances() if self.filter.n_landmarks else (np.zeros((0, 2, 2)), "")
+        table = []
+        for j, (record, mean, cov) in enumerate(zip(self.landmarks, self.filter.mu, covariances)):
+            table.append({"id": j, "log_id": record.log_id, "x": float(mean[0]), "y": float(mean[1]),
+                          "cov_xx": float(cov[0, 0]), "cov_xy": float(cov[0, 1]), "cov_yy": float(cov[1, 1]),
+                          "sightings": record.sightings, "existence": 1.0, "confirmed": True, "signature": None})
+        return table
+
+    def metrics(self) -> dict:
+        N = self.filter.n_landmarks
+        return {"mode": "seif", "association": "known" if self.known else "maximum_likelihood", "landmarks": N,
+                "confirmed_landmarks": N, "max_active": self.config.max_active, "deactivated": self.deactivated,
+                "landmark_links": sum(len(links) for links in self.filter.links) // 2,
+                "landmark_covariance": "marginal" if N <= self.config.marginal_covariance_limit else "conditional"}
+
+    def result(self) -> Estimate:
+        return Estimate(list(self.trajectory), self.landmark_table(), list(self.associations), list(self.decisions),
+                        metrics=self.metrics())
