@@ -214,3 +214,18 @@ def test_a_log_cut_before_its_first_message_is_a_bad_log(tmp_path: Path) -> None
     cut.write_bytes(SAMPLE.read_bytes()[:650_000])  # the sample's one chunk is 686 kB: nothing complete is left
     result = run_cli("run", str(cut), "--topic", "/scan", "--out", str(tmp_path / "runs"))
     assert_clean_error(result, 3, "no readable topic at all", "truncated")
+
+
+def test_info_reads_a_landmark_log_and_a_carmen_log(tmp_path: Path) -> None:
+    log = tmp_path / "world.txt"
+    assert run_cli("simulate", "--landmarks", "20", "--set", "steps=30", "--out", str(log)).returncode == 0
+    done = run_cli("info", str(log), "--json")
+    assert done.returncode == 0, done.stderr
+    topics = {t["topic"]: t for t in json.loads(done.stdout)["topics"]}
+    assert topics["ODOMETRY"]["message_count"] == 29 and topics["LANDMARK"]["role"] == "landmarks"
+    ranges = " ".join(["2.0"] * 180)
+    carmen = tmp_path / "lab.clf"
+    carmen.write_text("".join(f"FLASER 180 {ranges} 0 0 0 0 0 0 {t}.0 host {t}.0\n" for t in range(1, 6)))
+    done = run_cli("info", str(carmen), "--json")
+    assert done.returncode == 0, done.stderr
+    assert {t["topic"]: t["message_count"] for t in json.loads(done.stdout)["topics"]}["FLASER"] == 5

@@ -70,6 +70,9 @@ def inspect_log(path: str | Path, config: SourceConfig | None = None) -> LogInfo
     bag = bag_kind(path)
     if bag is not None:
         return _inspect_bag(path, bag, config)
+    text = _inspect_text_log(path, config)
+    if text is not None:
+        return text
     layout = folder_layout(path, config)
     if layout in ("tum", "kitti_stereo"):
         return _inspect_image_folder(path, layout, config)
@@ -123,6 +126,39 @@ def _inspect_bag(path: Path, kind: str, config: SourceConfig) -> LogInfo:
     size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else path.stat().st_size
     return LogInfo(str(path), size, f"{kind} bag", "rosbags", True, stream.start_ns, stream.end_ns,
                    sum(stream.counts.values()), topics)
+
+
+def _inspect_text_log(path: Path, config: SourceConfig) -> LogInfo | None:
+    """A CARMEN or landmark log, read whole (they have no index): its records as topics; None for other logs."""
+    from pipeline.sources.carmen import CarmenSource, is_carmen
+    from pipeline.sources.landmark_log import LandmarkLogSource, is_landmark_log
+
+    if is_carmen(path):
+        source = CarmenSource(path, config.carmen_stamp)
+        stamps, odometry = [], 0
+        for frame in source:
+            stamps.append(frame.stamp_ns)
+            odometry += len(frame.wheel_odometry)
+        kinds = [("FLASER", "laser scans", len(stamps), Role.SCAN), ("ODOM", "wheel odometry", odometry, Role.ODOMETRY)]
+        profile = "CARMEN log"
+    elif is_landmark_log(path):
+        landmark_log = LandmarkLogSource(path, config.landmark_noise)
+        frames = list(landmark_log)
+        stamps = [f.stamp_ns for f in frames]
+        sightings = [o for f in frames for o in f.observations]
+        ids = len({o.landmark_id for o in sightings})
+        kinds = [("ODOMETRY", "planar controls with covariance", len(frames) - 1, Role.ODOMETRY),
+                 ("LANDMARK", f"point sightings of {ids} landmark ids (noise read as {config.landmark_noise})",
+                  len(sightings), Role.LANDMARKS)]
+        profile = "landmark log (GTSAM load2D format; frame k stamped k s)"
+    else:
+        return None
+    start, end = (min(stamps), max(stamps)) if stamps else (0, 0)
+    duration_s = max(end - start, 0) / 1e9
+    topics = [TopicSummary(name, kind, count, count / duration_s if duration_s > 0 else 0.0, role.value)
+              for name, kind, count, role in kinds if count]
+    return LogInfo(str(path), path.stat().st_size, profile, "slamkit", False, start, end,
+                   sum(t.message_count for t in topics), topics)
 
 
 def _inspect_scan_folder(path: Path, layout: str) -> LogInfo:

@@ -20,6 +20,7 @@ class Role(str, Enum):
     TF = "tf"
     GROUND_TRUTH = "ground_truth"
     POSE = "pose"
+    LANDMARKS = "landmarks"  # a landmark log's sightings
     UNSUPPORTED = "unsupported"
 
 
