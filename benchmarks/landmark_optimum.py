@@ -33,7 +33,9 @@ RUNS = {"graph": ["--backend", "graph"], "ekf": ["--backend", "ekf"],
         "ekf, hidden ids, configs/victoria_park.yaml": ["--backend", "ekf", "--set", "backend.association=unknown",
                                                         "-c", "configs/victoria_park.yaml"],
         "fastslam": ["--backend", "fastslam"],
-        "fastslam, hidden ids": ["--backend", "fastslam", "--set", "backend.association=unknown"]}  # run from ROOT
+        "fastslam, hidden ids": ["--backend", "fastslam", "--set", "backend.association=unknown"],
+        "seif": ["--backend", "seif"],
+        "seif, hidden ids": ["--backend", "seif", "--set", "backend.association=unknown"]}  # run from ROOT
 
 
 def main() -> None:
