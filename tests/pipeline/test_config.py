@@ -29,7 +29,7 @@ def test_unknown_key_names_key_and_valid_keys(tmp_path: Path) -> None:
     path.write_text("source:\n  primary_topik: /points\n")
     with pytest.raises(BadConfigError, match=r"cfg.yaml: unknown key 'source.primary_topik' \(valid keys here: primary_topic"):
         load_config(path)
-    with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: min_range_m"):
+    with pytest.raises(BadConfigError, match=r"unknown key 'odometry.voxel_size' \(valid keys here: profile, min_range_m"):
         load_config(None, ["odometry.voxel_size=1"])
     valid = r"\(valid keys here: source, odometry, features, backend, mapping, output\)"
     with pytest.raises(BadConfigError, match=r"unknown key 'mapper' " + valid):
