@@ -180,7 +180,7 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
         for frame in frames:
             in_frame = True
             step = _timed(out, "odometry", stages.odometry.step, frame)
-            points = stages.odometry.last_points_base
+            points = stages.odometry.last_points_base if out.scans is not None else None  # only the maps need them
             observations = _timed(out, "features", _observations, frame, stages)
             if stages.estimator is not None:
                 _timed(out, "estimator", stages.estimator.step,

@@ -35,6 +35,7 @@ class LeanKissOdometry:
         self._T_base_sensor: np.ndarray | None = None
         self._last_reported = np.eye(4)
         self._deskewed = np.zeros((0, 3))  # the last sweep, deskewed, in its sensor frame
+        self._thinned: np.ndarray | None = None  # last_points_base, once made
         self._T_base_scan = np.eye(4)
         self._index = 0
         self.sensor_origin_base = np.zeros(3)
@@ -42,10 +43,11 @@ class LeanKissOdometry:
 
     @property
     def last_points_base(self) -> np.ndarray | None:
-        """The last sweep thinned as KISS-ICP's map takes it, in its base frame (made only when the maps ask)."""
-        if not len(self._deskewed):
-            return None
-        return transform(self._T_base_scan, voxel_down_sample(self._deskewed, self._kiss_config.mapping.voxel_size * 0.5))
+        """The last sweep thinned as KISS-ICP's map takes it, in its base frame (made once a frame, when asked)."""
+        if self._thinned is None and len(self._deskewed):
+            self._thinned = transform(self._T_base_scan,
+                                      voxel_down_sample(self._deskewed, self._kiss_config.mapping.voxel_size * 0.5))
+        return self._thinned
 
     def deskewed_points_base(self) -> np.ndarray:
         return transform(self._T_base_scan, self._deskewed)
@@ -67,6 +69,7 @@ class LeanKissOdometry:
         times = cloud.times if deskew else np.zeros(len(cloud))
         predicted = odometry.last_pose @ odometry.last_delta
         self._deskewed, _ = odometry.register_frame(cloud.points_xyz, times)
+        self._thinned = None
         self._deviations.append(invert_pose(predicted) @ odometry.last_pose)
         T_bs = self._T_base_sensor
         assert T_bs is not None

@@ -142,14 +142,14 @@ def _inspect_text_log(path: Path, config: SourceConfig) -> LogInfo | None:
         kinds = [("FLASER", "laser scans", len(stamps), Role.SCAN), ("ODOM", "wheel odometry", odometry, Role.ODOMETRY)]
         profile = "CARMEN log"
     elif is_landmark_log(path):
-        landmark_log = LandmarkLogSource(path, config.landmark_noise)
-        frames = list(landmark_log)
-        stamps = [f.stamp_ns for f in frames]
-        sightings = [o for f in frames for o in f.observations]
-        ids = len({o.landmark_id for o in sightings})
-        kinds = [("ODOMETRY", "planar controls with covariance", len(frames) - 1, Role.ODOMETRY),
-                 ("LANDMARK", f"point sightings of {ids} landmark ids (noise read as {config.landmark_noise})",
-                  len(sightings), Role.LANDMARKS)]
+        stamps, sightings, ids = [], 0, set[int | None]()
+        for record in LandmarkLogSource(path, config.landmark_noise):  # streamed: a simulated world can be large
+            stamps.append(record.stamp_ns)
+            sightings += len(record.observations)
+            ids.update(o.landmark_id for o in record.observations)
+        kinds = [("ODOMETRY", "planar controls with covariance", len(stamps) - 1, Role.ODOMETRY),
+                 ("LANDMARK", f"point sightings of {len(ids)} landmark ids (noise read as {config.landmark_noise})",
+                  sightings, Role.LANDMARKS)]
         profile = "landmark log (GTSAM load2D format; frame k stamped k s)"
     else:
         return None
