@@ -169,10 +169,11 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
                       xy(truth), means, covs, occupancy=occupancy)]
     if truth is not None:
         truth_at = dict(record.truth)
-        keep = [i for i, s in enumerate(record.stamps) if int(s) in truth_at]
+        stamps = record.stamps  # made from the steps at each use: once here, not once per frame
+        keep = [i for i, s in enumerate(stamps) if int(s) in truth_at]
         if keep:
-            T_truth = origin @ np.stack([truth_at[int(record.stamps[i])] for i in keep])
-            times = (record.stamps[keep] - record.stamps[keep[0]]) / 1e9
+            T_truth = origin @ np.stack([truth_at[int(stamps[i])] for i in keep])
+            times = (stamps[keep] - stamps[keep[0]]) / 1e9
             curves = {"estimate": np.linalg.norm(estimate.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)}
             if has_estimator:
                 curves["odometry only"] = np.linalg.norm(odometry.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)
