@@ -117,6 +117,36 @@ class AdaptiveNoiseConfig(BaseModel):
                            "chi-square 2): a wrong pairing may not drive the control scale")
 
 
+class SubmapConfig(BaseModel):
+    """EKF-SLAM in local maps of bounded size joined into one (``backend.submaps.*``, backends.submaps)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(False, description="Run the EKF in submaps: its cost per update then depends on the submap's "
+                          "size, not on the whole map's")
+    max_landmarks: int = Field(50, ge=2, description="A submap is closed, and a new one started where it ends, once it "
+                               "holds this many landmarks")
+    max_distance_m: float | None = Field(None, gt=0, description="... or once the path in it is this long (None: by "
+                                         "landmarks only)")
+    match_probability: float = Field(0.999, gt=0, lt=1, description="Ids hidden: a submap's landmark is the previous "
+                                     "submap's inside this chi-square quantile of their exact joint covariance")
+    loop_min_matches: int = Field(4, ge=2, description="Ids hidden: landmarks that one rigid motion must bring onto older "
+                                  "parts of the map before a loop is closed")
+    loop_joint_probability: float = Field(0.95, gt=0, lt=1, description="Ids hidden: the chi-square quantile a loop's "
+                                          "pairs must stay inside together (joint compatibility under the frame's drift; "
+                                          "the best of many hypotheses fits better than chance, so tighter than a pair's)")
+    loop_search_m: tuple[float, float] = Field(
+        (5.0, 50.0), description="Ids hidden: the radius searched around each landmark for older ones, at least and at "
+        "most (between, three sigmas of the frame's drift since the map was last joined)")
+    join_every: int = Field(20, ge=1, description="After a loop, the joined graph is solved once this many submaps have "
+                            "closed since it was last solved (and always at the end): a loop only moves the submap's frame "
+                            "onto the old map until then, so the cost of a join is spread over many submaps")
+    marginal_covariance_limit: int = Field(
+        2000, ge=0, description="Up to this many landmarks their covariances are the joined graph's marginals; beyond, each "
+        "one's covariance in its submap plus its submap frame's marginal")
+    seed: int = Field(0, description="Seed of the loop search's random hypotheses")
+
+
 class EkfConfig(BaseModel):
     """EKF-SLAM and EKF localization (``--backend ekf``, ``--set backend.KEY=VALUE``)."""
 
@@ -141,6 +171,8 @@ class EkfConfig(BaseModel):
         "consistent")
     adaptive: AdaptiveNoiseConfig = Field(default_factory=AdaptiveNoiseConfig, description="Noise scales estimated "
         "online from the innovations (backends.noise_adaptation)")
+    submaps: SubmapConfig = Field(default_factory=SubmapConfig, description="Local maps of bounded size joined into one "
+                                  "(backends.submaps)")
     association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
     known_gate_probability: float | None = Field(
         None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "

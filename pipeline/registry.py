@@ -42,7 +42,13 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     if backend.map is not None:
         from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 
+        if backend.submaps.enabled:
+            raise BadConfigError("backend.map localizes on a given map; backend.submaps.enabled=true builds one: choose one")
         return EkfLocalizationBackend(backend, read_landmark_map(Path(backend.map)), known)
+    if backend.submaps.enabled:
+        from backends.submaps import SubmapEkfBackend
+
+        return SubmapEkfBackend(backend, known_correspondence=known)
     from backends.ekf_backend import EkfSlamBackend
 
     return EkfSlamBackend(backend, known_correspondence=known)

@@ -1,0 +1,126 @@
+"""EKF-SLAM in submaps: the joining factor's Jacobians, the loop test, and the joined map against
+the full EKF and the truth on a simulated landmark world."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backends.config import EkfConfig, SubmapConfig
+from backends.ekf_backend import EkfSlamBackend
+from backends.submap_join import ClosedSubmap, submap_error
+from backends.submap_matching import match_older
+from backends.submaps import SubmapEkfBackend
+from pipeline.errors import BadConfigError
+from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
+from pipeline.sources.landmark_log import LandmarkLogSource
+from pipeline.types import EstimatorInput
+from tests.backends.landmark_sim import feed, scored
+from tests.conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory) -> list:
+    """100 landmarks, the serpentine forth and back (761 frames): lanes overlap, so loops close."""
+    log = tmp_path_factory.mktemp("submaps") / "world.txt"
+    simulate_landmark_world(LandmarkWorldConfig(landmarks=100, seed=0), log)
+    return list(LandmarkLogSource(log))
+
+
+def _submaps(association: str, max_landmarks: int = 30) -> SubmapEkfBackend:
+    config = EkfConfig(association=association, submaps=SubmapConfig(enabled=True, max_landmarks=max_landmarks))
+    return SubmapEkfBackend(config, association == "known")
+
+
+def _path_rmse(world: list, estimate) -> float:
+    return float(np.sqrt(np.mean([np.sum((r.pose[:2] - f.ground_truth[:2]) ** 2)
+                                  for f, r in zip(world, estimate.trajectory)])))
+
+
+def test_the_joining_factor_jacobians_are_its_derivatives() -> None:
+    rng = np.random.default_rng(3)
+    M = 3
+    submap = ClosedSubmap(0, rng.normal(size=3 + 2 * M), np.eye(3 + 2 * M))
+    base, end, points = rng.normal(size=3), rng.normal(size=3), rng.normal(size=(M, 2)) * 5
+    jacobians: list = [None] * (2 + M)
+    error = submap_error(base, end, points, submap, jacobians)
+
+    def moved_pose(pose: np.ndarray, delta: np.ndarray) -> np.ndarray:  # GTSAM's Pose2 retraction, to first order
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        return pose + np.array([c * delta[0] - s * delta[1], s * delta[0] + c * delta[1], delta[2]])
+
+    h = 1e-6
+    for column in range(3):
+        delta = np.zeros(3)
+        delta[column] = h
+        numeric = (submap_error(moved_pose(base, delta), end, points, submap) - error) / h
+        np.testing.assert_allclose(jacobians[0][:, column], numeric, atol=1e-4)
+        numeric = (submap_error(base, moved_pose(end, delta), points, submap) - error) / h
+        np.testing.assert_allclose(jacobians[1][:, column], numeric, atol=1e-4)
+    for i in range(M):
+        for column in range(2):
+            moved = points.copy()
+            moved[i, column] += h
+            numeric = (submap_error(base, end, moved, submap) - error) / h
+            np.testing.assert_allclose(jacobians[2 + i][:, column], numeric, atol=1e-4)
+
+
+def test_a_loop_needs_a_constellation_one_motion_explains() -> None:
+    rng = np.random.default_rng(0)
+    old = rng.uniform(0, 60, (40, 2))
+    old_covariances = np.repeat(np.eye(2)[None] * 0.01, 40, axis=0)
+    angle, shift = 0.03, np.array([1.2, -0.8])  # the new frame's drift
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    seen = old[:6] @ R.T + shift + rng.normal(0, 0.05, (6, 2))
+    joint = np.eye(12) * 0.01
+    drift = (np.array([30.0, 30.0, 0.0]), np.diag([1.0, 1.0, 0.001]))
+    arguments = dict(radius=np.full(6, 5.0), landmarks=old, landmark_covariances=old_covariances,
+                     candidates=np.arange(40), drift=drift, gates=(13.8, 16.3, 0.95), min_matches=4)
+    pairs = match_older(seen, joint, rng=np.random.default_rng(1), **arguments)
+    assert sorted(pairs) == [(i, i) for i in range(6)]
+    scattered = rng.uniform(0, 60, (6, 2))  # six points from elsewhere: no motion brings four onto the old map
+    assert match_older(scattered, joint, rng=np.random.default_rng(1), **arguments) == []
+
+
+def test_known_ids_submaps_stay_small_and_the_joined_map_holds_to_the_truth(world: list) -> None:
+    backend = _submaps("known")
+    estimate = feed(backend, world)
+    assert estimate.metrics["submaps"] >= 4 and estimate.metrics["loop_closures"] >= 1
+    assert max(len(s.landmarks) for s in backend.submaps) <= 30 + 10  # closed at 30, plus one frame's new ones
+    assert estimate.metrics["landmarks"] == 100
+    full = feed(EkfSlamBackend(EkfConfig(association="known"), True), world)
+    error, full_error = _path_rmse(world, estimate), _path_rmse(world, full)
+    assert error <= 1.5 * full_error, (error, full_error)  # measured 0.21 m against 0.25
+    accuracy = scored(world, estimate)
+    assert accuracy["consistency"]["nees_in_95_band"] >= 0.8, accuracy["consistency"]  # measured 0.905
+
+
+def test_hidden_ids_are_found_within_and_across_submaps(world: list) -> None:
+    estimate = feed(_submaps("unknown"), world, hide=True)
+    association = scored(world, estimate)["association"]
+    assert association["precision"] >= 0.97 and association["recall"] >= 0.95, association  # measured 0.986, 0.975
+    assert abs(estimate.metrics["landmarks"] - 100) <= 15, estimate.metrics["landmarks"]  # measured 110
+    full = feed(EkfSlamBackend(EkfConfig(association="unknown"), False), world, hide=True)
+    assert _path_rmse(world, estimate) <= 1.5 * _path_rmse(world, full)  # measured 0.22 m against 0.23
+
+
+def test_it_pickles_mid_run_for_checkpoints(world: list) -> None:
+    backend = _submaps("known")
+    for frame in world[:300]:
+        backend.step(EstimatorInput(frame.index, frame.stamp_ns, frame.control, frame.observations, scanned=frame.scanned))
+    copy = pickle.loads(pickle.dumps(backend))
+    assert len(copy.submaps) == len(backend.submaps) >= 1
+
+
+def test_combinations_it_cannot_run_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(BadConfigError, match="bearing_only"):
+        SubmapEkfBackend(EkfConfig(association="known", bearing_only=True, submaps=SubmapConfig(enabled=True)), True)
+    log = tmp_path / "world.txt"
+    assert run_cli("simulate", "--landmarks", "30", "--seed", "2", "--set", "steps=150", "--out", str(log)).returncode == 0
+    done = run_cli("run", str(log), "--backend", "ekf", "--set", "backend.submaps.enabled=true",
+                   "--set", "backend.submaps.max_landmarks=10", "--out", str(tmp_path / "runs"))
+    assert done.returncode == 0, done.stderr
+    assert (next((tmp_path / "runs").glob("world-*")) / "landmarks.csv").exists()
