@@ -35,7 +35,10 @@ RUNS = {"graph": ["--backend", "graph"], "ekf": ["--backend", "ekf"],
         "fastslam": ["--backend", "fastslam"],
         "fastslam, hidden ids": ["--backend", "fastslam", "--set", "backend.association=unknown"],
         "seif": ["--backend", "seif"],
-        "seif, hidden ids": ["--backend", "seif", "--set", "backend.association=unknown"]}  # run from ROOT
+        "seif, hidden ids": ["--backend", "seif", "--set", "backend.association=unknown"],
+        "ekf in submaps": ["--backend", "ekf", "--set", "backend.submaps.enabled=true"],
+        "ekf in submaps, hidden ids": ["--backend", "ekf", "--set", "backend.submaps.enabled=true",
+                                       "--set", "backend.association=unknown"]}  # run from ROOT
 
 
 def main() -> None:

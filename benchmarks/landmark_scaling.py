@@ -4,7 +4,7 @@ For each size N a world of N landmarks is written by ``slamkit simulate --landma
 the serpentine driven forth and back), then ``slamkit run`` runs each backend on it in a subprocess. Printed per
 run: wall time per frame, path RMSE, NEES in its 95% band; and per size each backend's time as a ratio to the EKF's
 in the same command. The EKF's update is quadratic in the landmarks it holds: beyond ``--ekf-max`` it is left out.
-Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000]``.
+Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000] [--backends ...] [--plot]``.
 """
 
 from __future__ import annotations
@@ -18,10 +18,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.results import recorded  # noqa: E402
+from benchmarks.results import RESULTS, recorded  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-BACKENDS = ("ekf", "graph", "fastslam", "seif")
+# name -> the run's estimator options; submaps are the EKF's, in local maps of 50 landmarks
+BACKENDS = {"ekf": ("--backend", "ekf"), "graph": ("--backend", "graph"), "fastslam": ("--backend", "fastslam"),
+            "seif": ("--backend", "seif"), "submaps": ("--backend", "ekf", "--set", "backend.submaps.enabled=true")}
+PLOT = RESULTS / "landmark-scaling.png"
 
 
 def cli(*args: str) -> None:
@@ -34,21 +37,25 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--ekf-max", type=int, default=1000, help="Largest world the EKF is run on")
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
+    parser.add_argument("--plot", action="store_true", help=f"Draw time per frame against N, log-log, to {PLOT.name}")
     args = parser.parse_args()
+    per_frame: dict[str, list[tuple[int, float]]] = {}
     work = Path(tempfile.mkdtemp(prefix="slamkit-scaling-"))
     for size in args.sizes:
         world = work / f"world{size}.txt"
         cli("simulate", "--landmarks", str(size), "--out", str(world))
         seconds = {}
-        for backend in BACKENDS:
+        for backend in args.backends:
             if backend == "ekf" and size > args.ekf_max:
                 print(f"N = {size}: ekf left out (beyond --ekf-max {args.ekf_max})")
                 continue
             out = work / f"runs{size}-{backend}"
-            cli("run", str(world), "--backend", backend, "--out", str(out))
+            cli("run", str(world), *BACKENDS[backend], "--out", str(out))
             metrics = json.loads(((out / "latest").resolve() / "metrics.json").read_text())
             accuracy = metrics["accuracy"]
             seconds[backend] = metrics["runtime_s"]
+            per_frame.setdefault(backend, []).append((size, metrics["runtime_s"] / metrics["frames"]))
             print(f"N = {size}, {backend}: {metrics['frames']} frames in {metrics['runtime_s']:.1f} s "
                   f"({1e3 * metrics['runtime_s'] / metrics['frames']:.2f} ms a frame), "
                   f"{metrics['estimator']['landmarks']} landmarks, path RMSE {accuracy['estimate']['rmse_m']:.3f} m "
@@ -57,8 +64,30 @@ def main() -> None:
         if "ekf" in seconds:
             print(f"N = {size}: time as a ratio to the EKF's: "
                   + ", ".join(f"{b} {seconds[b] / seconds['ekf']:.2f}" for b in seconds if b != "ekf"))
-    print("commands: slamkit simulate --landmarks N --out world.txt; slamkit run world.txt --backend "
-          + "|".join(BACKENDS))
+    print("commands: slamkit simulate --landmarks N --out world.txt; slamkit run world.txt "
+          + " | ".join(" ".join(options) for options in BACKENDS.values()))
+    if args.plot:
+        plot(per_frame)
+
+
+def plot(per_frame: dict[str, list[tuple[int, float]]]) -> None:
+    """Time per frame against the world's landmarks, one line per backend, both axes logarithmic."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(6, 4))
+    for backend, points in per_frame.items():
+        sizes, seconds = zip(*points)
+        axes.loglog(sizes, [1e3 * s for s in seconds], marker="o", label=backend)
+    axes.set_xlabel("landmarks in the world (N)")
+    axes.set_ylabel("wall time per frame [ms]")
+    axes.grid(True, which="both", alpha=0.3)
+    axes.legend()
+    figure.tight_layout()
+    figure.savefig(PLOT, dpi=120)
+    print(f"plot: {PLOT.relative_to(ROOT)}")
 
 
 if __name__ == "__main__":
