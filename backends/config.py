@@ -144,6 +144,8 @@ class SubmapConfig(BaseModel):
     marginal_covariance_limit: int = Field(
         2000, ge=0, description="Up to this many landmarks their covariances are the joined graph's marginals; beyond, each "
         "one's covariance in its submap plus its submap frame's marginal")
+    recover_paths: bool = Field(True, description="Once joined, each submap's path is solved again against the joined "
+                                "map (its steps and sightings, the landmarks held fixed); False: the local filters' path")
     seed: int = Field(0, description="Seed of the loop search's random hypotheses")
 
 

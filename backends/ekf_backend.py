@@ -116,6 +116,14 @@ class EkfSlamBackend:
         if self.config.odometry_bias:  # the step as the estimated heading bias says it was
             u, J_bias = odometry_bias.corrected_step(u, self.filter.calibration)
             walk = odometry_bias.random_walk(u, self.config.odometry_bias_walk)
+        Q = self.control_covariance(u, control)
+        pose = self.filter.pose
+        G, V = compose_jacobians(pose, u)
+        self.filter.predict(compose_motion(pose, u), G, V, Q, None if J_bias is None else V @ J_bias, walk)
+
+    def control_covariance(self, u: np.ndarray, control: OdometryStep) -> np.ndarray:
+        """The covariance the filter gives the step ``u`` (x, y, theta) of ``control``: the control's
+        own, scaled, with the noise scales and the odometry motion model's noise where they apply."""
         Q = planar_covariance(control.covariance) * self.config.control_covariance_scale
         if self.noise is not None:
             Q = self.noise.control_covariance(Q)
@@ -123,9 +131,7 @@ class EkfSlamBackend:
             delta = odometry_control(np.zeros(3), u)
             _, V_delta = odometry_jacobians(np.zeros(3), delta)
             Q = Q + V_delta @ np.diag(self._odometry_noise.variances(*delta)) @ V_delta.T
-        pose = self.filter.pose
-        G, V = compose_jacobians(pose, u)
-        self.filter.predict(compose_motion(pose, u), G, V, Q, None if J_bias is None else V @ J_bias, walk)
+        return Q
 
     def _associate(self, observations: tuple[LandmarkObservation, ...]) -> list[int]:
         if self.known:

@@ -26,10 +26,11 @@ from backends.config import EkfConfig
 from backends.ekf_backend import EkfSlamBackend, LandmarkRecord
 from backends.submap_join import B, L, ClosedSubmap, JoinedMap, join
 from backends.submap_matching import match_older, match_previous, rigid_motion
+from backends.submap_paths import recover_path
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_from_pose, wrap_angle
 from pipeline.motion_models import compose_jacobians, compose_motion
-from pipeline.types import Estimate, EstimatorInput, PoseRecord
+from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
 
 _SIGMAS = 3.0  # the loop search's radius in standard deviations of the frame's drift
 
@@ -61,7 +62,8 @@ class SubmapEkfBackend:
         self.points: list[np.ndarray] = []  # each global landmark's position estimate, by id
         self.landmarks: list[GlobalLandmark] = []
         self.by_log_id: dict[int, int] = {}
-        self.frames: list[tuple[int, int, np.ndarray, np.ndarray]] = []  # (submap, stamp, local pose, local covariance)
+        # per frame: its submap, index, stamp, local pose and covariance, and the step (x, y, theta) with its covariance
+        self.frames: list[tuple[int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self.decisions: list[tuple[int, int, int | None]] = []
         self.associations: list = []
         self.nis: list[float] = []
@@ -77,11 +79,13 @@ class SubmapEkfBackend:
 
     def step(self, frame: EstimatorInput) -> None:
         """One frame in the open submap; closes it when it is full."""
+        u = planar_from_pose(frame.control.T_delta)
+        Q = self.current.control_covariance(u, frame.control)
         self.current.step(frame)
         record = self.current.trajectory[-1]
-        self.frames.append((len(self.submaps), record.stamp_ns, record.pose, record.covariance))
+        self.frames.append((len(self.submaps), frame.index, record.stamp_ns, record.pose, record.covariance, u, Q))
         self._frames_in_current += 1
-        self._path_in_current += float(np.linalg.norm(planar_from_pose(frame.control.T_delta)[:2]))
+        self._path_in_current += float(np.linalg.norm(u[:2]))
         limit = self.settings.max_distance_m
         if self.current.filter.n_landmarks >= self.settings.max_landmarks or (limit and self._path_in_current >= limit):
             self._close()
@@ -208,13 +212,33 @@ class SubmapEkfBackend:
             point_covariances = [entry.covariance + base_covariances[entry.last_submap][:2, :2] for entry in self.landmarks]
         return bases, points, base_covariances, point_covariances
 
+    def _paths(self, bases: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Every frame's world pose, each submap's path solved again against the joined map."""
+        sightings: dict[int, list[tuple[int, LandmarkObservation]]] = {}
+        for index, g, obs in self.associations:
+            sightings.setdefault(index, []).append((g, obs))
+        poses = np.empty((len(self.frames), 3))
+        start = 0
+        while start < len(self.frames):
+            k = self.frames[start][0]
+            end = start
+            while end < len(self.frames) and self.frames[end][0] == k:
+                end += 1
+            frames = self.frames[start:end]
+            poses[start:end] = recover_path(bases[k], [(u, Q) for *_, u, Q in frames],
+                                            [sightings.get(index, []) for _, index, *_ in frames], points,
+                                            np.array([compose_motion(bases[k], pose) for _, _, _, pose, *_ in frames]))
+            start = end
+        return poses
+
     def result(self) -> Estimate:
         """The joined path and map, every observation's fate by global landmark id."""
         bases, points, base_covariances, point_covariances = self._finish()
+        poses = self._paths(bases, points) if self.settings.recover_paths else None
         trajectory = []
-        for k, stamp, pose, covariance in self.frames:
+        for n, (k, _, stamp, pose, covariance, _, _) in enumerate(self.frames):
             G, V = compose_jacobians(bases[k], pose)
-            trajectory.append(PoseRecord(stamp, compose_motion(bases[k], pose),
+            trajectory.append(PoseRecord(stamp, compose_motion(bases[k], pose) if poses is None else poses[n],
                                          G @ base_covariances[k] @ G.T + V @ covariance @ V.T))
         confirmed = self.config.min_sightings
         table = [{"id": g, "log_id": entry.log_id, "x": float(point[0]), "y": float(point[1]),
@@ -222,7 +246,7 @@ class SubmapEkfBackend:
                   "sightings": entry.sightings, "existence": float(expit(entry.existence)),
                   "confirmed": self.known or entry.sightings >= confirmed, "signature": entry.signature}
                  for g, (entry, point, cov) in enumerate(zip(self.landmarks, points, point_covariances))]
-        metrics = {"mode": "ekf_submaps", "landmarks": len(table),
+        metrics = {"mode": "ekf_submaps", "paths_recovered": self.settings.recover_paths, "landmarks": len(table),
                    "confirmed_landmarks": sum(bool(r["confirmed"]) for r in table),
                    "submaps": len(self.submaps), "loop_closures": self.loops, "joins": self.joins,
                    "association": "known" if self.known else "maximum_likelihood",

@@ -2,8 +2,9 @@
 
 For each size N a world of N landmarks is written by ``slamkit simulate --landmarks N`` (one landmark per 64 m^2,
 the serpentine driven forth and back), then ``slamkit run`` runs each backend on it in a subprocess. Printed per
-run: wall time per frame, path RMSE, NEES in its 95% band; and per size each backend's time as a ratio to the EKF's
-in the same command. The EKF's update is quadratic in the landmarks it holds: beyond ``--ekf-max`` it is left out.
+run: wall time per frame, path RMSE (in the start frame, and SE(3)-aligned by evo), NEES in its 95% band; and per
+size each backend's time as a ratio to the EKF's in the same command. The EKF's update is quadratic in the landmarks
+it holds: beyond ``--ekf-max`` it is left out.
 Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000] [--backends ...] [--plot]``.
 """
 
@@ -60,6 +61,7 @@ def main() -> None:
                   f"({1e3 * metrics['runtime_s'] / metrics['frames']:.2f} ms a frame), "
                   f"{metrics['estimator']['landmarks']} landmarks, path RMSE {accuracy['estimate']['rmse_m']:.3f} m "
                   f"(odometry {accuracy['estimate']['odometry_rmse_m']:.2f} m), "
+                  f"ATE SE(3)-aligned {accuracy['ape']['rmse_m']:.3f} m, "
                   f"NEES in band {accuracy['consistency']['nees_in_95_band']:.1%}")
         if "ekf" in seconds:
             print(f"N = {size}: time as a ratio to the EKF's: "

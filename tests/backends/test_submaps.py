@@ -30,8 +30,9 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> list:
     return list(LandmarkLogSource(log))
 
 
-def _submaps(association: str, max_landmarks: int = 30) -> SubmapEkfBackend:
-    config = EkfConfig(association=association, submaps=SubmapConfig(enabled=True, max_landmarks=max_landmarks))
+def _submaps(association: str, recover_paths: bool = True) -> SubmapEkfBackend:
+    config = EkfConfig(association=association,
+                       submaps=SubmapConfig(enabled=True, max_landmarks=30, recover_paths=recover_paths))
     return SubmapEkfBackend(config, association == "known")
 
 
@@ -93,7 +94,9 @@ def test_known_ids_submaps_stay_small_and_the_joined_map_holds_to_the_truth(worl
     assert estimate.metrics["landmarks"] == 100
     full = feed(EkfSlamBackend(EkfConfig(association="known"), True), world)
     error, full_error = _path_rmse(world, estimate), _path_rmse(world, full)
-    assert error <= 1.5 * full_error, (error, full_error)  # measured 0.21 m against 0.25
+    assert error <= 1.5 * full_error, (error, full_error)  # measured 0.17 m against 0.25
+    filtered = _path_rmse(world, feed(_submaps("known", recover_paths=False), world))
+    assert error < 0.9 * filtered, (error, filtered)  # the path solved again against the joined map: 0.17 m, 0.21 filtered
     accuracy = scored(world, estimate)
     assert accuracy["consistency"]["nees_in_95_band"] >= 0.8, accuracy["consistency"]  # measured 0.905
 
@@ -104,7 +107,7 @@ def test_hidden_ids_are_found_within_and_across_submaps(world: list) -> None:
     assert association["precision"] >= 0.97 and association["recall"] >= 0.95, association  # measured 0.986, 0.975
     assert abs(estimate.metrics["landmarks"] - 100) <= 15, estimate.metrics["landmarks"]  # measured 110
     full = feed(EkfSlamBackend(EkfConfig(association="unknown"), False), world, hide=True)
-    assert _path_rmse(world, estimate) <= 1.5 * _path_rmse(world, full)  # measured 0.22 m against 0.23
+    assert _path_rmse(world, estimate) <= 1.5 * _path_rmse(world, full)  # measured 0.18 m against 0.23
 
 
 def test_it_pickles_mid_run_for_checkpoints(world: list) -> None:
