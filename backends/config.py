@@ -128,6 +128,10 @@ class SubmapConfig(BaseModel):
                                "holds this many landmarks")
     max_distance_m: float | None = Field(None, gt=0, description="... or once the path in it is this long (None: by "
                                          "landmarks only)")
+    max_heading_sigma_deg: float = Field(
+        1.0, gt=0, description="... or once the pose's heading sigma in it reaches this: a local map linearized at a pose "
+        "this uncertain is biased, and the join cannot undo a bias (the map-joining rule of Tardos et al. 2002)")
+    max_position_sigma_m: float = Field(0.5, gt=0, description="... or once the pose's position sigma in it reaches this")
     match_probability: float = Field(0.999, gt=0, lt=1, description="Ids hidden: a submap's landmark is the previous "
                                      "submap's inside this chi-square quantile of their exact joint covariance")
     loop_min_matches: int = Field(4, ge=2, description="Ids hidden: landmarks that one rigid motion must bring onto older "

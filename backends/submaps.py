@@ -86,9 +86,17 @@ class SubmapEkfBackend:
         self.frames.append((len(self.submaps), frame.index, record.stamp_ns, record.pose, record.covariance, u, Q))
         self._frames_in_current += 1
         self._path_in_current += float(np.linalg.norm(u[:2]))
-        limit = self.settings.max_distance_m
-        if self.current.filter.n_landmarks >= self.settings.max_landmarks or (limit and self._path_in_current >= limit):
+        if self._full():
             self._close()
+
+    def _full(self) -> bool:
+        """Whether the open submap is closed now: at its landmark count, its path's length, or once the
+        pose is so uncertain in it that linearizing there would bias its map."""
+        settings, P = self.settings, self.current.filter.pose_covariance
+        return bool(self.current.filter.n_landmarks >= settings.max_landmarks
+                    or (settings.max_distance_m and self._path_in_current >= settings.max_distance_m)
+                    or np.sqrt(P[2, 2]) >= np.radians(settings.max_heading_sigma_deg)
+                    or np.sqrt(np.linalg.eigvalsh(P[:2, :2])[-1]) >= settings.max_position_sigma_m)
 
     def _close(self) -> None:
         """The open submap into the joined map's records; a new one starts at its end."""

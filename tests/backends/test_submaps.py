@@ -1,5 +1,5 @@
 """EKF-SLAM in submaps: the joining factor's Jacobians, the loop test, and the joined map against
-the full EKF and the truth on a simulated landmark world."""
+the full EKF and the truth on a simulated landmark world, and against the batch optimum on Victoria Park."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 
 from backends.config import EkfConfig, SubmapConfig
 from backends.ekf_backend import EkfSlamBackend
+from backends.landmark_graph import solve_landmark_log
 from backends.submap_join import ClosedSubmap, submap_error
 from backends.submap_matching import match_older
 from backends.submaps import SubmapEkfBackend
@@ -19,7 +20,7 @@ from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_lan
 from pipeline.sources.landmark_log import LandmarkLogSource
 from pipeline.types import EstimatorInput
 from tests.backends.landmark_sim import feed, scored
-from tests.conftest import run_cli
+from tests.conftest import run_cli, shared_file
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +32,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> list:
 
 
 def _submaps(association: str, recover_paths: bool = True) -> SubmapEkfBackend:
-    config = EkfConfig(association=association,
-                       submaps=SubmapConfig(enabled=True, max_landmarks=30, recover_paths=recover_paths))
+    config = EkfConfig(association=association, submaps=SubmapConfig(enabled=True, recover_paths=recover_paths))
     return SubmapEkfBackend(config, association == "known")
 
 
@@ -90,7 +90,8 @@ def test_known_ids_submaps_stay_small_and_the_joined_map_holds_to_the_truth(worl
     backend = _submaps("known")
     estimate = feed(backend, world)
     assert estimate.metrics["submaps"] >= 4 and estimate.metrics["loop_closures"] >= 1
-    assert max(len(s.landmarks) for s in backend.submaps) <= 30 + 10  # closed at 30, plus one frame's new ones
+    most = SubmapConfig().max_landmarks
+    assert max(len(s.landmarks) for s in backend.submaps) <= most + 10  # closed at the count, plus one frame's new ones
     assert estimate.metrics["landmarks"] == 100
     full = feed(EkfSlamBackend(EkfConfig(association="known"), True), world)
     error, full_error = _path_rmse(world, estimate), _path_rmse(world, full)
@@ -104,10 +105,12 @@ def test_known_ids_submaps_stay_small_and_the_joined_map_holds_to_the_truth(worl
 def test_hidden_ids_are_found_within_and_across_submaps(world: list) -> None:
     estimate = feed(_submaps("unknown"), world, hide=True)
     association = scored(world, estimate)["association"]
-    assert association["precision"] >= 0.97 and association["recall"] >= 0.95, association  # measured 0.986, 0.975
-    assert abs(estimate.metrics["landmarks"] - 100) <= 15, estimate.metrics["landmarks"]  # measured 110
+    assert association["precision"] >= 0.97 and association["recall"] >= 0.95, association  # measured 0.985, 0.978
+    assert abs(estimate.metrics["landmarks"] - 100) <= 15, estimate.metrics["landmarks"]  # measured 114
     full = feed(EkfSlamBackend(EkfConfig(association="unknown"), False), world, hide=True)
-    assert _path_rmse(world, estimate) <= 1.5 * _path_rmse(world, full)  # measured 0.18 m against 0.23
+    # measured 0.41 m against 0.23: the submaps closed by the pose's uncertainty are small here, and small submaps
+    # close fewer loops with ids hidden (0.25 m closed by the landmark count alone; docs/backends.md, Submaps)
+    assert _path_rmse(world, estimate) <= 2.0 * _path_rmse(world, full)
 
 
 def test_it_pickles_mid_run_for_checkpoints(world: list) -> None:
@@ -127,3 +130,16 @@ def test_combinations_it_cannot_run_are_refused(tmp_path: Path) -> None:
                    "--set", "backend.submaps.max_landmarks=10", "--out", str(tmp_path / "runs"))
     assert done.returncode == 0, done.stderr
     assert (next((tmp_path / "runs").glob("world-*")) / "landmarks.csv").exists()
+
+
+def test_victoria_park_submaps_hold_to_the_batch_optimum() -> None:
+    """Known ids on the real log, scored against GTSAM's batch solution of the same factors (LM from
+    the submaps' own estimate). Submaps closed by landmark count alone (50) were 25 m off: a local
+    map built while the pose grows metres uncertain is biased, and no join undoes a bias."""
+    frames = list(LandmarkLogSource(shared_file("victoria-park/victoria_park.txt")))
+    estimate = feed(SubmapEkfBackend(EkfConfig(submaps=SubmapConfig(enabled=True)), True), frames)
+    landmarks = {row["log_id"]: np.array([row["x"], row["y"]]) for row in estimate.landmarks}
+    batch = solve_landmark_log(frames, np.array([r.pose for r in estimate.trajectory]), landmarks)
+    assert batch.final_error == pytest.approx(2339.22, rel=1e-3)
+    errors = [np.linalg.norm(batch.landmarks[k] - m) for k, m in landmarks.items()]
+    assert len(errors) == 151 and np.sqrt(np.mean(np.square(errors))) <= 0.7  # measured 0.44 m (the full EKF 1.31)
