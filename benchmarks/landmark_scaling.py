@@ -4,8 +4,9 @@ For each size N a world of N landmarks is written by ``slamkit simulate --landma
 the serpentine driven forth and back), then ``slamkit run`` runs each backend on it in a subprocess. Printed per
 run: wall time per frame, path RMSE (in the start frame, and SE(3)-aligned by evo), NEES in its 95% band; and per
 size each backend's time as a ratio to the EKF's in the same command. The EKF's update is quadratic in the landmarks
-it holds: beyond ``--ekf-max`` it is left out.
-Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000] [--backends ...] [--plot]``.
+it holds: beyond ``--ekf-max`` it is left out (and the graph beyond ``--graph-max``, for time).
+Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000] [--graph-max N]
+[--backends ...] [--plot]``.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--ekf-max", type=int, default=1000, help="Largest world the EKF is run on")
+    parser.add_argument("--graph-max", type=int, default=None, help="Largest world the graph backend is run on")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
     parser.add_argument("--plot", action="store_true", help=f"Draw time per frame against N, log-log, to {PLOT.name}")
     args = parser.parse_args()
@@ -47,9 +49,10 @@ def main() -> None:
         world = work / f"world{size}.txt"
         cli("simulate", "--landmarks", str(size), "--out", str(world))
         seconds = {}
+        largest = {"ekf": args.ekf_max, "graph": args.graph_max}
         for backend in args.backends:
-            if backend == "ekf" and size > args.ekf_max:
-                print(f"N = {size}: ekf left out (beyond --ekf-max {args.ekf_max})")
+            if largest.get(backend) is not None and size > largest[backend]:
+                print(f"N = {size}: {backend} left out (beyond --{backend}-max {largest[backend]})")
                 continue
             out = work / f"runs{size}-{backend}"
             cli("run", str(world), *BACKENDS[backend], "--out", str(out))
