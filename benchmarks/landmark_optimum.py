@@ -41,7 +41,8 @@ RUNS = {"graph": ["--backend", "graph"], "ekf": ["--backend", "ekf"],
                                        "--set", "backend.association=unknown"]}  # run from ROOT
 
 
-def main() -> None:
+def main() -> dict[str, dict]:
+    """Run and score every command; print a line each and return the figures by run name."""
     if not VICTORIA.exists():
         raise SystemExit(f"{VICTORIA} is absent: this benchmark needs ../shared/data")
     source = LandmarkLogSource(VICTORIA)
@@ -68,9 +69,11 @@ def main() -> None:
     sigmas = landmark_factor.noiseModel().sigmas()
     print(f"load2D reads a LANDMARK line's covariance (0.4 0 0.4 on every line) as bearing sigma {sigmas[0]:.3f} rad, "
           f"range sigma {sigmas[1]:.3f} m, as slamkit does by default (source.landmark_noise=load2d)")
+    rows: dict[str, dict] = {}
     for name, folder in folders.items():
         metrics = json.loads((folder / "metrics.json").read_text())
         estimator, association = metrics["estimator"], metrics["accuracy"].get("association", {})
+        rows[name] = {"seconds": seconds[name], "landmarks": estimator["landmarks"]}
         line = f"- {name}: {seconds[name]:.1f} s (the command, start-up included), {estimator['landmarks']} landmarks"
         if "unknown" not in " ".join(RUNS[name]):
             values = run_folder_values(folder, source.pose_ids)
@@ -79,14 +82,17 @@ def main() -> None:
             if name == "graph":  # a filter's poses are not smoothed: a cost of them says nothing
                 line += (f"; cost under the file's model {graph.error(values):.2f} ({graph.error(values) / best - 1:+.2%}), "
                          f"under slamkit's reading of the file {estimator['final_cost']:.2f} (its optimum)")
-            line += f"; landmarks {np.sqrt(np.mean(np.square(errors))):.2f} m RMS from the optimum's"
+            rows[name]["distance_m"] = float(np.sqrt(np.mean(np.square(errors))))
+            line += f"; landmarks {rows[name]['distance_m']:.2f} m RMS from the optimum's"
         else:
+            rows[name].update(precision=association["precision"], recall=association["recall"])
             line += f"; precision {association['precision']:.3f}, recall {association['recall']:.3f}"
         scales = estimator.get("noise_scales")
         if scales:
             line += f"; estimated noise scales {scales}"
         print(line)
     print(f"runs: slamkit run {VICTORIA.name} " + " | ".join(" ".join(o) for o in RUNS.values()))
+    return rows
 
 
 if __name__ == "__main__":

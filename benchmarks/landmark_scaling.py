@@ -35,15 +35,17 @@ def cli(*args: str) -> None:
         raise SystemExit(f"slamkit {' '.join(args)} failed:\n{done.stderr}")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict[str, dict[int, dict]]:
+    """Run every backend on every size; print a line each and return the figures by backend and size."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--ekf-max", type=int, default=1000, help="Largest world the EKF is run on")
     parser.add_argument("--graph-max", type=int, default=None, help="Largest world the graph backend is run on")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS))
     parser.add_argument("--plot", action="store_true", help=f"Draw time per frame against N, log-log, to {PLOT.name}")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     per_frame: dict[str, list[tuple[int, float]]] = {}
+    figures: dict[str, dict[int, dict]] = {}
     work = Path(tempfile.mkdtemp(prefix="slamkit-scaling-"))
     for size in args.sizes:
         world = work / f"world{size}.txt"
@@ -60,6 +62,9 @@ def main() -> None:
             accuracy = metrics["accuracy"]
             seconds[backend] = metrics["runtime_s"]
             per_frame.setdefault(backend, []).append((size, metrics["runtime_s"] / metrics["frames"]))
+            figures.setdefault(backend, {})[size] = {"ms_per_frame": 1e3 * metrics["runtime_s"] / metrics["frames"],
+                                                     "ate_m": accuracy["ape"]["rmse_m"],
+                                                     "rmse_m": accuracy["estimate"]["rmse_m"]}
             print(f"N = {size}, {backend}: {metrics['frames']} frames in {metrics['runtime_s']:.1f} s "
                   f"({1e3 * metrics['runtime_s'] / metrics['frames']:.2f} ms a frame), "
                   f"{metrics['estimator']['landmarks']} landmarks, path RMSE {accuracy['estimate']['rmse_m']:.3f} m "
@@ -73,6 +78,7 @@ def main() -> None:
           + " | ".join(" ".join(options) for options in BACKENDS.values()))
     if args.plot:
         plot(per_frame)
+    return figures
 
 
 def plot(per_frame: dict[str, list[tuple[int, float]]]) -> None:
