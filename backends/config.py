@@ -132,6 +132,8 @@ class SubmapConfig(BaseModel):
         1.0, gt=0, description="... or once the pose's heading sigma in it reaches this: a local map linearized at a pose "
         "this uncertain is biased, and the join cannot undo a bias (the map-joining rule of Tardos et al. 2002)")
     max_position_sigma_m: float = Field(0.5, gt=0, description="... or once the pose's position sigma in it reaches this")
+    min_frames: int = Field(10, ge=1, description="A submap is closed by its pose's uncertainty only once it holds this "
+                            "many frames: where every step is that uncertain the joined graph would grow as the full one")
     match_probability: float = Field(0.999, gt=0, lt=1, description="Ids hidden: a submap's landmark is the previous "
                                      "submap's inside this chi-square quantile of their exact joint covariance")
     loop_min_matches: int = Field(4, ge=2, description="Ids hidden: landmarks that one rigid motion must bring onto older "

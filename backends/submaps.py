@@ -92,11 +92,13 @@ class SubmapEkfBackend:
     def _full(self) -> bool:
         """Whether the open submap is closed now: at its landmark count, its path's length, or once the
         pose is so uncertain in it that linearizing there would bias its map."""
-        settings, P = self.settings, self.current.filter.pose_covariance
-        return bool(self.current.filter.n_landmarks >= settings.max_landmarks
-                    or (settings.max_distance_m and self._path_in_current >= settings.max_distance_m)
-                    or np.sqrt(P[2, 2]) >= np.radians(settings.max_heading_sigma_deg)
-                    or np.sqrt(np.linalg.eigvalsh(P[:2, :2])[-1]) >= settings.max_position_sigma_m)
+        settings, P, held = self.settings, self.current.filter.pose_covariance, self.current.filter.n_landmarks
+        if held >= settings.max_landmarks or (settings.max_distance_m and self._path_in_current >= settings.max_distance_m):
+            return True
+        # Not before a few frames: a log whose every step is that uncertain would make a submap of each frame.
+        return self._frames_in_current >= settings.min_frames and bool(
+            np.sqrt(P[2, 2]) >= np.radians(settings.max_heading_sigma_deg)
+            or np.sqrt(np.linalg.eigvalsh(P[:2, :2])[-1]) >= settings.max_position_sigma_m)
 
     def _close(self) -> None:
         """The open submap into the joined map's records; a new one starts at its end."""

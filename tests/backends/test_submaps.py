@@ -4,6 +4,7 @@ the full EKF and the truth on a simulated landmark world, and against the batch 
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +144,14 @@ def test_victoria_park_submaps_hold_to_the_batch_optimum() -> None:
     assert batch.final_error == pytest.approx(2339.22, rel=1e-3)
     errors = [np.linalg.norm(batch.landmarks[k] - m) for k, m in landmarks.items()]
     assert len(errors) == 151 and np.sqrt(np.mean(np.square(errors))) <= 0.7  # measured 0.44 m (the full EKF 1.31)
+
+
+def test_steps_too_uncertain_for_the_rule_do_not_make_a_submap_of_every_frame(world: list) -> None:
+    """The uncertainty rule closes a submap only once it holds ten frames: a log whose every step turns
+    the heading by more than a degree's sigma does not make a submap (and a joined graph) of each frame."""
+    backend = _submaps("known")
+    for frame in world[:200]:
+        control = replace(frame.control, covariance=frame.control.covariance * 400.0)
+        backend.step(EstimatorInput(frame.index, frame.stamp_ns, control, frame.observations, scanned=frame.scanned))
+    assert np.sqrt(backend.current.control_covariance(np.zeros(3), control)[2, 2]) > np.radians(1.0)
+    assert len(backend.submaps) == 200 // SubmapConfig().min_frames
