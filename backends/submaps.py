@@ -3,14 +3,16 @@ size, joined into one map by a graph of submap frames.
 
 Each submap is a fresh ``EkfSlamBackend`` that starts where the last one ended, in its own frame,
 with zero covariance: every update costs what a map of ``max_landmarks`` costs, whatever the whole
-map holds. When it holds ``max_landmarks`` (or its path is ``max_distance_m`` long) it is closed:
-its confirmed landmarks are identified with the global map's (by the log's ids; with ids hidden,
-by ``backends.submap_matching``: against the previous submap by exact Mahalanobis gating, against
+map holds. When it holds ``max_landmarks``, its path is ``max_distance_m`` long, or the pose has
+grown too uncertain in it (a local map linearized there would be biased), it is closed: its
+confirmed landmarks are identified with the global map's (by the log's ids; with ids hidden, by
+``backends.submap_matching``: against the previous submap by exact Mahalanobis gating, against
 older ones by a rigid constellation) and it becomes one factor of the joined graph
 (``backends.submap_join``). A loop moves the submap's frame onto the old map by the rigid motion
 of its pairs (so the next search starts from a corrected frame); the graph is solved every
-``join_every`` submaps after a loop, and at the end. The path and map written are the joined
-graph's, each pose its submap frame's (x) the local pose, with the covariances of both.
+``join_every`` submaps after a loop, and at the end. The map written is the joined graph's; each
+submap's path is solved again against it (``backends.submap_paths``), each pose's covariance its
+submap frame's marginal composed with the local filter's.
 """
 
 from __future__ import annotations
