@@ -147,6 +147,9 @@ class SubmapConfig(BaseModel):
     join_every: int = Field(20, ge=1, description="After a loop, the joined graph is solved once this many submaps have "
                             "closed since it was last solved (and always at the end): a loop only moves the submap's frame "
                             "onto the old map until then, so the cost of a join is spread over many submaps")
+    join_growth: float = Field(0.5, ge=0, description="... and once the submaps closed since then are this share of "
+                               "those joined then: each join is a batch solve over every submap, so joins spaced "
+                               "geometrically cost a few times the last one in all (0: every join_every)")
     marginal_covariance_limit: int = Field(
         2000, ge=0, description="Up to this many landmarks their covariances are the joined graph's marginals; beyond, each "
         "one's covariance in its submap plus its submap frame's marginal")

@@ -9,10 +9,12 @@ confirmed landmarks are identified with the global map's (by the log's ids; with
 ``backends.submap_matching``: against the previous submap by exact Mahalanobis gating, against
 older ones by a rigid constellation) and it becomes one factor of the joined graph
 (``backends.submap_join``). A loop moves the submap's frame onto the old map by the rigid motion
-of its pairs (so the next search starts from a corrected frame); the graph is solved every
-``join_every`` submaps after a loop, and at the end. The map written is the joined graph's; each
-submap's path is solved again against it (``backends.submap_paths``), each pose's covariance its
-submap frame's marginal composed with the local filter's.
+of its pairs (so the next search starts from a corrected frame); the graph is solved after a loop
+once ``join_every`` submaps, and a ``join_growth`` share of those already joined, have closed since
+it was last solved (so the joins' total cost stays a few times the last one's), and at the end.
+The map written is the joined graph's; each submap's path is solved again against it
+(``backends.submap_paths``), each pose's covariance its submap frame's marginal composed with the
+local filter's.
 """
 
 from __future__ import annotations
@@ -120,7 +122,8 @@ class SubmapEkfBackend:
         G, V = compose_jacobians(base, submap.end)
         self.bases.append(compose_motion(base, submap.end))
         self.base_covariance = G @ self.base_covariance @ G.T + V @ submap.covariance[:3, :3] @ V.T
-        if self._loops_since_join and len(self.submaps) - self._joined_at >= self.settings.join_every:
+        since = len(self.submaps) - self._joined_at
+        if self._loops_since_join and since >= max(self.settings.join_every, self.settings.join_growth * self._joined_at):
             self._solve()
         self.current = EkfSlamBackend(self.config, self.known)
         self._frames_in_current, self._path_in_current = 0, 0.0
