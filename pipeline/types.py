@@ -184,7 +184,8 @@ class Image:
 
 @dataclass(frozen=True)
 class CameraInfo:
-    """Pinhole intrinsics: K (3x3), distortion D, projection P (3x4), image size."""
+    """Pinhole intrinsics: K (3x3), distortion D, projection P (3x4), image size, and R (3x3), the
+    rotation from the raw camera into the rectified one (identity for a lone or rectified camera)."""
 
     stamp_ns: int
     frame_id: str
@@ -194,12 +195,14 @@ class CameraInfo:
     D: np.ndarray
     distortion_model: str
     P: np.ndarray
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stamp_ns", _check_stamp("CameraInfo", self.stamp_ns))
         object.__setattr__(self, "K", _as_array("CameraInfo", "K", self.K, np.float64, (3, 3)))
         object.__setattr__(self, "D", _as_array("CameraInfo", "D", self.D, np.float64, (None,)))
         object.__setattr__(self, "P", _as_array("CameraInfo", "P", self.P, np.float64, (3, 4)))
+        object.__setattr__(self, "R", _as_array("CameraInfo", "R", self.R, np.float64, (3, 3)))
 
     @property
     def stereo_baseline_m(self) -> float:

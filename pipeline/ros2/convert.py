@@ -130,7 +130,14 @@ def to_camera_info(msg: Any, topic: str) -> CameraInfo:
         D=np.asarray(msg.d, dtype=np.float64),
         distortion_model=msg.distortion_model,
         P=np.asarray(msg.p, dtype=np.float64).reshape(3, 4),
+        R=_rectification(msg.r),
     )
+
+
+def _rectification(r: Any) -> np.ndarray:
+    """CameraInfo's R, or the identity where a driver left it all zeros (an unrectified mono camera)."""
+    R = np.asarray(r, dtype=np.float64).reshape(3, 3)
+    return np.eye(3) if not R.any() else R
 
 
 def to_imu(msg: Any, topic: str) -> ImuSample:

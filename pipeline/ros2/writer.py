@@ -142,7 +142,7 @@ class Ros2LogWriter:
             "distortion_model": info.distortion_model,
             "d": info.D.tolist(),
             "k": info.K.reshape(-1).tolist(),
-            "r": np.eye(3).reshape(-1).tolist(),
+            "r": info.R.reshape(-1).tolist(),
             "p": info.P.reshape(-1).tolist(),
             "binning_x": 0,
             "binning_y": 0,

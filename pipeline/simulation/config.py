@@ -83,6 +83,11 @@ class CameraConfig(_Section):
     max_depth_m: float = Field(20.0, gt=0, description="Depth beyond this is invalid (0)")
     depth_noise: float = Field(0.0015, ge=0, description="Depth noise standard deviation per squared metre (sigma = k z^2)")
     baseline_m: float = Field(0.5, gt=0, description="Stereo baseline (stereo only)")
+    distortion: tuple[float, float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 0.0, 0.0), description="The lens's plumb-bob distortion k1 k2 p1 p2 k3: the images are written "
+        "raw, with D in their CameraInfo (RGB-D: the depth image registered to the raw colour one)")
+    toe_in_deg: float = Field(0.0, ge=0, lt=20, description="Stereo only: each camera turned this far toward the other; "
+                              "the images are written unrectified, with the rectifying R and P in each CameraInfo")
     mount_xyz: Xyz = Field((0.3, 0.0, 1.5), description="Position on base_link")
 
 

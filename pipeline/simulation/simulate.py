@@ -277,6 +277,8 @@ def _static_transforms(config: SimulationConfig, t0_ns: int) -> list[TransformSt
     left = mount(config.stereo.mount_xyz, R_BASE_OPTICAL)
     right = left.copy()
     right[:3, 3] += R_BASE_OPTICAL[:, 0] * config.stereo.baseline_m  # along the left camera's x axis
+    left[:3, :3] = left[:3, :3] @ _raw_to_rectified(config.stereo, 0)
+    right[:3, :3] = right[:3, :3] @ _raw_to_rectified(config.stereo, 1)
     statics.append(TransformStamped(t0_ns, "base_link", config.stereo.frame, left, static=True))
     statics.append(TransformStamped(t0_ns, "base_link", _right_frame(config.stereo), right, static=True))
     return statics
@@ -286,10 +288,29 @@ def _right_frame(camera: CameraConfig) -> str:
     return camera.frame.replace("left", "right") if "left" in camera.frame else camera.frame + "_right"
 
 
+def _raw_to_rectified(camera: CameraConfig, index: int) -> np.ndarray:
+    """R of a stereo camera's CameraInfo (raw optical frame to rectified): the left camera (index 0)
+    turned toward +x by the toe-in, the right one toward -x."""
+    angle = np.radians(camera.toe_in_deg) * (1.0 if index == 0 else -1.0)
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _raw_pixel_rays(camera: CameraConfig, K: np.ndarray) -> np.ndarray:
+    """Unit ray of every pixel centre of a raw image through the lens's distortion, (H, W, 3) in
+    the raw optical frame: the images are cast as the lens sees them, not warped from ideal ones."""
+    u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    pixels = np.stack((u, v), axis=-1).reshape(-1, 1, 2)
+    normalized = cv2.undistortPoints(pixels, K, np.array(camera.distortion)).reshape(-1, 2)
+    rays = np.column_stack((normalized, np.ones(len(normalized)))).reshape(camera.height, camera.width, 3)
+    return rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+
+
 def _camera_events(log: _Log, camera: CameraConfig, stereo: bool, rng: np.random.Generator) -> Events:
     """RGB-D (colour, 16UC1 depth, camera info) or stereo (left and right mono, camera infos)."""
-    rays = pixel_rays(camera)
     K = camera_matrix(camera)
+    rays = _raw_pixel_rays(camera, K) if any(camera.distortion) else pixel_rays(camera)
+    D = np.array(camera.distortion)
     views = [(camera.frame, "")]
     if stereo:
         views = [(camera.frame, "/left"), (_right_frame(camera), "/right")]
@@ -299,7 +320,8 @@ def _camera_events(log: _Log, camera: CameraConfig, stereo: bool, rng: np.random
             for index, (frame, suffix) in enumerate(views):
                 colour, depth = render(log.scene, T_map_base @ log.T_base[frame], rays, camera.max_depth_m)
                 P = np.hstack((K, np.array([[-camera.fx * camera.baseline_m * index], [0.0], [0.0]])))
-                info = CameraInfo(log.ns(t), frame, camera.width, camera.height, K, np.zeros(5), "plumb_bob", P)
+                R = _raw_to_rectified(camera, index) if stereo else np.eye(3)
+                info = CameraInfo(log.ns(t), frame, camera.width, camera.height, K, D, "plumb_bob", P, R)
                 prefix = f"{camera.topic}{suffix}"
                 log.w.write_camera_info(f"{prefix}/camera_info", info)
                 if stereo:

@@ -41,6 +41,7 @@ from pipeline.types import (
     SensorKind,
     WheelOdometry,
 )
+from pipeline.vision.rectify import StereoRectifier
 
 log = logging.getLogger(__name__)
 
@@ -269,6 +270,7 @@ class McapSource:
         self.tf = TransformBuffer(cache_s=c.tf_cache_s, extrapolation_s=max(c.sync_window_s, 0.1))
         self._decoders: dict[int, Any] = {}
         self._decoder_factory = DecoderFactory()
+        self._rectify = StereoRectifier()
 
     def _stereo_right(self) -> str | None:
         """The right image of a stereo pair whose left image is the primary: configured, or the
@@ -441,7 +443,7 @@ class McapSource:
             stereo_right_info=state.right_info,
         )
         self.stats.frames += 1
-        return frame
+        return self._rectify(frame)
 
     def _with_intrinsics(self, info: CameraInfo) -> CameraInfo:
         """The primary camera's CameraInfo, with the configured intrinsics in place of the log's where given."""

@@ -59,11 +59,13 @@ def test_refine_pose_recovers_the_pose_and_its_information_is_gauss_newtons() ->
     assert np.allclose(refined.information, J.T @ J, rtol=1e-3, atol=1e-3 * np.abs(J.T @ J).max())
 
 
-def _simulated(folder: Path, sensor: str, duration_s: float, rate_hz: float) -> Path:
+def _simulated(folder: Path, sensor: str, duration_s: float, rate_hz: float, **camera_fields: object) -> Path:
     simulation = SimulationConfig(world="hallway", duration_s=duration_s, seed=0)
     simulation.lidar.enabled = False
     camera = getattr(simulation, sensor)
     camera.enabled, camera.rate_hz = True, rate_hz
+    for name, value in camera_fields.items():
+        setattr(camera, name, value)
     log = folder / f"{sensor}.mcap"
     simulate(simulation, log)
     return log
@@ -87,8 +89,12 @@ def test_a_simulated_rgbd_walk_is_tracked_within_one_percent_of_its_path(rgbd_lo
     assert (result.folder / "map.ply").is_file()  # the depth images make the point-cloud map
 
 
-def test_a_simulated_stereo_walk_is_tracked_within_one_percent_of_its_path(tmp_path: Path) -> None:
-    log = _simulated(tmp_path, "stereo", 4.0, 10.0)
+@pytest.mark.parametrize("rig", ["rectified", "raw"])
+def test_a_simulated_stereo_walk_is_tracked_within_one_percent_of_its_path(tmp_path: Path, rig: str) -> None:
+    """Raw: each lens distorts (k1 -0.28) and each camera is turned 2 degrees toward the other, as the
+    CameraInfos' D and R say; the source rectifies the pair (unrectified, this walk is 3.5 m off)."""
+    raw = {"distortion": (-0.28, 0.07, 0.001, -0.0015, 0.0), "toe_in_deg": 2.0} if rig == "raw" else {}
+    log = _simulated(tmp_path, "stereo", 4.0, 10.0, **raw)
     result = run(log, load_config(backend="none"), tmp_path / "runs")  # the left image leads, unasked
     accuracy = result.metrics["accuracy"]
     assert result.metrics["odometry"]["visual"]["lost_frames"] == 0
