@@ -12,20 +12,19 @@ it takes the largest set of pairings that are jointly compatible, not just one b
 from __future__ import annotations
 
 from collections.abc import Callable
-from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2
+
+from pipeline.chi_square import chi2_quantile
 
 NEW = -1  # the observation starts a new landmark
 DISCARD = -2  # ambiguous: neither a known landmark nor clearly a new one
 _JCBB_MAX_NODES = 20_000  # a frame with more branches than this keeps the best hypothesis found so far
 
 
-@lru_cache(maxsize=256)
 def chi2_threshold(probability: float, dof: int) -> float:
     """The chi-square quantile: D^2 below it with the given probability when the pairing is right."""
-    return float(chi2.ppf(probability, dof))
+    return chi2_quantile(probability, dof)
 
 
 def unpaired_decision(d2_row: np.ndarray, new_threshold: float) -> int:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.chi_square import chi2_quantile
 from pipeline.errors import BadDataError, SlamkitError
 from pipeline.geometry import invert_pose, planar_from_pose, planar_pose, wrap_angle
 from pipeline.types import Estimate, LandmarkFrame, LandmarkObservation, OdometryStep, PoseRecord, SensorFrame
@@ -450,12 +451,10 @@ def pose_nees(trajectory: list[PoseRecord], truth: list[tuple[int, np.ndarray]])
 
 def chi2_consistency(name: str, values: list[float], dof: int) -> dict:
     """Mean of a chi-square statistic and the share of values inside its two-sided 95% band."""
-    from scipy.stats import chi2  # scipy.stats costs a quarter second of start-up: loaded when a run is scored
-
     data = np.asarray([v for v in values if np.isfinite(v)])
     if data.size == 0:
         return {}
-    low, high = chi2.ppf(0.025, dof), chi2.ppf(0.975, dof)
+    low, high = chi2_quantile(0.025, dof), chi2_quantile(0.975, dof)
     return {f"{name}_mean": float(data.mean()), f"{name}_dof": dof,
             f"{name}_in_95_band": float(np.mean((data >= low) & (data <= high))), f"{name}_count": int(data.size)}
 

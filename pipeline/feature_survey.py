@@ -14,7 +14,7 @@ from features.scoring import Score
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError, BadLogError
 from pipeline.feature_stage import FeatureStage
-from pipeline.registry import ODOMETRY
+from pipeline.registry import ODOMETRY, odometry_class
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import TrueLandmarks, read_true_landmarks
 from pipeline.stages import Odometry
@@ -44,7 +44,7 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
     if score and truth is None:
         raise BadLogError(f"{log_path}: --score needs the true landmarks of a simulated log (attachment landmarks.json)")
     row = ODOMETRY.get(source.kind)
-    odometry: Odometry | None = None if row is None else row[0](row[2](config))
+    odometry: Odometry | None = None if row is None else odometry_class(row[0])(row[2](config))
     counts: dict[str, list[int]] = {name: [] for name in usable}
     scores = {name: Score() for name in usable}
     seconds = 0.0

@@ -2,37 +2,45 @@
 ``backend.kind``. Each row names its class (or builder) and config model; ``build_stages``
 checks the whole combination before a run folder exists.
 
-The backends are imported when chosen: gtsam and scipy.stats cost seconds of start-up.
+The backends, odometry classes and feature extractors are imported when chosen: gtsam costs a second
+of start-up, the camera's odometry and extractors (OpenCV, scipy.optimize) a sixth, which a LiDAR run
+need not pay.
 """
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import BaseModel
 
 from backends.config import EkfConfig, FastSlamConfig, GraphConfig, NoBackendConfig, SeifConfig
 from pipeline.config import SlamkitConfig
 from pipeline.errors import BadConfigError
-from pipeline.feature_stage import FeatureStage
 from pipeline.odometry.config import LaserMatcherConfig, OdometryConfig, VisualOdometryConfig
-from pipeline.odometry.controls import ControlIntegrator
-from pipeline.odometry.kiss import KissOdometry
-from pipeline.odometry.laser import LaserOdometry
-from pipeline.odometry.lean import LeanKissOdometry
-from pipeline.odometry.visual import VisualOdometry
 from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import SensorKind
 
-# sensor -> (odometry class, config model, the section of the run config it reads)
-ODOMETRY: dict[SensorKind, tuple[type, type[BaseModel] | None, Callable[[SlamkitConfig], object]]] = {
-    SensorKind.LIDAR: (KissOdometry, OdometryConfig, lambda c: c.odometry),
-    SensorKind.SCAN: (LaserOdometry, LaserMatcherConfig, lambda c: c.odometry.laser),
-    SensorKind.LANDMARKS: (ControlIntegrator, None, lambda c: None),
-    SensorKind.CAMERA: (VisualOdometry, VisualOdometryConfig, lambda c: c.odometry.visual),
+if TYPE_CHECKING:
+    from pipeline.feature_stage import FeatureStage
+
+# sensor -> (odometry class as "module:name", config model, the section of the run config it reads)
+ODOMETRY: dict[SensorKind, tuple[str, type[BaseModel] | None, Callable[[SlamkitConfig], object]]] = {
+    SensorKind.LIDAR: ("pipeline.odometry.kiss:KissOdometry", OdometryConfig, lambda c: c.odometry),
+    SensorKind.SCAN: ("pipeline.odometry.laser:LaserOdometry", LaserMatcherConfig, lambda c: c.odometry.laser),
+    SensorKind.LANDMARKS: ("pipeline.odometry.controls:ControlIntegrator", None, lambda c: None),
+    SensorKind.CAMERA: ("pipeline.odometry.visual:VisualOdometry", VisualOdometryConfig, lambda c: c.odometry.visual),
 }
+_LEAN_ODOMETRY = "pipeline.odometry.lean:LeanKissOdometry"
+
+
+def odometry_class(path: str) -> type:
+    """The odometry class a row of ODOMETRY names, imported now."""
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
@@ -135,15 +143,19 @@ def build_stages(config: SlamkitConfig, source: Source) -> Stages:
     row = BACKENDS[backend]
     if kind not in row.kinds:
         raise BadConfigError(f"--backend {backend}: {source.primary_topic} is a {kind.value} topic; {row.elsewhere}")
-    odometry_class, _, section = ODOMETRY[kind]
+    odometry_path, _, section = ODOMETRY[kind]
     if kind is SensorKind.LIDAR and config.odometry.profile == "lean":
         if row.build is not None:
             raise BadConfigError(f"odometry.profile=lean reports poses without the step covariance --backend {backend} "
                                  "weighs: use --backend none with it, or the robust profile (the default)")
-        odometry_class = LeanKissOdometry
-    odometry = odometry_class(section(config))
+        odometry_path = _LEAN_ODOMETRY
+    odometry = odometry_class(odometry_path)(section(config))
     estimator = None if row.build is None else row.build(config, kind)
     filters = EkfConfig | FastSlamConfig | SeifConfig
     observes = (kind in (SensorKind.LIDAR, SensorKind.SCAN) and isinstance(config.backend, filters)) or (
         kind is SensorKind.LIDAR and isinstance(config.backend, GraphConfig) and config.backend.loop.landmarks)
-    return Stages(source, odometry, FeatureStage(config.features) if observes else None, estimator)
+    if not observes:
+        return Stages(source, odometry, None, estimator)
+    from pipeline.feature_stage import FeatureStage
+
+    return Stages(source, odometry, FeatureStage(config.features), estimator)

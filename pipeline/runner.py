@@ -17,7 +17,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -26,7 +26,6 @@ from pipeline.config import SlamkitConfig, config_as_yaml, resolve
 from pipeline.checkpoint import CheckpointSchedule, TumAppender, load_checkpoint, remove_checkpoint, save_checkpoint
 from pipeline.errors import BadConfigError, SlamkitError
 from pipeline.evaluation import RunTruth, accuracy, folder_ape, hide_ids
-from pipeline.feature_stage import FeatureStage
 from pipeline.geometry import with_planar_state
 from pipeline.interrupts import InterruptGuard
 from pipeline.mapping.dense import KeyframeImages
@@ -41,6 +40,9 @@ from pipeline.sources.window import check_window, takes_everything, window
 from pipeline.stages import Estimator, Odometry, Source
 from pipeline.types import (Estimate, EstimatorInput, LandmarkFrame, LandmarkObservation, OdometryStep, SensorFrame,
                             SensorKind)
+
+if TYPE_CHECKING:
+    from pipeline.feature_stage import FeatureStage
 
 log = logging.getLogger(__name__)
 Progress = Callable[[Iterator, int | None], Iterator]

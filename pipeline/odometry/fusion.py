@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
+from pipeline.chi_square import chi2_quantile
 from pipeline.geometry import adjoint, invert_pose
 from pipeline.odometry.config import FusionConfig
 from pipeline.odometry.prediction import Guess
@@ -112,7 +112,7 @@ def fuse(config: FusionConfig, previous_pose: np.ndarray, previous_covariance: n
     delta = np.concatenate((offset[:3, 3], Rotation.from_matrix(offset[:3, :3]).as_rotvec()))
     nis = _mahalanobis(delta, I_r, I_p)
     dof = int(np.linalg.matrix_rank(prediction_information_base))
-    gate = float(chi2.ppf(config.gate_probability, max(dof, 1)))
+    gate = chi2_quantile(config.gate_probability, max(dof, 1))
     weight = 1.0 if nis <= gate else gate / nis
     posterior = weight * I_r + I_p
     fused_delta = np.linalg.solve(posterior, weight * I_r @ delta)
