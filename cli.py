@@ -364,7 +364,7 @@ def export_run(
         raise BadConfigError(f"{run_folder}: no such run folder")
     cfg = _config(config, overrides)
     record = load_record(run_folder)
-    if file_format in ("ply", "pcd", "occupancy") and (record.scans is None or not record.scans.scans):
+    if file_format in ("ply", "pcd", "occupancy") and (record.scans is None or not len(record.scans)):
         raise BadConfigError(f"{run_folder}: the run kept no scans (a landmark log, or mapping.enabled=false); "
                              f"there is no {file_format} map to export")
     target = out or run_folder

@@ -1,5 +1,5 @@
 """The run folder: one RunRecord of what a run computed, every output written from it, and the
-record saved beside them (``record.npz``, ``scans.npz``) so ``slamkit export`` can write any output
+record saved beside them (``record.npz``, the ``scans/`` chunks) so ``slamkit export`` can write any output
 again, with other settings, without running the log again.
 
 Outputs: ``trajectory.{tum,kitti,csv}`` (the estimate; the CSV with the planar covariance when an
@@ -26,7 +26,7 @@ from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.dense import KeyframeImages
 from pipeline.mapping.occupancy import OccupancyGrid, build_grid, write_map_server
 from pipeline.mapping.results_mcap import write_results_mcap
-from pipeline.mapping.scan_store import KeptScan, ScanStore
+from pipeline.mapping.scan_store import INDEX, KeptScan, ScanStore
 from pipeline.output_config import FORMATS
 from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_coloured_points, write_text,
                               write_trajectory_csv, write_tum)
@@ -92,12 +92,12 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
         written += write_landmarks(folder, record.landmarks)
     poses = {i: T for i, T in enumerate(estimate.poses)}
     cloud = grid = None
-    if record.scans is not None and record.scans.scans and formats & {"ply", "pcd", "mcap"}:
+    if record.scans is not None and len(record.scans) and formats & {"ply", "pcd", "mcap"}:
         from pipeline.mapping.cloud_map import assemble, write_point_cloud  # open3d: only a run with a map pays for it
 
         cloud = assemble(record.scans, poses, mapping.map_voxel_m)
         written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
-    if record.scans is not None and record.scans.scans and formats & {"occupancy", "mcap", "plots"}:
+    if record.scans is not None and len(record.scans) and formats & {"occupancy", "mcap", "plots"}:
         grid = build_grid(record.scans, poses, mapping)
         if grid is not None and "occupancy" in formats:
             written += write_map_server(folder, grid)
@@ -183,8 +183,8 @@ def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Traj
 
 def save_record(folder: Path, record: RunRecord) -> list[Path]:
     """``record.npz`` (steps, estimate, truth, observations, consistency), ``landmarks.json`` and
-    ``scans.npz`` (the kept points per frame): what ``load_record`` reads back; nothing for a run
-    that stopped before its first frame."""
+    ``scans/`` (the kept points per frame, in chunks, with their index): what ``load_record`` reads
+    back; nothing for a run that stopped before its first frame."""
     steps = record.steps
     if not steps:
         return []
@@ -213,16 +213,17 @@ def save_record(folder: Path, record: RunRecord) -> list[Path]:
     paths = [_save_npz(folder / "record.npz", arrays)]
     if record.landmarks:
         paths.append(write_json(folder / "landmarks.json", {"landmarks": record.landmarks}))
-    if record.scans is not None and record.scans.scans:
-        scans = record.scans.scans
-        paths.append(_save_npz(folder / "scans.npz", {
-            "index": np.array([s.index for s in scans]), "counts": np.array([len(s.points) for s in scans]),
-            "points": np.concatenate([s.points for s in scans]), "origins": np.stack([s.origin for s in scans]),
-            "planar": np.array([s.planar for s in scans]), "voxel_m": np.array(record.scans.voxel_m)}))
+    if record.scans is not None and len(record.scans):
+        if record.scans.folder is None:  # a store kept in memory (read from an older run folder): on disk now
+            record.scans.folder = folder / SCANS
+        index = record.scans.finish()
+        assert index is not None
+        paths.append(index)
     return paths
 
 
 KEYFRAME_IMAGES = "keyframes"  # the run folder's RGB-D keyframes, for the dense map
+SCANS = "scans"  # the run folder's kept scans, in chunks (pipeline.mapping.scan_store)
 
 
 def load_record(folder: Path) -> RunRecord:
@@ -250,12 +251,15 @@ def load_record(folder: Path) -> RunRecord:
         record.landmarks = json.loads((folder / "landmarks.json").read_text())["landmarks"]
     if (folder / "metrics.json").is_file():
         record.metrics = json.loads((folder / "metrics.json").read_text())
-    if (folder / "scans.npz").is_file():
+    if (folder / SCANS / INDEX).is_file():
+        record.scans = ScanStore.read(folder / SCANS)
+    elif (folder / "scans.npz").is_file():  # a run folder from before the scans were kept in chunks
         with np.load(folder / "scans.npz") as data:
             store = ScanStore(float(data["voxel_m"]))
             starts = np.concatenate(([0], np.cumsum(data["counts"])))
-            store.scans = [KeptScan(int(i), data["points"][a:b], o, bool(p)) for i, a, b, o, p in
-                           zip(data["index"], starts[:-1], starts[1:], data["origins"], data["planar"])]
+            for i, a, b, o, p in zip(data["index"], starts[:-1], starts[1:], data["origins"], data["planar"]):
+                store.pending.append(KeptScan(int(i), data["points"][a:b], o, bool(p)))
+            store.scan_count, store.point_count = len(store.pending), int(starts[-1])
         record.scans = store
     return record
 

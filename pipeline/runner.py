@@ -33,7 +33,7 @@ from pipeline.mapping.scan_store import ScanStore
 from pipeline.outputs import make_run_folder, write_json, write_text
 from pipeline.registry import Stages, build_stages
 from pipeline.report import write_report
-from pipeline.run_folder import KEYFRAME_IMAGES, RunRecord, save_record, write_outputs
+from pipeline.run_folder import KEYFRAME_IMAGES, SCANS, RunRecord, save_record, write_outputs
 from pipeline.sources import open_source
 from pipeline.sources.truth_landmarks import read_true_landmarks
 from pipeline.sources.window import check_window, takes_everything, window
@@ -114,7 +114,7 @@ def run(log_path: str | Path, config: SlamkitConfig, out_root: str | Path = "run
     write_text(folder / "config.yaml", config_as_yaml(config))
     streamed = _Streamed()
     if config.mapping.enabled and source.kind is not SensorKind.LANDMARKS:
-        streamed.scans = ScanStore(config.mapping.frame_voxel_m)
+        streamed.scans = ScanStore(config.mapping.frame_voxel_m, folder / SCANS)
     if config.mapping.enabled and config.mapping.dense and source.kind is SensorKind.CAMERA:
         streamed.images = KeyframeImages(folder / KEYFRAME_IMAGES)
     # The log's absolute path: a resume from another folder still finds it.

@@ -11,14 +11,31 @@ import open3d as o3d
 from pipeline.mapping.scan_store import ScanStore
 
 
-def assemble(store: ScanStore, poses: dict[int, np.ndarray], voxel_m: float) -> np.ndarray:
-    """World points (M, 3) of the kept frames that have a final pose, one per voxel."""
-    parts = [s.points.astype(np.float64) @ poses[s.index][:3, :3].T + poses[s.index][:3, 3]
-             for s in store.scans if s.index in poses]
+def assemble(store: ScanStore, poses: dict[int, np.ndarray], voxel_m: float, batch_points: int = 2_000_000) -> np.ndarray:
+    """World points (M, 3) of the kept frames that have a final pose, one per voxel: thinned as they
+    are gathered, so memory follows the map, not the log."""
+    cloud = o3d.geometry.PointCloud()
+    parts: list[np.ndarray] = []
+    held = 0
+    for scan in store:
+        if scan.index not in poses:
+            continue
+        T = poses[scan.index]
+        parts.append(scan.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+        held += len(scan.points)
+        if held >= batch_points:
+            cloud = _thinned(cloud, parts, voxel_m)
+            parts, held = [], 0
+    cloud = _thinned(cloud, parts, voxel_m)
+    return np.asarray(cloud.points).reshape(-1, 3)
+
+
+def _thinned(cloud: o3d.geometry.PointCloud, parts: list[np.ndarray], voxel_m: float) -> o3d.geometry.PointCloud:
+    """The map so far with ``parts`` added, one point per voxel."""
     if not parts:
-        return np.zeros((0, 3))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(parts)))
-    return np.asarray(cloud.voxel_down_sample(voxel_m).points)
+        return cloud
+    cloud += o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(parts)))
+    return cloud.voxel_down_sample(voxel_m)
 
 
 def write_point_cloud(path: Path, points: np.ndarray) -> Path:

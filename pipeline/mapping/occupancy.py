@@ -66,7 +66,7 @@ def _rays(scan_points: np.ndarray, origin: np.ndarray, planar: bool, config: Map
 def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingConfig) -> OccupancyGrid | None:
     """The grid of every kept scan that has a final pose (None when no scan casts a ray)."""
     rays = []
-    for scan in store.scans:
+    for scan in store:
         if scan.index not in poses:
             continue
         hits = _rays(scan.points, scan.origin, scan.planar, config)
