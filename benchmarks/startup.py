@@ -1,5 +1,8 @@
-"""Start-up of the command line: ``slamkit --help`` and ``slamkit run --help`` against a bare Python
-start in the same run (issue 26's target: ``slamkit --help`` under 0.3 s).
+"""Start-up of the command line: ``slamkit --help``, ``slamkit run --help`` and a run of the embedded
+sample's first frame against a bare Python start in the same run (issue 26's targets: ``slamkit --help``
+under 0.3 s, ``slamkit run`` at its first frame within 0.6 s). The one-frame run (poses only, into a
+temporary folder) also writes its run folder and scores its frame against the truth, so it bounds the
+time to the first frame from above.
 
 Each command is started ``--repeats`` times as a fresh process, interleaved with the baseline; the
 median wall time of each is printed with the ratio to Python's own start-up.
@@ -9,20 +12,26 @@ Run: ``.venv/bin/python benchmarks/startup.py [--repeats 7]``.
 from __future__ import annotations
 
 import argparse
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from benchmarks.results import recorded  # noqa: E402
 
 SLAMKIT = str(Path(sys.executable).with_name("slamkit"))
+RUNS = tempfile.mkdtemp(prefix="slamkit-startup-")
 COMMANDS = {"python -c pass (baseline)": [sys.executable, "-c", "pass"],
             "slamkit --help": [SLAMKIT, "--help"],
-            "slamkit run --help": [SLAMKIT, "run", "--help"]}
+            "slamkit run --help": [SLAMKIT, "run", "--help"],
+            "slamkit run, one frame": [SLAMKIT, "run", str(ROOT / "data" / "sample.mcap"), "--max-frames", "1", "--out",
+                                       RUNS, "--set", "mapping.enabled=false", "--set", "output.formats=[tum]"]}
 
 
 def wall_seconds(command: list[str]) -> float:
@@ -36,9 +45,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     times: dict[str, list[float]] = {name: [] for name in COMMANDS}
-    for _ in range(args.repeats):
-        for name, command in COMMANDS.items():
-            times[name].append(wall_seconds(command))
+    try:
+        for _ in range(args.repeats):
+            for name, command in COMMANDS.items():
+                times[name].append(wall_seconds(command))
+    finally:
+        shutil.rmtree(RUNS, ignore_errors=True)
     baseline = statistics.median(times["python -c pass (baseline)"])
     for name, seconds in times.items():
         median = statistics.median(seconds)

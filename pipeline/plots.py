@@ -45,8 +45,8 @@ def plot_map(path: Path, estimate: np.ndarray, odometry: np.ndarray | None = Non
     fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
     if occupancy is not None:
         probabilities, extent = occupancy
-        ax.imshow(probabilities, origin="lower", extent=extent, cmap="Greys", vmin=0.0, vmax=1.0, interpolation="nearest",
-                  zorder=0)
+        ax.imshow(_for_display(probabilities), origin="lower", extent=extent, cmap="Greys", vmin=0.0, vmax=1.0,
+                  interpolation="nearest", zorder=0)
         ax.set_facecolor("0.88")  # unobserved cells (NaN) show the background: grey, as map_server draws them
     if truth is not None and len(truth):
         ax.plot(truth[:, 0], truth[:, 1], color="0.2", lw=1.2, label="ground truth")
@@ -74,6 +74,22 @@ def plot_map(path: Path, estimate: np.ndarray, odometry: np.ndarray | None = Non
     ax.grid(True, lw=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
+
+
+def _for_display(probabilities: np.ndarray, max_side: int = 1200) -> np.ndarray:
+    """The grid pooled to at most ``max_side`` cells a side for the figure (880 pixels across), each
+    block its most occupied cell (NaN where none was observed): a long drive's grid of millions of
+    cells otherwise costs matplotlib seconds and gigabytes to resample into the same pixels."""
+    k = int(np.ceil(max(probabilities.shape) / max_side))
+    if k <= 1:
+        return probabilities
+    rows, columns = (-(-n // k) * k for n in probabilities.shape)
+    padded = np.full((rows, columns), np.nan)
+    padded[:probabilities.shape[0], :probabilities.shape[1]] = probabilities
+    blocks = padded.reshape(rows // k, k, columns // k, k)
+    observed = np.isfinite(blocks).any(axis=(1, 3))
+    pooled = np.where(np.isfinite(blocks), blocks, -np.inf).max(axis=(1, 3))
+    return np.where(observed, pooled, np.nan)
 
 
 def plot_errors(path: Path, times_s: np.ndarray, errors: dict[str, np.ndarray], ylabel: str = "position error [m]") -> Path:

@@ -86,12 +86,17 @@ def build_grid(store: ScanStore, poses: dict[int, np.ndarray], config: MappingCo
     hits_count = np.zeros(shape[0] * shape[1], dtype=np.int32)
     free_count = np.zeros_like(hits_count)
     ended = np.zeros(hits_count.size, dtype=bool)  # kept across scans, reset where set: no work per cell of the grid
-    last_sample = np.zeros(hits_count.size, dtype=np.int64)
+    last_sample = np.zeros(hits_count.size, dtype=np.int32)
     for start, ends in rays:
         free, hit = _cells_of(start, ends, low, resolution, shape)
+        # Samples every half cell repeat a cell two or three times in a row: dropping the repeats is a pass in
+        # order, and halves the scattered reads and writes of the big arrays below, which are most of the time.
+        repeated = np.zeros(len(free), dtype=bool)
+        repeated[1:] = free[1:] == free[:-1]
+        free = free[~repeated]
         hit = np.unique(hit)  # each cell counts once per scan
         ended[hit] = True
-        order = np.arange(len(free))
+        order = np.arange(len(free), dtype=np.int32)
         last_sample[free] = order  # the last write wins: one sample per cell keeps its own number
         free = free[(last_sample[free] == order) & ~ended[free]]  # an obstacle's cell is not also free in its scan
         hits_count[hit] += 1

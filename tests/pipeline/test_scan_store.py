@@ -59,15 +59,16 @@ def test_a_damaged_chunk_is_named_with_the_fix(tmp_path: Path) -> None:
         list(store)
 
 
-def test_the_map_gathered_in_batches_covers_the_same_voxels_as_in_one(tmp_path: Path) -> None:
+def test_the_map_gathered_in_batches_is_the_map_of_one_pass() -> None:
     store = ScanStore(0.05)
     poses = {}
     for i in range(12):
         store.add(i, _scan(i), np.zeros(3), False)
         poses[i] = np.eye(4)
         poses[i][:3, 3] = (i * 3.0, 0.0, 0.0)
-    whole = assemble(store, poses, 1.0)
-    batched = assemble(store, poses, 1.0, batch_points=1000)
-    assert abs(len(batched) - len(whole)) <= 0.05 * len(whole)
-    gaps = np.linalg.norm(whole[:, None, :] - batched[None, :, :], axis=2).min(axis=1)
-    assert gaps.max() < np.sqrt(3.0)  # every voxel of the one-pass map has a point of the batched one
+    whole = assemble(store, poses, 5.0)
+    assert len(whole) < store.point_count / 2  # thinned: scans overlap
+    batched = assemble(store, poses, 5.0, batch_points=1000)
+    assert np.array_equal(np.unique(batched, axis=0), np.unique(whole, axis=0))  # the same points, in another order
+    voxels = np.floor(whole / 5.0).astype(np.int64)
+    assert len(np.unique(voxels, axis=0)) == len(whole)  # one point per voxel
