@@ -74,6 +74,7 @@ def main() -> None:
         folder = Path(tmp) / "runs" / "latest"
         metrics = json.loads((folder / "metrics.json").read_text())
         run_folder_mb = folder_mb(folder.resolve())
+        log_gb = log.stat().st_size / 1e9
     frames_end = wall - float(metrics["output_seconds"])
 
     def at(share: float) -> float:
@@ -83,7 +84,7 @@ def main() -> None:
     early, late = at(0.2), at(1.0)
     print(f"{' '.join(command[2:])}  (from {args.root})")
     print(f"{metrics['frames']} frames in {wall:.0f} s ({metrics['frames_per_second']:.1f} frames/s), outputs "
-          f"{metrics['output_seconds']:.0f} s; log {log.stat().st_size / 1e9:.2f} GB")
+          f"{metrics['output_seconds']:.0f} s; log {log_gb:.2f} GB")
     print(f"peak RSS {max(v for _, v in samples):.0f} MB; RSS at 20% of the frames {early:.0f} MB, at their end "
           f"{late:.0f} MB (ratio {late / early:.2f}); run folder {run_folder_mb:.0f} MB")
     print("RSS by tenths of the frames (MB): " + " ".join(f"{at(k / 10):.0f}" for k in range(1, 11)))
