@@ -28,12 +28,22 @@ FOOT_HEIGHT_SIGMA_M = 0.5
 
 
 def _information(covariance: np.ndarray) -> np.ndarray:
-    cov = 0.5 * (covariance + covariance.T)
-    return np.linalg.inv(cov + _MIN_VARIANCE * np.eye(len(cov)))
+    """The information matrix of a covariance (k, k), or of each of a stack of them (N, k, k)."""
+    cov = 0.5 * (covariance + np.swapaxes(covariance, -1, -2))
+    return np.linalg.inv(cov + _MIN_VARIANCE * np.eye(cov.shape[-1]))
 
 
 def _upper(matrix: np.ndarray) -> str:
     return _numbers(matrix[np.triu_indices(len(matrix))])
+
+
+def _upper_rows(covariances: np.ndarray) -> list[str]:
+    """``_upper`` of the information of each covariance (N, k, k), inverted in one call: a graph's
+    thousands of edges otherwise spend more time in numpy's per-call overhead than in writing."""
+    if len(covariances) == 0:
+        return []
+    rows, columns = np.triu_indices(covariances.shape[-1])
+    return [_numbers(values) for values in _information(covariances)[:, rows, columns]]
 
 
 def _numbers(values: Sequence[float] | np.ndarray) -> str:
@@ -55,12 +65,14 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
             f.write(f"VERTEX_SE2 {i} {_numbers((x, y, theta))}\n")
         for j, (x, y) in sorted((landmarks or {}).items()):
             f.write(f"VERTEX_XY {base + j} {_numbers((x, y))}\n")
-        for k, step in enumerate(steps[1:len(poses)], start=1):
+        edges = steps[1:len(poses)]
+        planar = np.array([s.covariance[np.ix_(_PLANAR, _PLANAR)] for s in edges]).reshape(-1, 3, 3)
+        for k, (step, upper) in enumerate(zip(edges, _upper_rows(planar)), start=1):
             dx, dy, dtheta = planar_from_pose(step.T_delta)
-            info = _information(step.covariance[np.ix_(_PLANAR, _PLANAR)])
-            f.write(f"EDGE_SE2 {k - 1} {k} {_numbers((dx, dy, dtheta))} {_upper(info)}\n")
-        for frame, landmark, obs in observations or []:
-            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {_numbers(obs.z)} {_upper(_information(obs.R))}\n")
+            f.write(f"EDGE_SE2 {k - 1} {k} {_numbers((dx, dy, dtheta))} {upper}\n")
+        seen = observations or []
+        for (frame, landmark, obs), upper in zip(seen, _upper_rows(np.array([o.R for _, _, o in seen]).reshape(-1, 2, 2))):
+            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {_numbers(obs.z)} {upper}\n")
         for old, new, T, covariance in loop_closures:
             info = _information(covariance[np.ix_(_PLANAR, _PLANAR)])
             f.write(f"EDGE_SE2 {old} {new} {_numbers(planar_from_pose(T))} {_upper(info)}\n")
@@ -84,10 +96,11 @@ def write_se3_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
         for i, (T, (w, x, y, z)) in enumerate(zip(poses, quats)):
             f.write(f"VERTEX_SE3:QUAT {i} {_numbers((*T[:3, 3], x, y, z, w))}\n")
         edges = [(k - 1, k, step.T_delta, step.covariance) for k, step in enumerate(steps[1:len(poses)], start=1)]
-        for a, b, D, covariance in edges + list(loop_closures):
-            w, x, y, z = quat_wxyz_from_matrix(D[:3, :3])
-            info = _information(to_quaternion @ covariance @ to_quaternion.T)
-            f.write(f"EDGE_SE3:QUAT {a} {b} {_numbers((*D[:3, 3], x, y, z, w))} {_upper(info)}\n")
+        edges += list(loop_closures)
+        covariances = np.array([to_quaternion @ c @ to_quaternion.T for _, _, _, c in edges]).reshape(-1, 6, 6)
+        turns = quat_wxyz_from_matrix(np.array([D[:3, :3] for _, _, D, _ in edges]).reshape(-1, 3, 3))
+        for (a, b, D, _), (w, x, y, z), upper in zip(edges, turns, _upper_rows(covariances)):
+            f.write(f"EDGE_SE3:QUAT {a} {b} {_numbers((*D[:3, 3], x, y, z, w))} {upper}\n")
         if not seen:
             return
         f.write("PARAMS_SE3OFFSET 0 0 0 0 0 0 0 1\n")  # the observations are in the base frame itself
