@@ -30,7 +30,8 @@ RUNS = tempfile.mkdtemp(prefix="slamkit-startup-")
 COMMANDS = {"python -c pass (baseline)": [sys.executable, "-c", "pass"],
             "slamkit --help": [SLAMKIT, "--help"],
             "slamkit run --help": [SLAMKIT, "run", "--help"],
-            "slamkit run, one frame": [SLAMKIT, "run", str(ROOT / "data" / "sample.mcap"), "--max-frames", "1", "--out",
+            "slamkit run, one frame": [SLAMKIT, "run", str(ROOT / "data" / "sample.mcap"), "--topic", "/lidar/points",
+                                       "--max-frames", "1", "--out",
                                        RUNS, "--set", "mapping.enabled=false", "--set", "output.formats=[tum]"]}
 
 
