@@ -2,7 +2,8 @@
 sample's first frame against a bare Python start in the same run (issue 26's targets: ``slamkit --help``
 under 0.3 s, ``slamkit run`` at its first frame within 0.6 s). The one-frame run (poses only, into a
 temporary folder) also writes its run folder and scores its frame against the truth, so it bounds the
-time to the first frame from above.
+time to the first frame from above; its ``first_frame_after_start_s`` (the process's age when the
+frame joined the record, from /proc) is printed too.
 
 Each command is started ``--repeats`` times as a fresh process, interleaved with the baseline; the
 median wall time of each is printed with the ratio to Python's own start-up.
@@ -12,6 +13,7 @@ Run: ``.venv/bin/python benchmarks/startup.py [--repeats 7]``.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import statistics
 import subprocess
@@ -46,10 +48,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
     times: dict[str, list[float]] = {name: [] for name in COMMANDS}
+    first_frames: list[float] = []
     try:
         for _ in range(args.repeats):
             for name, command in COMMANDS.items():
                 times[name].append(wall_seconds(command))
+            first_frames.append(json.loads((Path(RUNS) / "latest" / "metrics.json").read_text())["first_frame_after_start_s"])
     finally:
         shutil.rmtree(RUNS, ignore_errors=True)
     baseline = statistics.median(times["python -c pass (baseline)"])
@@ -57,6 +61,8 @@ def main() -> None:
         median = statistics.median(seconds)
         print(f"{name:28s} median {median:.3f} s over {args.repeats} starts (min {min(seconds):.3f}), "
               f"{median / baseline:.1f}x Python's start-up")
+    print(f"{'  its first frame':28s} median {statistics.median(first_frames):.3f} s after the process started "
+          f"(min {min(first_frames):.3f})")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -80,6 +81,7 @@ class _Streamed:
     exit_code: int = 0
     seconds: dict[str, float] = field(default_factory=lambda: {"odometry": 0.0, "features": 0.0, "estimator": 0.0})
     wall_s: float = 0.0
+    first_frame_s: float | None = None  # the process's age when its first frame joined the record
     complete: bool = False  # every frame of the log went through
     resumed_at: list[int] = field(default_factory=list)  # the frames done when each resume began
 
@@ -193,6 +195,8 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
             if out.images is not None and keyframe is not None and isinstance(frame, SensorFrame):
                 out.images.add(len(out.steps), frame, keyframe.T_base_cam)
             out.steps.append(step)
+            if out.first_frame_s is None:
+                out.first_frame_s = _process_age_s()
             truth.add(frame, step, observations)
             appender.append(step)
             in_frame = False
@@ -265,6 +269,15 @@ def _record(streamed: _Streamed, estimate: Estimate | None, truth: RunTruth, pla
     return record
 
 
+def _process_age_s() -> float | None:
+    """Seconds since this process started, start-up and imports included (Linux's /proc), else None."""
+    try:
+        started_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - started_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
 def _metrics(log_path: Path, config: SlamkitConfig, stages: Stages, streamed: _Streamed,
              estimate: Estimate | None) -> dict:
     """The run's own figures and each stage's; accuracy against truth is added by evaluation."""
@@ -273,7 +286,7 @@ def _metrics(log_path: Path, config: SlamkitConfig, stages: Stages, streamed: _S
     odometry = {"distance_m": float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()),
                 "initial_guess": dict(Counter(str(step.guess) for step in steps)), **stages.odometry.metrics()}
     metrics = {"log": str(log_path), "primary_topic": stages.source.primary_topic, "backend": config.backend.kind,
-               "frames": len(steps), "runtime_s": streamed.wall_s,
+               "frames": len(steps), "runtime_s": streamed.wall_s, "first_frame_after_start_s": streamed.first_frame_s,
                "frames_per_second": len(steps) / max(streamed.wall_s, 1e-9),
                "stage_seconds": dict(streamed.seconds), "interrupted": streamed.interrupted,
                "resumed_at_frames": list(streamed.resumed_at), "odometry": odometry}

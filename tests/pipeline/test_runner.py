@@ -37,6 +37,8 @@ def test_the_saved_config_is_what_ran_and_runs_the_same_again(park_log: Path, tm
     assert (second.folder / "config.yaml").read_text() == (first.folder / "config.yaml").read_text()
     assert second.metrics["estimator"]["landmarks"] == first.metrics["estimator"]["landmarks"]
     np.testing.assert_allclose(second.record.estimate_poses, first.record.estimate_poses, atol=1e-6)
+    # The process's age at its first frame: after its own start, within what the test process has lived.
+    assert 0 < first.metrics["first_frame_after_start_s"] < second.metrics["first_frame_after_start_s"]
 
 
 def test_a_combination_that_cannot_run_leaves_no_run_folder(park_log: Path, tmp_path: Path) -> None:
