@@ -110,8 +110,8 @@ def base_points(frame: SensorFrame) -> np.ndarray:
 def ground_height(points: np.ndarray) -> np.ndarray:
     """Per point, the ground under it: the lowest low point of its 2 m cell (0 where there is none)."""
     cells = np.floor(points[:, :2] / _GROUND_CELL_M).astype(np.int64)
-    keys, inverse = np.unique(cells, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
+    # One int64 a cell (x above, y's low 32 bits below): numpy's unique on it is many times its unique on rows.
+    keys, inverse = np.unique((cells[:, 0] << 32) + (cells[:, 1] & 0xFFFFFFFF), return_inverse=True)
     lowest = np.full(len(keys), np.inf)
     low = points[:, 2] < _GROUND_MAX_Z_M
     np.minimum.at(lowest, inverse[low], points[low, 2])
