@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (layer, module prefixes), lowest first: a prefix "pipeline.odometry" holds pipeline.odometry.*
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("vocabulary", ("pipeline.types", "pipeline.errors", "pipeline.geometry", "pipeline.stages",
+    ("vocabulary", ("pipeline.types", "pipeline.errors", "pipeline.geometry", "pipeline.stages", "pipeline.chi_square",
                     "pipeline.motion_models", "pipeline.output_config")),
     ("sources", ("pipeline.sources", "pipeline.ros2")),
     ("odometry", ("pipeline.odometry", "pipeline.vision")),

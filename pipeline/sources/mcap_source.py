@@ -28,6 +28,7 @@ from pipeline.ros2.pointcloud2 import decode_pointcloud2, parse_pointcloud2_cdr,
 from pipeline.sources.bag_records import BagMessageStream, bag_kind
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_records import LogMessage, McapMessageStream, ReadReport, read_summary
+from pipeline.sources.rectify import StereoRectifier
 from pipeline.sources.roles import PRIMARY_ROLES, Role, role_of
 from pipeline.sources.tf_buffer import TransformBuffer
 from pipeline.types import (
@@ -41,7 +42,6 @@ from pipeline.types import (
     SensorKind,
     WheelOdometry,
 )
-from pipeline.vision.rectify import StereoRectifier
 
 log = logging.getLogger(__name__)
 

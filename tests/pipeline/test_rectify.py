@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.errors import BadDataError
 from pipeline.types import CameraInfo, Image, PixelFormat, SensorFrame, SensorKind
-from pipeline.vision.rectify import StereoRectifier, rectify_maps
+from pipeline.sources.rectify import StereoRectifier, rectify_maps
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
 D = np.array([-0.28, 0.07, 0.001, -0.0015, 0.0])
