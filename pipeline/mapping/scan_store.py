@@ -19,6 +19,7 @@ import zstandard
 from kiss_icp.voxelization import voxel_down_sample
 
 from pipeline.errors import BadConfigError
+from pipeline.outputs import atomic_write_bytes, write_json
 
 INDEX = "index.json"  # the chunks a finished store holds, in order
 
@@ -82,10 +83,8 @@ class ScanStore:
         self.folder.mkdir(parents=True, exist_ok=True)
         for stale in set(p.name for p in self.folder.glob("*.npz.zst")) - set(self.chunks):
             (self.folder / stale).unlink()
-        index = self.folder / INDEX
-        index.write_text(json.dumps({"voxel_m": self.voxel_m, "chunks": self.chunks, "scans": self.scan_count,
-                                     "points": self.point_count}))
-        return index
+        return write_json(self.folder / INDEX, {"voxel_m": self.voxel_m, "chunks": self.chunks,
+                                                "scans": self.scan_count, "points": self.point_count})
 
     @classmethod
     def read(cls, folder: Path) -> ScanStore:
@@ -104,9 +103,7 @@ def _write_chunk(path: Path, scans: list[KeptScan]) -> None:
     np.savez(buffer, index=np.array([s.index for s in scans]), counts=np.array([len(s.points) for s in scans]),
              points=np.concatenate([s.points for s in scans]), origins=np.stack([s.origin for s in scans]),
              planar=np.array([s.planar for s in scans]))
-    temporary = path.with_name(f".{path.name}.tmp")
-    temporary.write_bytes(zstandard.ZstdCompressor(level=3).compress(buffer.getvalue()))
-    temporary.replace(path)
+    atomic_write_bytes(path, zstandard.ZstdCompressor(level=3).compress(buffer.getvalue()))
 
 
 def _read_chunk(path: Path) -> list[KeptScan]:
