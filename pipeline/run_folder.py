@@ -22,6 +22,7 @@ import numpy as np
 from pipeline.errors import BadConfigError
 from pipeline.g2o import write_planar_graph, write_se3_graph
 from pipeline.geometry import invert_pose, planar_from_pose
+from pipeline.mapping.cloud_map import assemble, write_point_cloud
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.dense import KeyframeImages
 from pipeline.mapping.occupancy import OccupancyGrid, build_grid, write_map_server
@@ -93,8 +94,6 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
     poses = {i: T for i, T in enumerate(estimate.poses)}
     cloud = grid = None
     if record.scans is not None and len(record.scans) and formats & {"ply", "pcd", "mcap"}:
-        from pipeline.mapping.cloud_map import assemble, write_point_cloud  # open3d: only a run with a map pays for it
-
         cloud = assemble(record.scans, poses, mapping.map_voxel_m)
         written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
     if record.scans is not None and len(record.scans) and formats & {"occupancy", "mcap", "plots"}:

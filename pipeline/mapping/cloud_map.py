@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from pipeline.errors import BadDataError
+from pipeline.outputs import atomic_write_bytes
 from pipeline.mapping.scan_store import ScanStore
 
 
@@ -56,10 +55,20 @@ def _add_batch(batch: np.ndarray, voxel_m: float, keys: np.ndarray, points: list
 
 
 def write_point_cloud(path: Path, points: np.ndarray) -> Path:
-    """PLY or PCD (by the suffix) through Open3D, written to a temporary name and renamed."""
-    temporary = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    if not o3d.io.write_point_cloud(str(temporary), cloud, write_ascii=False, compressed=False):
-        raise OSError(f"{path}: Open3D could not write the point cloud")
-    os.replace(temporary, path)
-    return path
+    """Binary PLY (float64 x y z) or PCD v0.7 (float32 x y z) by the suffix, in the layouts Open3D writes.
+
+    Written here, not through Open3D: a header and one array are all either format needs, and importing
+    Open3D to write them took 0.6 s of every run's outputs (a third of their fixed cost).
+    """
+    n = len(points)
+    if path.suffix == ".ply":
+        header = ("ply\nformat binary_little_endian 1.0\ncomment slamkit point-cloud map\n"
+                  f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\nend_header\n")
+        body = np.ascontiguousarray(points, dtype="<f8").tobytes()
+    elif path.suffix == ".pcd":
+        header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+                  f"COUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n")
+        body = np.ascontiguousarray(points, dtype="<f4").tobytes()
+    else:
+        raise ValueError(f"{path}: a point-cloud map is written as .ply or .pcd")
+    return atomic_write_bytes(path, header.encode() + body)

@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from pipeline.config import SlamkitConfig
+from pipeline.mapping.cloud_map import write_point_cloud
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
@@ -64,6 +65,16 @@ def test_point_cloud_map_reads_back_with_open3d(city_run: Path) -> None:
     # the map is in the world frame: it spans the drive, not one scan's neighbourhood around the origin
     truth = np.loadtxt(city_run / "ground_truth.tum")
     assert truth[:, 1].max() - truth[:, 1].min() > 10
+
+
+def test_map_files_written_without_open3d_read_back_in_it_exactly(tmp_path: Path) -> None:
+    points = np.random.default_rng(4).uniform(-2000.0, 2000.0, (5000, 3))
+    ply = o3d.io.read_point_cloud(str(write_point_cloud(tmp_path / "map.ply", points)))
+    pcd = o3d.io.read_point_cloud(str(write_point_cloud(tmp_path / "map.pcd", points)))
+    np.testing.assert_array_equal(np.asarray(ply.points), points)  # doubles: the map's coordinates as computed
+    np.testing.assert_allclose(np.asarray(pcd.points), points, rtol=1e-7)  # PCL's float32 fields
+    with pytest.raises(ValueError, match="ply or .pcd"):
+        write_point_cloud(tmp_path / "map.xyz", points)
 
 
 def test_occupancy_grid_is_a_map_server_map(city_run: Path) -> None:
