@@ -31,6 +31,7 @@ from pipeline.mapping.scan_store import INDEX, KeptScan, ScanStore
 from pipeline.output_config import FORMATS
 from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_coloured_points, write_text,
                               write_trajectory_csv, write_tum)
+from pipeline.plot_worker import Drawing
 from pipeline.types import LandmarkObservation, OdometryStep, Trajectory
 
 
@@ -91,15 +92,19 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
             written.append(_write_consistency(folder / "consistency.csv", record.nees, record.nis))
     if "landmarks" in formats and record.landmarks:
         written += write_landmarks(folder, record.landmarks)
+    # The figures go to the drawing process first, so it draws while the maps are built here.
+    figures = [_error_figure(folder, record, estimate, odometry)] if "plots" in formats else []
     poses = {i: T for i, T in enumerate(estimate.poses)}
     cloud = grid = None
-    if record.scans is not None and len(record.scans) and formats & {"ply", "pcd", "mcap"}:
-        cloud = assemble(record.scans, poses, mapping.map_voxel_m)
-        written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
     if record.scans is not None and len(record.scans) and formats & {"occupancy", "mcap", "plots"}:
         grid = build_grid(record.scans, poses, mapping)
         if grid is not None and "occupancy" in formats:
             written += write_map_server(folder, grid)
+    if "plots" in formats:
+        figures.append(_map_figure(folder, record, estimate, odometry, grid))
+    if record.scans is not None and len(record.scans) and formats & {"ply", "pcd", "mcap"}:
+        cloud = assemble(record.scans, poses, mapping.map_voxel_m)
+        written += [write_point_cloud(folder / f"map.{suffix}", cloud) for suffix in ("ply", "pcd") if suffix in formats]
     if "ply" in formats and record.sparse_points is not None and len(record.sparse_points):
         colours = record.sparse_colours if record.sparse_colours is not None else np.zeros_like(record.sparse_points)
         written.append(write_coloured_points(folder / "sparse_map.ply", record.sparse_points, colours.astype(np.uint8)))
@@ -114,9 +119,7 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
         # The truth where the estimate starts, so both begin together in Foxglove's map frame.
         written.append(write_results_mcap(folder / "results.mcap", estimate, _truth_from_start(record), record.landmarks,
                                           cloud, grid))
-    if "plots" in formats:
-        written += _plots(folder, record, estimate, odometry, grid)
-    return written
+    return written + [figure.path() for figure in figures if figure is not None]
 
 
 def _write_graph(path: Path, record: RunRecord, estimate: Trajectory) -> Path:
@@ -144,40 +147,45 @@ def _truth_from_start(record: RunRecord) -> Trajectory | None:
     return Trajectory(truth.stamps_ns, invert_pose(truth.poses[0]) @ truth.poses, truth.frame_id)
 
 
-def _plots(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
-           grid: OccupancyGrid | None) -> list[Path]:
-    from pipeline.plots import plot_errors, plot_map  # matplotlib: imported when a run is written, not at start-up
+def _xy(trajectory: Trajectory | None) -> np.ndarray | None:
+    return None if trajectory is None else trajectory.poses[:, :2, 3]
 
-    def xy(trajectory: Trajectory | None) -> np.ndarray | None:
-        return None if trajectory is None else trajectory.poses[:, :2, 3]
 
-    # The estimate starts at the origin of the first frame; the truth is drawn from there too.
-    origin = invert_pose(record.truth[0][1]) if record.truth else np.eye(4)
-    truth = _truth_from_start(record)
+def _map_figure(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory,
+                grid: OccupancyGrid | None) -> Drawing:
+    """trajectory.png: the estimate (the odometry beside it when an estimator ran, the truth from the
+    first frame), the landmarks with their ellipses, over the occupancy grid."""
     lms = record.landmarks
     means = np.array([[lm["x"], lm["y"]] for lm in lms]) if lms else None
     covs = np.array([[[lm["cov_xx"], lm["cov_xy"]], [lm["cov_xy"], lm["cov_yy"]]] for lm in lms]) if lms else None
-    has_estimator = record.estimate_poses is not None
     occupancy = None
     if grid is not None:  # the map under the path: free white, occupied black, unobserved left blank
         height, width = grid.log_odds.shape
         x0, y0 = grid.origin_xy
         occupancy = (np.where(grid.observed, grid.probabilities(), np.nan),
                      (x0, x0 + width * grid.resolution, y0, y0 + height * grid.resolution))
-    paths = [plot_map(folder / "trajectory.png", estimate.poses[:, :2, 3], xy(odometry) if has_estimator else None,
-                      xy(truth), means, covs, occupancy=occupancy)]
-    if truth is not None:
-        truth_at = dict(record.truth)
-        stamps = record.stamps  # made from the steps at each use: once here, not once per frame
-        keep = [i for i, s in enumerate(stamps) if int(s) in truth_at]
-        if keep:
-            T_truth = origin @ np.stack([truth_at[int(stamps[i])] for i in keep])
-            times = (stamps[keep] - stamps[keep[0]]) / 1e9
-            curves = {"estimate": np.linalg.norm(estimate.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)}
-            if has_estimator:
-                curves["odometry only"] = np.linalg.norm(odometry.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)
-            paths.append(plot_errors(folder / "errors.png", times, curves))
-    return paths
+    return Drawing("plot_map", folder / "trajectory.png", _xy(estimate),
+                   _xy(odometry) if record.estimate_poses is not None else None, _xy(_truth_from_start(record)), means, covs,
+                   occupancy=occupancy)
+
+
+def _error_figure(folder: Path, record: RunRecord, estimate: Trajectory, odometry: Trajectory) -> Drawing | None:
+    """errors.png: the distance to the truth over time (the odometry's too when an estimator ran);
+    None without truth at the frames."""
+    if record.truth is None or not record.truth:
+        return None
+    origin = invert_pose(record.truth[0][1])  # the estimate starts at the origin of the first frame
+    truth_at = dict(record.truth)
+    stamps = record.stamps  # made from the steps at each use: once here, not once per frame
+    keep = [i for i, s in enumerate(stamps) if int(s) in truth_at]
+    if not keep:
+        return None
+    T_truth = origin @ np.stack([truth_at[int(stamps[i])] for i in keep])
+    times = (stamps[keep] - stamps[keep[0]]) / 1e9
+    curves = {"estimate": np.linalg.norm(estimate.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)}
+    if record.estimate_poses is not None:
+        curves["odometry only"] = np.linalg.norm(odometry.poses[keep, :3, 3] - T_truth[:, :3, 3], axis=1)
+    return Drawing("plot_errors", folder / "errors.png", times, curves)
 
 
 def save_record(folder: Path, record: RunRecord) -> list[Path]:

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from backends.config import EkfConfig, FastSlamConfig, GraphConfig
+from pipeline import plot_worker
 from pipeline.config import SlamkitConfig, config_as_yaml, resolve
 from pipeline.checkpoint import CheckpointSchedule, TumAppender, load_checkpoint, remove_checkpoint, save_checkpoint
 from pipeline.errors import BadConfigError, SlamkitError
@@ -145,6 +146,8 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
     guard = InterruptGuard()
     stages = Stages(source, state.odometry, state.features, state.estimator)
     streamed, config, truth = state.streamed, state.config, state.truth
+    if "plots" in config.output.formats:
+        plot_worker.start()  # matplotlib loads in the drawing process while the frames go through
     with guard.installed():
         whole = streamed.complete or _stream(folder, state, stages, guard, progress)
         with guard.holding():

@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("backends", ("backends",)),
     ("outputs", ("pipeline.mapping", "pipeline.outputs", "pipeline.run_folder", "pipeline.g2o", "pipeline.report",
                  "pipeline.checkpoint", "pipeline.interrupts",
-                 "pipeline.plots", "pipeline.evaluation", "pipeline.relations")),
+                 "pipeline.plots", "pipeline.plot_worker", "pipeline.evaluation", "pipeline.relations")),
     ("composition", ("pipeline.config", "pipeline.registry", "pipeline.runner", "pipeline.feature_survey",
                      "pipeline.simulation", "pipeline.batch")),
     ("cli", ("cli",)),
