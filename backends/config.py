@@ -13,7 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 _CONTROL_SCALE = ("Multiply every control covariance by this (logs that understate their odometry noise); None: 1, "
-                  "or 3 for LiDAR odometry, whose steps' errors are correlated (docs/backends.md)")
+                  "or 3 for LiDAR odometry, whose steps' errors are correlated, and 0.15 for the EKF on a camera's "
+                  "odometry, whose steps state 6-7 times their errors' variance (docs/backends.md, docs/cameras.md)")
 _OBSERVATION_SCALE = "Multiply every observation covariance R by this (logs that misstate their sensor noise)"
 _ASSOCIATION = "Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)"
 
@@ -117,6 +118,25 @@ class AdaptiveNoiseConfig(BaseModel):
                            "chi-square 2): a wrong pairing may not drive the control scale")
 
 
+class VisualEkfConfig(BaseModel):
+    """EKF-SLAM of a camera log's 3D points (``--backend ekf`` on an RGB-D or stereo log, ``backend.visual.*``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_landmarks: int = Field(
+        300, ge=10, description="The local map's bound: beyond it the points seen longest ago leave the filter (marginalized) "
+        "and stay in the map as they were, so a correction's cost depends on this, not on the log's length")
+    max_new_per_keyframe: int = Field(80, ge=1, description="New points a keyframe adds, those with the smallest "
+                                      "covariance first (the rest of its unpaired keypoints are not mapped)")
+    max_hamming: int = Field(64, ge=0, le=256, description="Signature gate for binary descriptors (ORB): a keypoint may "
+                             "pair with a map point at most this many bits apart")
+    max_l2: float = Field(250.0, gt=0, description="Signature gate for float descriptors (SIFT, whose vectors OpenCV "
+                          "scales to a norm of about 512): the largest Euclidean distance")
+    depth_sigma_scale: float = Field(
+        3.0, gt=0, description="A keypoint's depth counts in this many of its stated sigmas, as in the odometry's "
+        "refinement and the bundle adjustment: keypoints sit on edges and corners, where depth errs most")
+
+
 class SubmapConfig(BaseModel):
     """EKF-SLAM in local maps of bounded size joined into one (``backend.submaps.*``, backends.submaps)."""
 
@@ -184,6 +204,8 @@ class EkfConfig(BaseModel):
         "online from the innovations (backends.noise_adaptation)")
     submaps: SubmapConfig = Field(default_factory=SubmapConfig, description="Local maps of bounded size joined into one "
                                   "(backends.submaps)")
+    visual: VisualEkfConfig = Field(default_factory=VisualEkfConfig, description="Camera logs: the local map of 3D points "
+                                    "(backends.visual_ekf)")
     association: Literal["auto", "known", "unknown"] = Field("auto", description=_ASSOCIATION)
     known_gate_probability: float | None = Field(
         None, gt=0, lt=1, description="Known correspondence: reject an observation beyond this chi-square quantile of its id's "
@@ -360,16 +382,19 @@ BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig | FastSlamCo
 
 C = TypeVar("C", bound=EkfConfig | GraphConfig | FastSlamConfig | SeifConfig)
 _LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
+_CAMERA_CONTROL_SCALE = 0.15  # the visual odometry's steps: NEES 0.84 and 1.02 of 6 on the simulated walks (docs/cameras.md)
 _LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
 
 
-def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float) -> C:
+def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float, camera: bool = False) -> C:
     """``config`` with every sensor-dependent field that is None set for the sensor: for a spinning
     LiDAR the view all around out to most of the pole range and the control scale of correlated
-    steps; else a forward 160-degree view of 15 m and the controls as stated."""
+    steps; for the EKF on a camera the control scale of its odometry's overstated steps; else a
+    forward 160-degree view of 15 m and the controls as stated."""
     changes: dict = {}
     if config.control_covariance_scale is None:
-        changes["control_covariance_scale"] = _LIDAR_CONTROL_SCALE if spinning_lidar else 1.0
+        changes["control_covariance_scale"] = (_LIDAR_CONTROL_SCALE if spinning_lidar else
+                                               _CAMERA_CONTROL_SCALE if camera and isinstance(config, EkfConfig) else 1.0)
     if isinstance(ekf := config, EkfConfig | FastSlamConfig):
         if ekf.view_fov_deg is None:
             changes["view_fov_deg"] = 360.0 if spinning_lidar else 160.0

@@ -4,8 +4,9 @@ Simulated logs with exact truth are written to a temporary folder: an RGB-D walk
 (640 x 480 at 30 Hz) and a KITTI-sized stereo drive through the city (1241 x 376, fx 718, 0.54 m
 baseline, at 10 Hz). Their frames are decoded first; then each frame is stepped through the visual
 odometry (timed), so the ratio is the odometry's own pace against the sensor's. The whole
-``slamkit run`` (decoding, every output) is timed too, for ORB, the default, with no backend and
-with the bundle-adjusting graph (its cost per keyframe: iSAM2's updates, the loop search).
+``slamkit run`` (decoding, every output) is timed too, for ORB, the default, with no backend, with
+the EKF over the points (its cost per keyframe: association and update) and with the
+bundle-adjusting graph (its cost per keyframe: iSAM2's updates, the loop search).
 Run: ``.venv/bin/python benchmarks/visual_odometry.py [--seconds 4]``.
 """
 
@@ -81,18 +82,21 @@ def main() -> None:
                       f"{rate:.0f} Hz; ATE {ate:.3f} m over {path:.1f} m ({100 * ate / path:.2f}%), "
                       f"{figures['keyframes']} keyframes, {figures['lost_frames']} lost, "
                       f"median {figures['median_inliers']:.0f} inliers")
-            for backend in ("none", "graph"):
+            for backend in ("none", "ekf", "graph"):
                 result = run(log, load_config(backend=backend), folder / "runs")
                 metrics = result.metrics
                 fps = metrics["frames_per_second"]
                 ape = metrics["accuracy"]["ape"]["rmse_m"]
                 line = (f"{what}, slamkit run --backend {backend:5s} (decoding and every output): {fps:5.1f} frames/s, "
                         f"ratio {fps / rate:.2f}; APE {ape:.3f} m")
-                if backend == "graph":
+                if backend != "none":
                     estimator = metrics["estimator"]
                     per_keyframe = metrics["stage_seconds"]["estimator"] / max(estimator["keyframes"], 1)
+                    points = estimator["map_points"] if backend == "graph" else estimator["landmarks"]
                     line += (f"; backend {1e3 * per_keyframe:.1f} ms per keyframe ({estimator['keyframes']} keyframes, "
-                             f"{estimator['map_points']} points), final bundle adjustment {estimator['batch_seconds']:.2f} s")
+                             f"{points} points)")
+                    if backend == "graph":
+                        line += f", final bundle adjustment {estimator['batch_seconds']:.2f} s"
                 print(line)
 
 

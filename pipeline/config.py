@@ -140,15 +140,18 @@ def resolve(config: SlamkitConfig, kind: SensorKind) -> SlamkitConfig:
     """The config with every default that depends on the log's sensor made explicit, once, before
     the run: what the run folder's config.yaml then holds is exactly what ran (and re-runs the same).
 
-    The estimator's correspondence (auto: the log's ids for a landmark log, else unknown), its view
+    The estimator's correspondence (auto: the log's ids for a landmark log, the odometry's tracks for a
+    camera, else unknown), its view
     and control scale for a spinning LiDAR (``backends.config.with_sensor_defaults``), and KISS-ICP's
     voxel size (max_range / 100 unless given).
     """
     backend = config.backend
     if isinstance(backend, EkfConfig | GraphConfig | FastSlamConfig | SeifConfig):
         if backend.association == "auto":
-            backend = backend.model_copy(update={"association": "known" if kind is SensorKind.LANDMARKS else "unknown"})
-        backend = with_sensor_defaults(backend, kind is SensorKind.LIDAR, config.features.poles.max_range_m)
+            known = kind in (SensorKind.LANDMARKS, SensorKind.CAMERA)  # a camera's ids: its odometry's tracks
+            backend = backend.model_copy(update={"association": "known" if known else "unknown"})
+        backend = with_sensor_defaults(backend, kind is SensorKind.LIDAR, config.features.poles.max_range_m,
+                                       camera=kind is SensorKind.CAMERA)
     odometry = config.odometry
     if odometry.voxel_size_m is None:
         odometry = odometry.model_copy(update={"voxel_size_m": odometry.max_range_m / 100.0})

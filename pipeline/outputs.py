@@ -107,7 +107,8 @@ LANDMARK_COLUMNS = ("id", "log_id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "sig
 
 
 def write_landmarks(folder: Path, landmarks: list[dict[str, Any]], stem: str = "landmarks") -> list[Path]:
-    """The landmark map as CSV, JSON and PLY (x, y, z=0 with the covariance and existence as vertex properties)."""
+    """The landmark map as CSV, JSON and PLY (x, y, z (0 for a planar map) with the covariance and existence as
+    vertex properties); a 3D map's z and its covariance's other terms are in the JSON."""
     def write_csv(f: IO[str]) -> None:
         f.write(",".join(LANDMARK_COLUMNS) + "\n")
         for lm in landmarks:
@@ -119,8 +120,8 @@ def write_landmarks(folder: Path, landmarks: list[dict[str, Any]], stem: str = "
                 "property double cov_xx\nproperty double cov_xy\nproperty double cov_yy\nproperty double existence\n"
                 "property int id\nend_header\n")
         for lm in landmarks:
-            f.write(f"{lm['x']:.6f} {lm['y']:.6f} 0 {lm['cov_xx']:.6e} {lm['cov_xy']:.6e} {lm['cov_yy']:.6e} "
-                    f"{lm['existence']:.6f} {lm['id']}\n")
+            f.write(f"{lm['x']:.6f} {lm['y']:.6f} {lm.get('z', 0.0):.6f} {lm['cov_xx']:.6e} {lm['cov_xy']:.6e} "
+                    f"{lm['cov_yy']:.6e} {lm['existence']:.6f} {lm['id']}\n")
 
     return [atomic_write(folder / f"{stem}.csv", write_csv),
             write_json(folder / f"{stem}.json", {"landmarks": landmarks}),

@@ -47,6 +47,13 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     backend = config.backend
     assert isinstance(backend, EkfConfig)
     known = backend.association == "known"
+    if kind is SensorKind.CAMERA:
+        if backend.map is not None or backend.submaps.enabled:
+            raise BadConfigError("a camera log's EKF maps its own points in a bounded local map: backend.map and "
+                                 "backend.submaps are for landmark logs and the poles and corners of LiDAR and laser logs")
+        from backends.visual_ekf import VisualEkfBackend
+
+        return VisualEkfBackend(backend, known_correspondence=known)
     if backend.map is not None:
         from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 
@@ -110,18 +117,16 @@ class BackendRow:
 
 BACKENDS: dict[str, BackendRow] = {
     "none": BackendRow(None, NoBackendConfig, tuple(SensorKind)),
-    "ekf": BackendRow(_ekf, EkfConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
-                      "the EKF needs landmark observations, which are extracted from LiDAR and 2D laser logs or given "
-                      "by a landmark log such as victoria_park.txt (a camera's points are mapped by --backend graph): "
-                      "use --backend graph or none"),
+    "ekf": BackendRow(_ekf, EkfConfig, tuple(SensorKind)),
     "fastslam": BackendRow(_fastslam, FastSlamConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                            "FastSLAM needs landmark observations (a landmark log, or poles and corners extracted "
-                           "from LiDAR and 2D laser logs; a camera's points are mapped by --backend graph): use "
-                           "--backend graph or none"),
+                           "from LiDAR and 2D laser logs; a camera's points are mapped by --backend ekf or graph): use "
+                           "--backend ekf, graph or none"),
     "graph": BackendRow(_graph, GraphConfig, tuple(SensorKind)),
     "seif": BackendRow(_seif, SeifConfig, (SensorKind.LIDAR, SensorKind.SCAN, SensorKind.LANDMARKS),
                        "the SEIF needs landmark observations (a landmark log, or poles and corners extracted from LiDAR "
-                       "and 2D laser logs; a camera's points are mapped by --backend graph): use --backend graph or none"),
+                       "and 2D laser logs; a camera's points are mapped by --backend ekf or graph): use --backend ekf, "
+                       "graph or none"),
 }
 
 

@@ -241,13 +241,15 @@ def _errors(run_folder: Path, relative: bool) -> list[tuple[float, float]]:
 
 
 @pytest.mark.realdata
-def test_the_real_ch5_rgbd_frames_follow_their_given_poses(tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend", ["none", "ekf"])
+def test_the_real_ch5_rgbd_frames_follow_their_given_poses(tmp_path: Path, backend: str) -> None:
     """Five real Kinect frames 0.2-0.7 m and up to 25 degrees apart: every step within 6 cm and 1 degree
     (the worst 4.9 cm when first measured, 5.04 cm with the same code on a later machine and libraries:
-    the given poses are an estimate too, and a millimetre is within their error)."""
+    the given poses are an estimate too, and a millimetre is within their error), by the odometry alone
+    and with the EKF's map of points (5.0, 2.0, 1.3, 1.7 cm when first measured)."""
     folder = _book_folder(tmp_path, "rgbd-stereo/ch5/rgbd", "pgm")
     config = load_config(None, ["source.depth_units_per_m=1000", "source.camera_intrinsics=[518.0,519.0,325.5,253.5]"],
-                         backend="none")
+                         backend=backend)
     result = run(folder, config, tmp_path / "runs")
     assert result.metrics["odometry"]["visual"]["lost_frames"] == 0
     steps = _errors(result.folder, relative=True)
