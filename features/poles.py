@@ -55,42 +55,72 @@ _GROUND_MAX_Z_M = 1.0  # only points lower than this (base frame) can be ground
 
 def fit_circle(xy: np.ndarray, point_sigma: float, radius_prior: tuple[float, float] | None = None,
                iterations: int = 10) -> tuple[np.ndarray, float, np.ndarray, float]:
-    """Centre, radius, the 3x3 covariance of (cx, cy, r) and the RMS residual of a circle through ``xy``.
+    """Centre, radius, the 3x3 covariance of (cx, cy, r) and the RMS residual of a circle through ``xy``
+    (``fit_circles`` with one cluster)."""
+    centres, radii, covariances, rms = fit_circles(xy, np.zeros(len(xy), np.int64), 1, point_sigma, radius_prior,
+                                                   iterations)
+    return centres[0], float(radii[0]), covariances[0], float(rms[0])
+
+
+def fit_circles(xy: np.ndarray, group: np.ndarray, count: int, point_sigma: float,
+                radius_prior: tuple[float, float] | None = None,
+                iterations: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One circle per cluster of ``xy`` (``group`` numbers each point's cluster, 0 .. count - 1): the
+    centres (K, 2), radii (K,), covariances of (cx, cy, r) (K, 3, 3) and RMS residuals (K,).
 
     Gauss-Newton on the geometric distances (each with ``point_sigma``), started from the algebraic
     (Kasa) fit. A far trunk shows a few points of its near side, which fix its near surface well
     but its radius, and so its centre, badly: ``radius_prior`` (mean, sigma) adds the weak knowledge
-    of how thick trunks are, and the covariance, (J^T W J)^-1, carries it.
+    of how thick trunks are, and the covariance, (J^T W J)^-1, carries it. All clusters of a frame are
+    solved together, each step's 3x3 normal equations summed per cluster by bincount: one fit at a
+    time cost a millisecond of numpy calls, 29 ms of a park sweep's 23 trunks.
     """
-    A = np.column_stack((2 * xy, np.ones(len(xy))))
-    b = (xy ** 2).sum(axis=1)
-    (cx, cy, c), *_ = np.linalg.lstsq(A, b, rcond=None)
-    radius = float(np.sqrt(max(c + cx * cx + cy * cy, 1e-12)))
-    if radius_prior is not None and not radius_prior[0] / 4 < radius < 4 * radius_prior[0]:
-        radius = radius_prior[0]  # the algebraic fit of a short, flat arc: start from a typical trunk
+    def per_cluster(values: np.ndarray) -> np.ndarray:
+        return np.bincount(group, weights=values, minlength=count)
+
+    n = np.maximum(per_cluster(np.ones(len(xy))), 1.0)
+    mean = np.column_stack((per_cluster(xy[:, 0]), per_cluster(xy[:, 1]))) / n[:, None]
+    local = xy - mean[group]  # each cluster about its centroid: the normal equations stay well conditioned
+    x, y = local[:, 0], local[:, 1]
+    b = x * x + y * y
+    sx, sy = per_cluster(x), per_cluster(y)
+    sxy = per_cluster(x * y)
+    AtA = np.stack([np.stack([4 * per_cluster(x * x), 4 * sxy, 2 * sx], -1),
+                    np.stack([4 * sxy, 4 * per_cluster(y * y), 2 * sy], -1), np.stack([2 * sx, 2 * sy, n], -1)], 1)
+    Atb = np.stack([2 * per_cluster(x * b), 2 * per_cluster(y * b), per_cluster(b)], -1)
+    kasa = np.einsum("kij,kj->ki", np.linalg.pinv(AtA), Atb)
+    radius = np.sqrt(np.maximum(kasa[:, 2] + kasa[:, 0] ** 2 + kasa[:, 1] ** 2, 1e-12))
+    if radius_prior is not None:  # the algebraic fit of a short, flat arc: start from a typical trunk
+        radius = np.where((radius_prior[0] / 4 < radius) & (radius < 4 * radius_prior[0]), radius, radius_prior[0])
     # Start behind the visible arc: from a flat arc Gauss-Newton can as well reach the mirror
     # circle in front of it, on the sensor's side, which no trunk can be.
-    params = np.array([*(xy.mean(axis=0) + radius * _away_from_sensor(xy)), radius])
+    away = mean / np.maximum(np.linalg.norm(mean, axis=1), 1e-9)[:, None]
+    params = np.column_stack((radius[:, None] * away, radius))  # the centre about the cluster's centroid
 
-    def system(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d = xy - p[:2]
+    def normal_equations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = local - p[group, :2]
         dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
-        residual = (dist - p[2]) / point_sigma
+        geometric = dist - p[group, 2]
         J = np.column_stack((-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(xy)))) / point_sigma
+        JtJ = np.empty((count, 3, 3))
+        for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
+            JtJ[:, i, j] = JtJ[:, j, i] = per_cluster(J[:, i] * J[:, j])
+        residual = geometric / point_sigma
+        gradient = np.column_stack([per_cluster(J[:, i] * residual) for i in range(3)])
         if radius_prior is not None:
-            residual = np.append(residual, (p[2] - radius_prior[0]) / radius_prior[1])
-            J = np.vstack((J, [0.0, 0.0, 1.0 / radius_prior[1]]))
-        return residual, J
+            JtJ[:, 2, 2] += 1.0 / radius_prior[1] ** 2
+            gradient[:, 2] += (p[:, 2] - radius_prior[0]) / radius_prior[1] ** 2
+        return JtJ, gradient, geometric
 
-    for _ in range(iterations):
-        residual, J = system(params)
-        step, *_ = np.linalg.lstsq(J, -residual, rcond=None)
+    for _ in range(iterations):  # pinv, not solve: a cluster of one column of points has singular equations
+        JtJ, gradient, _ = normal_equations(params)
+        step = -np.einsum("kij,kj->ki", np.linalg.pinv(JtJ), gradient)
         params += step
         if np.abs(step).max() < 1e-6:
             break
-    residual, J = system(params)
-    geometric = residual[:len(xy)] * point_sigma
-    return params[:2], float(params[2]), np.linalg.pinv(J.T @ J), float(np.sqrt(np.mean(geometric ** 2)))
+    JtJ, _, geometric = normal_equations(params)
+    rms = np.sqrt(per_cluster(geometric ** 2) / n)
+    return mean + params[:, :2], params[:, 2].copy(), np.linalg.pinv(JtJ), rms
 
 
 def _away_from_sensor(xy: np.ndarray) -> np.ndarray:
@@ -168,15 +198,22 @@ class PoleExtractor(ExtractorDefaults):
         np.maximum.at(z_max, point_label, band[:, 2])
         np.maximum.at(z_max, column_label[column_label >= 0], column[inside][column_label >= 0, 2])
         slices = ndimage.find_objects(labels)
-        observations = []
         from scipy.spatial import cKDTree  # here: importing scipy.spatial costs a fifth of a second of start-up
 
-        tree = None
-        for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)):
+        candidates = []
+        for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)).tolist():
             rows, cols = slices[k]
-            if max(rows.stop - rows.start, cols.stop - cols.start) * cfg.cell_m > cfg.max_width_m:
-                continue
-            observation = self._fit(band[point_label == k, :2])
+            if max(rows.stop - rows.start, cols.stop - cols.start) * cfg.cell_m <= cfg.max_width_m:
+                candidates.append(k)
+        if not candidates:
+            return []
+        number = np.full(count, -1)
+        number[candidates] = np.arange(len(candidates))
+        chosen = number[point_label] >= 0
+        fitted = self._fit_all(band[chosen, :2], number[point_label[chosen]], len(candidates))
+        observations: list[LandmarkObservation] = []
+        tree = None
+        for k, observation in zip(candidates, fitted):
             if observation is None:
                 continue
             if cfg.isolation_m > 0:
@@ -208,27 +245,42 @@ class PoleExtractor(ExtractorDefaults):
                 seen[j] = np.ptp(on @ across) >= cfg.min_arc_width_m
         return seen
 
-    def _fit(self, xy: np.ndarray) -> LandmarkObservation | None:
+    def _fit_all(self, xy: np.ndarray, group: np.ndarray, count: int) -> list[LandmarkObservation | None]:
+        """Each cluster's trunk (its points ``xy`` numbered by ``group``), or None where it is none."""
         cfg = self.config
-        across = np.array([-1.0, 1.0]) * _away_from_sensor(xy)[::-1]
-        if np.ptp(xy @ across) < cfg.min_arc_width_m:  # one column of points: no circle to fit
-            return None
-        centroid = xy.mean(axis=0)
-        centre, radius, cov, rms = fit_circle(xy, cfg.point_sigma_m, cfg.radius_prior_m)
-        if np.linalg.norm(centre) < np.linalg.norm(centroid) or radius < cfg.min_radius_m:
+        n = np.maximum(np.bincount(group, minlength=count), 1)
+        centroid = np.column_stack([np.bincount(group, weights=xy[:, i], minlength=count) for i in range(2)]) / n[:, None]
+        away = centroid / np.maximum(np.linalg.norm(centroid, axis=1), 1e-9)[:, None]
+        across = (xy * np.column_stack((-away[:, 1], away[:, 0]))[group]).sum(axis=1)
+        low, high = np.full(count, np.inf), np.full(count, -np.inf)
+        np.minimum.at(low, group, across)
+        np.maximum.at(high, group, across)
+        wide = high - low >= cfg.min_arc_width_m  # one column of points: no circle to fit
+        centres, radii, covs, rms = fit_circles(xy, group, count, cfg.point_sigma_m, cfg.radius_prior_m)
+        ranges, centroid_ranges = np.linalg.norm(centres, axis=1), np.linalg.norm(centroid, axis=1)
+        refit = np.flatnonzero(wide & ((ranges < centroid_ranges) | (radii < cfg.min_radius_m)))
+        if len(refit):
             # A far, flat arc whose noise bends it the wrong way: the free fit lands in front of the
             # points with a tiny radius. Fix the radius at the prior's mean instead; its spread
             # then becomes the centre's uncertainty along the line of sight.
-            centre, radius, cov, rms = fit_circle(xy, cfg.point_sigma_m, (cfg.radius_prior_m[0], 1e-3))
-            ray = centre / max(float(np.linalg.norm(centre)), 1e-9)
-            cov[:2, :2] += cfg.radius_prior_m[1] ** 2 * np.outer(ray, ray)
-            cov[2, 2] = cfg.radius_prior_m[1] ** 2
-        if not (cfg.min_radius_m <= radius <= cfg.max_radius_m) or rms > cfg.max_fit_rms_m:
-            return None
-        if np.linalg.norm(centre - centroid) > 2 * radius + cfg.cell_m:  # a fit far from its points
-            return None
-        if np.linalg.norm(centre) < np.linalg.norm(centroid):  # the centre of a seen surface lies behind it
-            return None
+            renumber = np.full(count, -1)
+            renumber[refit] = np.arange(len(refit))
+            again = renumber[group] >= 0
+            c, r, cov, e = fit_circles(xy[again], renumber[group[again]], len(refit), cfg.point_sigma_m,
+                                       (cfg.radius_prior_m[0], 1e-3))
+            ray = c / np.maximum(np.linalg.norm(c, axis=1), 1e-9)[:, None]
+            cov[:, :2, :2] += cfg.radius_prior_m[1] ** 2 * np.einsum("ki,kj->kij", ray, ray)
+            cov[:, 2, 2] = cfg.radius_prior_m[1] ** 2
+            centres[refit], radii[refit], covs[refit], rms[refit] = c, r, cov, e
+            ranges = np.linalg.norm(centres, axis=1)
+        good = (wide & (cfg.min_radius_m <= radii) & (radii <= cfg.max_radius_m) & (rms <= cfg.max_fit_rms_m)
+                & (np.linalg.norm(centres - centroid, axis=1) <= 2 * radii + cfg.cell_m)  # not a fit far from its points
+                & (ranges >= centroid_ranges))  # the centre of a seen surface lies behind it
+        return [self._observation(centres[k], float(radii[k]), covs[k]) if good[k] else None for k in range(count)]
+
+    def _observation(self, centre: np.ndarray, radius: float, cov: np.ndarray) -> LandmarkObservation:
+        """The trunk as a landmark: its centre with the fit's covariance and what the fit does not see."""
+        cfg = self.config
         # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): farther out the visible arc
         # spans two or three columns, the fitted radius comes out short and the centre near; the
         # fit's own covariance does not see that bias, so it is added as variance along the ray.
@@ -237,4 +289,4 @@ class PoleExtractor(ExtractorDefaults):
         R = cov[:2, :2] + np.eye(2) * cfg.position_floor_m ** 2 + far ** 2 * np.outer(ray, ray)
         # The radius shares the far bias (it is what makes the centre near) and a floor for the facets.
         signature_variance = float(cov[2, 2]) + cfg.radius_floor_m ** 2 + far ** 2
-        return LandmarkObservation(centre, R, signature=radius, signature_variance=signature_variance)
+        return LandmarkObservation(centre.copy(), R, signature=radius, signature_variance=signature_variance)
