@@ -137,13 +137,13 @@ class EkfSlamBackend:
         if self.known:
             return [self._known_pairing(o) for o in observations]
         N = self.filter.n_landmarks
-        d2 = np.empty((len(observations), N))
-        log_det = np.empty((len(observations), N))
         # Once per frame, for every observation's gate; not at all when no observation has a signature.
         signed = self.config.use_signature and any(o.signature is not None for o in observations)
         signatures = self._signatures() if signed else (np.empty(0), np.empty(0))
+        d2 = log_det = np.empty((len(observations), 0))
+        if N:  # every observation against every landmark in one pass
+            d2, log_det = self.filter.gate_all(np.array([o.z for o in observations]), np.array([o.R for o in observations]))
         for i, obs in enumerate(observations):
-            d2[i], log_det[i] = self.filter.gate_all(obs.z, obs.R)
             self._add_signature_distance(obs, d2[i], signatures)
         # An observation with a second landmark inside its gate says little about the noise: which one it is may be wrong.
         self._ambiguous = set(np.flatnonzero((d2 < self._gate).sum(axis=1) > 1).tolist()) if N else set()

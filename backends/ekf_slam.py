@@ -149,7 +149,9 @@ class EkfSlam:
         return z - h, HPHt + R
 
     def gate_all(self, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Squared Mahalanobis distance of ``z`` to every landmark and ln det S of each, (N,) and (N,).
+        """Squared Mahalanobis distance of ``z`` to every landmark and ln det S of each, (N,) and (N,);
+        for M observations at once (``z`` (M, 2), ``R`` (M, 2, 2)) both (M, N), the landmarks' part of
+        S computed once for all of them.
 
         Written out entry by entry over arrays of N (a third of the time of batched 2x3 products at
         N = 150, where numpy's per-call cost dominates): with H_x = [-R^T | h'] and H_m = R^T (R the
@@ -176,10 +178,15 @@ class EkfSlam:
         f1, f2 = c * e1 + s * e2, -s * e1 + c * e2
         cc, ss, cs = c * c, s * s, c * s
         t = P[2, 2]
-        S11 = cc * d11 + 2 * cs * d12 + ss * d22 + 2 * f1 * a + t * a * a + R[0, 0]
-        S22 = ss * d11 - 2 * cs * d12 + cc * d22 + 2 * f2 * e + t * e * e + R[1, 1]
-        S12 = cs * (d22 - d11) + (cc - ss) * d12 + f1 * e + f2 * a + t * a * e + R[0, 1]
-        nu1, nu2 = z[0] - h1, z[1] - h2
+        z, R = np.asarray(z), np.asarray(R)
+        if z.ndim == 2:  # a row per observation against the landmarks' columns
+            (z1, z2), (r11, r22, r12) = z.T[:, :, None], (R[:, 0, 0, None], R[:, 1, 1, None], R[:, 0, 1, None])
+        else:
+            (z1, z2), (r11, r22, r12) = z, (R[0, 0], R[1, 1], R[0, 1])
+        S11 = cc * d11 + 2 * cs * d12 + ss * d22 + 2 * f1 * a + t * a * a + r11
+        S22 = ss * d11 - 2 * cs * d12 + cc * d22 + 2 * f2 * e + t * e * e + r22
+        S12 = cs * (d22 - d11) + (cc - ss) * d12 + f1 * e + f2 * a + t * a * e + r12
+        nu1, nu2 = z1 - h1, z2 - h2
         det = S11 * S22 - S12 * S12
         return (S22 * nu1 * nu1 - 2 * S12 * nu1 * nu2 + S11 * nu2 * nu2) / det, np.log(det)
 

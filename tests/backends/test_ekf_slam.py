@@ -151,6 +151,14 @@ def test_gate_all_equals_each_landmarks_innovation(first_estimates: bool) -> Non
         nu, S = ekf.innovation(j, z, R)
         np.testing.assert_allclose(d2[j], nu @ np.linalg.solve(S, nu), rtol=1e-10)
         np.testing.assert_allclose(log_det[j], np.log(np.linalg.det(S)), rtol=1e-10, atol=1e-12)
+    # Many observations at once: each row as the observation's own gate.
+    zs, Rs = rng.uniform(-5, 5, (4, 2)), np.array([R * scale for scale in (0.5, 1.0, 2.0, 4.0)])
+    many_d2, many_log_det = ekf.gate_all(zs, Rs)
+    assert many_d2.shape == many_log_det.shape == (4, ekf.n_landmarks)
+    for i in range(4):
+        one_d2, one_log_det = ekf.gate_all(zs[i], Rs[i])
+        np.testing.assert_allclose(many_d2[i], one_d2, rtol=1e-12)
+        np.testing.assert_allclose(many_log_det[i], one_log_det, rtol=1e-12)
 
 
 def run_backend(frames, config: EkfConfig, known: bool) -> EkfSlamBackend:
@@ -265,3 +273,4 @@ def test_a_wrong_id_is_rejected_by_the_known_gate() -> None:
     backend.step(EstimatorInput(60, 0, frames[0].control, (wrong,)))
     assert backend.rejected == 1 and backend.metrics()["rejected_by_gate"] == 1
     np.testing.assert_allclose(backend.filter.pose, pose, atol=1e-12)
+
