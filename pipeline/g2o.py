@@ -40,15 +40,27 @@ def _upper(matrix: np.ndarray) -> str:
 def _upper_rows(covariances: np.ndarray) -> list[str]:
     """``_upper`` of the information of each covariance (N, k, k), inverted in one call: a graph's
     thousands of edges otherwise spend more time in numpy's per-call overhead than in writing."""
-    if len(covariances) == 0:
-        return []
-    rows, columns = np.triu_indices(covariances.shape[-1])
-    return [_numbers(values) for values in _information(covariances)[:, rows, columns]]
+    return [_numbers(values) for values in _upper_values(covariances)]
 
 
 def _numbers(values: Sequence[float] | np.ndarray) -> str:
     """Numbers in their shortest round-trip form: re-read, the graph is the one written."""
-    return " ".join(repr(float(v)) for v in values)
+    return " ".join(map(repr, np.asarray(values, dtype=float).reshape(-1).tolist()))
+
+
+def _upper_values(covariances: np.ndarray) -> np.ndarray:
+    """The upper triangle of each covariance's information (N, k, k) -> (N, k (k + 1) / 2)."""
+    rows, columns = np.triu_indices(covariances.shape[-1])
+    return _information(covariances)[:, rows, columns] if len(covariances) else np.zeros((0, len(rows)))
+
+
+def _lines(tag: str, ids: Sequence[tuple[int, ...]], values: np.ndarray) -> str:
+    """One line per row: the tag, the row's ids and its numbers (shortest round-trip form), formatted
+    by one %-string from plain lists (a landmark log's 20,000 edges otherwise take a third of a second)."""
+    if len(ids) == 0:
+        return ""
+    row = " ".join([tag, *["%d"] * len(ids[0]), *["%r"] * values.shape[1]]) + "\n"
+    return "".join(row % (*i, *v) for i, v in zip(ids, values.tolist()))
 
 
 def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
@@ -60,19 +72,22 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
     covariance) as EDGE_SE2 old -> new."""
     base = len(poses)
 
+    landmarks = landmarks or {}
+    edges = steps[1:len(poses)]
+    planar = np.array([s.covariance[np.ix_(_PLANAR, _PLANAR)] for s in edges]).reshape(-1, 3, 3)
+    deltas = np.array([planar_from_pose(s.T_delta) for s in edges]).reshape(-1, 3)
+    seen = observations or []
+    measured = np.array([o.z for _, _, o in seen]).reshape(-1, 2)
+    noise = np.array([o.R for _, _, o in seen]).reshape(-1, 2, 2)
+    mapped = sorted(landmarks.items())
+
     def write(f: IO[str]) -> None:
-        for i, (x, y, theta) in enumerate(poses):
-            f.write(f"VERTEX_SE2 {i} {_numbers((x, y, theta))}\n")
-        for j, (x, y) in sorted((landmarks or {}).items()):
-            f.write(f"VERTEX_XY {base + j} {_numbers((x, y))}\n")
-        edges = steps[1:len(poses)]
-        planar = np.array([s.covariance[np.ix_(_PLANAR, _PLANAR)] for s in edges]).reshape(-1, 3, 3)
-        for k, (step, upper) in enumerate(zip(edges, _upper_rows(planar)), start=1):
-            dx, dy, dtheta = planar_from_pose(step.T_delta)
-            f.write(f"EDGE_SE2 {k - 1} {k} {_numbers((dx, dy, dtheta))} {upper}\n")
-        seen = observations or []
-        for (frame, landmark, obs), upper in zip(seen, _upper_rows(np.array([o.R for _, _, o in seen]).reshape(-1, 2, 2))):
-            f.write(f"EDGE_SE2_XY {frame} {base + landmark} {_numbers(obs.z)} {upper}\n")
+        f.write(_lines("VERTEX_SE2", [(i,) for i in range(len(poses))], np.asarray(poses, dtype=float).reshape(-1, 3)))
+        f.write(_lines("VERTEX_XY", [(base + j,) for j, _ in mapped], np.array([m for _, m in mapped], float).reshape(-1, 2)))
+        f.write(_lines("EDGE_SE2", [(k - 1, k) for k in range(1, len(edges) + 1)],
+                       np.column_stack((deltas, _upper_values(planar)))))
+        f.write(_lines("EDGE_SE2_XY", [(frame, base + landmark) for frame, landmark, _ in seen],
+                       np.column_stack((measured, _upper_values(noise)))))
         for old, new, T, covariance in loop_closures:
             info = _information(covariance[np.ix_(_PLANAR, _PLANAR)])
             f.write(f"EDGE_SE2 {old} {new} {_numbers(planar_from_pose(T))} {_upper(info)}\n")

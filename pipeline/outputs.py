@@ -51,36 +51,31 @@ def _atomic(path: Path, mode: str, write: Callable[[IO], object]) -> Path:
 
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw\n"
+_TUM_ROW = "%d.%09d %.9f %.9f %.9f %.12f %.12f %.12f %.12f\n"
+_KITTI_ROW = " ".join(["%.12e"] * 12) + "\n"
+# The writers format every row with one %-string from plain lists: an f-string per number, over a
+# landmark log's 7,000 poses, took most of a second of the outputs.
 
 
 def tum_line(stamp_ns: int, T: np.ndarray, quat_wxyz: np.ndarray) -> str:
     """One TUM line: t in seconds with nanosecond precision, position, quaternion x y z w."""
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     w, x, y, z = quat_wxyz
-    return f"{sec}.{nsec:09d} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}\n"
+    return _TUM_ROW % (sec, nsec, T[0, 3], T[1, 3], T[2, 3], x, y, z, w)
 
 
 def write_tum(path: Path, trajectory: Trajectory) -> Path:
     """TUM: ``t x y z qx qy qz qw`` per line, t in seconds with nanosecond precision."""
-
     quats = quat_wxyz_from_matrix(trajectory.poses[:, :3, :3]) if len(trajectory) else np.zeros((0, 4))
-
-    def write(f: IO[str]) -> None:
-        f.write(TUM_HEADER)
-        for stamp, T, quat in zip(trajectory.stamps_ns, trajectory.poses, quats):
-            f.write(tum_line(stamp, T, quat))
-
-    return atomic_write(path, write)
+    values = np.column_stack((trajectory.poses[:, :3, 3], quats[:, 1:], quats[:, :1])).tolist()
+    seconds = [divmod(int(stamp), 1_000_000_000) for stamp in trajectory.stamps_ns]
+    return atomic_write(path, lambda f: f.write(TUM_HEADER + "".join(_TUM_ROW % (*t, *v) for t, v in zip(seconds, values))))
 
 
 def write_kitti(path: Path, trajectory: Trajectory) -> Path:
     """KITTI: the first three rows of each pose, row-major, 12 numbers per line."""
-
-    def write(f: IO[str]) -> None:
-        for T in trajectory.poses:
-            f.write(" ".join(f"{v:.12e}" for v in T[:3, :4].reshape(-1)) + "\n")
-
-    return atomic_write(path, write)
+    rows = trajectory.poses[:, :3, :4].reshape(-1, 12).tolist()
+    return atomic_write(path, lambda f: f.write("".join(_KITTI_ROW % tuple(row) for row in rows)))
 
 
 def write_trajectory_csv(path: Path, trajectory: Trajectory, planar_covariances: np.ndarray | None = None) -> Path:
@@ -90,15 +85,17 @@ def write_trajectory_csv(path: Path, trajectory: Trajectory, planar_covariances:
     columns = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"]
     if planar_covariances is not None:
         columns += ["cov_xx", "cov_xy", "cov_xyaw", "cov_yy", "cov_yyaw", "cov_yawyaw"]
-    upper = np.triu_indices(3)
+    values = np.column_stack((trajectory.stamps_ns / 1e9, trajectory.poses[:, :3, 3], quats[:, 1:], quats[:, :1]))
+    row = ",".join(["%.9f"] * 4 + ["%.12f"] * 4)
+    if planar_covariances is not None:
+        upper = np.triu_indices(3)
+        values = np.column_stack((values, np.asarray(planar_covariances).reshape(-1, 3, 3)[:, upper[0], upper[1]]))
+        row += "," + ",".join(["%.9e"] * 6)
+    row += "\n"
 
     def write(f: IO[str]) -> None:
         f.write(",".join(columns) + "\n")
-        for i, (stamp, T, (w, x, y, z)) in enumerate(zip(trajectory.stamps_ns, trajectory.poses, quats)):
-            row = [f"{int(stamp) / 1e9:.9f}", *(f"{v:.9f}" for v in T[:3, 3]), *(f"{v:.12f}" for v in (x, y, z, w))]
-            if planar_covariances is not None:
-                row += [f"{v:.9e}" for v in planar_covariances[i][upper]]
-            f.write(",".join(row) + "\n")
+        f.write("".join(row % tuple(v) for v in values.tolist()))
 
     return atomic_write(path, write)
 

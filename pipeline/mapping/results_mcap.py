@@ -42,15 +42,21 @@ def _stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=int(ns) // 1_000_000_000, nanos=int(ns) % 1_000_000_000)
 
 
-def _pose(T: np.ndarray, quat_wxyz: np.ndarray | None = None) -> Pose:
-    w, x, y, z = quat_wxyz_from_matrix(T[:3, :3]) if quat_wxyz is None else quat_wxyz
-    return Pose(position=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]), orientation=Quaternion(x=x, y=y, z=z, w=w))
+def _pose(T: np.ndarray) -> Pose:
+    return _poses(T[None])[0]
+
+
+def _poses(poses: np.ndarray) -> list[Pose]:
+    """Protobuf poses of (N, 4, 4) poses, their numbers made plain floats in two calls (protobuf
+    converts a numpy scalar at a time, which for a landmark log's 7,000 poses took a tenth of a second)."""
+    positions = poses[:, :3, 3].tolist()
+    quats = quat_wxyz_from_matrix(poses[:, :3, :3]).tolist()
+    return [Pose(position=Vector3(x=px, y=py, z=pz), orientation=Quaternion(x=x, y=y, z=z, w=w))
+            for (px, py, pz), (w, x, y, z) in zip(positions, quats)]
 
 
 def _path(trajectory: Trajectory) -> PosesInFrame:
-    quats = quat_wxyz_from_matrix(trajectory.poses[:, :3, :3])
-    return PosesInFrame(timestamp=_stamp(trajectory.stamps_ns[-1]), frame_id=FRAME,
-                        poses=[_pose(T, q) for T, q in zip(trajectory.poses, quats)])
+    return PosesInFrame(timestamp=_stamp(trajectory.stamps_ns[-1]), frame_id=FRAME, poses=_poses(trajectory.poses))
 
 
 def _landmarks(landmarks: list[dict], stamp_ns: int) -> SceneUpdate:
@@ -96,10 +102,9 @@ def write_results_mcap(path: Path, estimate: Trajectory, truth: Trajectory | Non
     end_ns = int(estimate.stamps_ns[-1])
     with open(temporary, "wb") as stream:
         writer = Writer(stream)
-        quats = quat_wxyz_from_matrix(estimate.poses[:, :3, :3])
-        for stamp, T, q in zip(estimate.stamps_ns, estimate.poses, quats):
-            writer.write_message("/slamkit/pose", PoseInFrame(timestamp=_stamp(stamp), frame_id=FRAME, pose=_pose(T, q)),
-                                 log_time=int(stamp), publish_time=int(stamp))
+        for stamp, pose in zip(estimate.stamps_ns.tolist(), _poses(estimate.poses)):
+            writer.write_message("/slamkit/pose", PoseInFrame(timestamp=_stamp(stamp), frame_id=FRAME, pose=pose),
+                                 log_time=stamp, publish_time=stamp)
         writer.write_message("/slamkit/trajectory", _path(estimate), log_time=end_ns, publish_time=end_ns)
         if truth is not None and len(truth):
             writer.write_message("/slamkit/ground_truth", _path(truth), log_time=end_ns, publish_time=end_ns)
