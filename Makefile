@@ -5,7 +5,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup system-deps demo test lint bench clean
 
+# The package byte-compiled at each setup: an editable install is not, and where PYTHONDONTWRITEBYTECODE
+# is set (as on this project's machines) every start compiled its modules again (0.1 s of a run's start).
 setup: system-deps $(STAMP)
+	@$(PY) -m compileall -q -j 0 cli.py pipeline backends features
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
