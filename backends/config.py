@@ -16,7 +16,8 @@ _CONTROL_SCALE = ("Multiply every control covariance by this (logs that understa
                   "or 3 for LiDAR odometry, whose steps' errors are correlated, and 0.15 for the EKF on a camera's "
                   "odometry, whose steps state 6-7 times their errors' variance (docs/backends.md, docs/cameras.md)")
 _OBSERVATION_SCALE = "Multiply every observation covariance R by this (logs that misstate their sensor noise)"
-_ASSOCIATION = "Correspondence: known (the log's landmark ids), unknown (Mahalanobis), auto (known when the log has ids)"
+_ASSOCIATION = ("Correspondence: known (the log's landmark ids; a camera's, its odometry's tracks), unknown (Mahalanobis), "
+                "auto (known when the log has ids, and for a camera)")
 
 
 class LoopClosureConfig(BaseModel):
