@@ -5,13 +5,14 @@ its keypoints that have depth (RGB-D or stereo), each a 3D point in the base fra
 is the back-projection's of its pixel and depth sigmas. The pose error is (dt, dtheta) in the world
 frame, a perturbation on the left (R = exp(dtheta) R_hat), so the points' Jacobians stay simple.
 
-Association is the filter's own by default: a keypoint may pair with a local map point whose
-descriptor is within the signature gate and whose Mahalanobis distance is inside the chi-square gate
-(maximum likelihood, each point once a frame); ``backend.association=known`` takes the visual
-odometry's track ids instead, still gated. The local map holds at most ``backend.visual.max_landmarks``
-points: beyond it, the points seen longest ago leave the filter (their rows and columns dropped, which
-marginalizes them exactly) and stay in the map as they were. So a correction costs O(N^2) in that
-bound, not in the log's length. Written here because no library runs an EKF over SE(3) and points.
+Association (``known``, a camera's default): the visual odometry's track ids, each still inside the
+chi-square gate; a keypoint whose track is not in the filter (every keypoint, with ``unknown``) may
+pair with a local map point whose descriptor is within the signature gate and whose Mahalanobis
+distance is inside the chi-square gate (maximum likelihood, each point once a frame). The local map
+holds at most ``backend.visual.max_landmarks`` points: beyond it, the points seen longest ago leave
+the filter (their rows and columns dropped, which marginalizes them exactly) and stay in the map as
+they were. So a correction costs O(N^2) in that bound, not in the log's length. Written here because
+no library runs an EKF over SE(3) and points.
 """
 
 from __future__ import annotations
@@ -310,9 +311,11 @@ class VisualEkfBackend:
         return table
 
     def metrics(self) -> dict:
+        """The map's size, what became of the keyframes' observations, the mean NIS and a keyframe's cost."""
         seconds = np.array(self.correction_seconds)
-        return {"mode": "visual_ekf_slam", "association": "visual odometry tracks" if self.known else
-                "maximum_likelihood with descriptor signatures", "keyframes": self._keyframes,
+        likelihood = "maximum_likelihood with descriptor signatures"
+        return {"mode": "visual_ekf_slam", "association": f"visual odometry tracks, then {likelihood}" if self.known else
+                likelihood, "keyframes": self._keyframes,
                 "landmarks": len(self.active) + len(self.retired), "active_landmarks": len(self.active),
                 "retired_landmarks": len(self.retired), "observations": dict(self.counts),
                 "mean_nis": float(np.mean(self.nis)) if self.nis else None,

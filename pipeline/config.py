@@ -141,9 +141,9 @@ def resolve(config: SlamkitConfig, kind: SensorKind) -> SlamkitConfig:
     the run: what the run folder's config.yaml then holds is exactly what ran (and re-runs the same).
 
     The estimator's correspondence (auto: the log's ids for a landmark log, the odometry's tracks for a
-    camera, else unknown), its view
-    and control scale for a spinning LiDAR (``backends.config.with_sensor_defaults``), and KISS-ICP's
-    voxel size (max_range / 100 unless given).
+    camera, else unknown), its view and control scale for a spinning LiDAR and its control scale for
+    a camera (``backends.config.with_sensor_defaults``), and KISS-ICP's voxel size (max_range / 100
+    unless given).
     """
     backend = config.backend
     if isinstance(backend, EkfConfig | GraphConfig | FastSlamConfig | SeifConfig):
