@@ -103,22 +103,39 @@ class VisualEkfBackend:
         P[:_POSE, :_POSE] += G @ (control.covariance * self.control_scale) @ G.T
 
     def _keyframe(self, keyframe: VisualKeyframe) -> None:
-        """Pair the keyframe's points with depth, correct with the pairs, add the best new points, bound the map."""
+        """Pair the keyframe's points with depth and correct with the pairs, add the best new points,
+        bound the map. With known correspondence the odometry's tracks correct first, so that the
+        pairing of the rest is searched around a pose they have fixed: after a tracking loss the pose
+        is decimetres uncertain, and in a gate that wide repeated texture pairs by the dozen wrongly."""
         self._keyframes += 1
         observed = self._observed(keyframe)
-        pairing = self._associate(keyframe, observed)
-        paired = [(i, j) for i, j in enumerate(pairing) if j >= 0]
-        if paired:
-            self._correct(observed, paired)
+        pairing = [assoc.NEW] * len(observed.z)
+        if self.known and self.active and len(observed.z):
+            pairing = self._by_track(keyframe, observed, *self._predicted())
+            self._correct_with(observed, [(i, j) for i, j in enumerate(pairing) if j >= 0])
+        free = [i for i, j in enumerate(pairing) if j == assoc.NEW]
+        if self.active and free:
+            taken = np.zeros(len(self.active), bool)
+            taken[[j for j in pairing if j >= 0]] = True
+            found = self._by_likelihood(keyframe, observed, np.array(free), ~taken, *self._predicted())
+            for i, j in zip(free, found):
+                pairing[i] = j
+            self._correct_with(observed, [(i, j) for i, j in zip(free, found) if j >= 0])
+        new = [i for i, j in enumerate(pairing) if j == assoc.NEW]
+        self.counts["discarded"] += sum(j == assoc.DISCARD for j in pairing)
+        self._add(keyframe, observed, new)
+        self._bound()
+
+    def _correct_with(self, observed: _Observed, paired: list[tuple[int, int]]) -> None:
+        """Correct with the (observation, point) pairs, and count them as sightings."""
+        if not paired:
+            return
+        self._correct(observed, paired)
+        self.counts["paired"] += len(paired)
         for _, j in paired:
             point = self.active[j]
             point.sightings += 1
             point.last_seen = self._keyframes
-        new = [i for i, j in enumerate(pairing) if j == assoc.NEW]
-        self.counts["paired"] += len(paired)
-        self.counts["discarded"] += sum(j == assoc.DISCARD for j in pairing)
-        self._add(keyframe, observed, new)
-        self._bound()
 
     def _observed(self, keyframe: VisualKeyframe) -> _Observed:
         """The keyframe's keypoints with depth as base-frame points with covariances (the depth's sigma
@@ -155,26 +172,6 @@ class VisualEkfBackend:
         cross = np.einsum("nij,njk,lk->nil", Hp, P_pl, Hl)
         return (np.einsum("nij,jk,nlk->nil", Hp, P_pp, Hp) + cross + cross.transpose(0, 2, 1)
                 + np.einsum("ij,njk,lk->nil", Hl, P_ll, Hl))
-
-    def _associate(self, keyframe: VisualKeyframe, observed: _Observed) -> list[int]:
-        """A local map point, NEW or DISCARD for each observation: with known correspondence the visual
-        odometry's track where it names a point in the filter and the gate agrees; for the rest (all of
-        them with the tracks hidden) the filter's own maximum-likelihood pairing among the points whose
-        descriptors agree, which also finds a point the odometry lost and took again under a new id."""
-        M, N = len(observed.z), len(self.active)
-        if M == 0:
-            return []
-        if N == 0:
-            return [assoc.NEW] * M
-        h, H_theta = self._predicted()
-        pairing = self._by_track(keyframe, observed, h, H_theta) if self.known else [assoc.NEW] * M
-        free = np.array([i for i, j in enumerate(pairing) if j == assoc.NEW], np.int64)
-        taken = np.zeros(N, bool)
-        taken[[j for j in pairing if j >= 0]] = True
-        if len(free):
-            for i, j in zip(free.tolist(), self._by_likelihood(keyframe, observed, free, ~taken, h, H_theta)):
-                pairing[i] = j
-        return pairing
 
     def _by_likelihood(self, keyframe: VisualKeyframe, observed: _Observed, obs: np.ndarray, open_points: np.ndarray,
                        h: np.ndarray, H_theta: np.ndarray) -> list[int]:

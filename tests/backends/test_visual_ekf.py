@@ -1,6 +1,6 @@
 """EKF-SLAM of a camera's 3D points: a synthetic world with exact noise (the map beats the odometry,
 the filter's innovations match its covariance, the local map stays bounded), and a simulated RGB-D
-walk through ``slamkit run --backend ekf``."""
+walk through ``slamkit run --backend ekf`` and with a black frame in it."""
 
 from __future__ import annotations
 
@@ -17,8 +17,12 @@ from backends.visual_ekf import VisualEkfBackend
 from pipeline.config import load_config
 from pipeline.errors import BadConfigError
 from pipeline.geometry import invert_pose
+from pipeline.odometry.config import VisualOdometryConfig
+from pipeline.odometry.visual import VisualOdometry
 from pipeline.runner import run
-from pipeline.types import EstimatorInput, OdometryStep, VisualKeyframe
+from pipeline.sources import open_source
+from pipeline.sources.config import SourceConfig
+from pipeline.types import EstimatorInput, Image, OdometryStep, PixelFormat, VisualKeyframe
 from tests.pipeline.test_visual_odometry import _simulated
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
@@ -90,9 +94,13 @@ def test_a_camera_log_with_a_map_to_localize_on_is_refused_with_the_reason(tmp_p
         run(log, load_config(None, ["backend.submaps.enabled=true"], backend="ekf"), tmp_path / "runs")
 
 
-def test_a_simulated_rgbd_walk_is_mapped_by_the_ekf_within_one_percent_of_its_path(tmp_path: Path) -> None:
-    log = _simulated(tmp_path, "rgbd", 4.0, 15.0)
-    result = run(log, load_config(backend="ekf"), tmp_path / "runs")
+@pytest.fixture(scope="module")
+def rgbd_walk(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _simulated(tmp_path_factory.mktemp("rgbd"), "rgbd", 4.0, 15.0)
+
+
+def test_a_simulated_rgbd_walk_is_mapped_by_the_ekf_within_one_percent_of_its_path(rgbd_walk: Path, tmp_path: Path) -> None:
+    result = run(rgbd_walk, load_config(backend="ekf"), tmp_path / "runs")
     estimator, accuracy = result.metrics["estimator"], result.metrics["accuracy"]
     assert estimator["mode"] == "visual_ekf_slam" and estimator["keyframes"] >= 3
     assert estimator["observations"]["paired"] > 100
@@ -104,3 +112,23 @@ def test_a_simulated_rgbd_walk_is_mapped_by_the_ekf_within_one_percent_of_its_pa
     walls = np.abs([lm["z"] for lm in landmarks])  # the hallway's points lie between its floor and ceiling
     assert np.quantile(walls, 0.99) < 3.5, np.quantile(walls, 0.99)
     assert (result.folder / "sparse_map.ply").is_file() and (result.folder / "trajectory.png").is_file()
+
+
+@pytest.mark.parametrize("black", [[20], list(range(20, 26))])
+def test_black_frames_do_not_lead_the_map_astray(rgbd_walk: Path, black: list[int]) -> None:
+    """A black image loses the odometry's track: its pose is predicted decimetres uncertain, and a
+    pairing searched in a gate that wide takes the hallway's repeated texture for the map (0.5 m off
+    when pairs were searched before the tracks had corrected the pose). The tracks go first; the
+    filter ends within 5 cm of the truth, as the odometry does."""
+    odometry = VisualOdometry(VisualOdometryConfig())
+    ekf = VisualEkfBackend(EkfConfig(association="known"), known_correspondence=True)
+    first, errors = None, []
+    for frame in open_source(rgbd_walk, SourceConfig()):
+        if frame.index in black:
+            frame.data = Image(frame.stamp_ns, frame.data.frame_id, PixelFormat.BGR8, np.zeros_like(frame.data.pixels))
+        step = odometry.step(frame)
+        ekf.step(EstimatorInput(step.index, step.stamp_ns, step, keyframe=odometry.last_keyframe))
+        first = frame.ground_truth.T if first is None else first
+        errors.append(np.linalg.norm(ekf.T[:3, 3] - (invert_pose(first) @ frame.ground_truth.T)[:3, 3]))
+    assert odometry.metrics()["visual"]["lost_frames"] == len(black)
+    assert max(errors[-10:]) < 0.05, errors[-10:]
