@@ -133,6 +133,9 @@ class VisualEkfConfig(BaseModel):
                              "pair with a map point at most this many bits apart")
     max_l2: float = Field(250.0, gt=0, description="Signature gate for float descriptors (SIFT, whose vectors OpenCV "
                           "scales to a norm of about 512): the largest Euclidean distance")
+    descriptor_ratio: float = Field(
+        0.8, gt=0, le=1, description="A keypoint paired by the filter (not by its track) is left out when its best "
+        "descriptor among the points inside its gate is not below this share of the second best (Lowe's ratio test)")
     depth_sigma_scale: float = Field(
         3.0, gt=0, description="A keypoint's depth counts in this many of its stated sigmas, as in the odometry's "
         "refinement and the bundle adjustment: keypoints sit on edges and corners, where depth errs most")

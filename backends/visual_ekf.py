@@ -188,12 +188,29 @@ class VisualEkfBackend:
         rows, cols = rows[close], cols[close]
         d2 = np.full((M, N), np.inf)
         log_det = np.zeros((M, N))
+        ambiguous = np.zeros(M, bool)
         if len(rows):
             S = self._blocks(candidates[cols], H_theta) + observed.R[obs[rows]]
             nu = observed.z[obs[rows]] - h[candidates[cols]]
             d2[rows, cols] = np.einsum("ni,ni->n", nu, np.linalg.solve(S, nu[:, :, None])[:, :, 0])
             log_det[rows, cols] = np.linalg.slogdet(S)[1]
-        return [int(candidates[j]) if j >= 0 else j for j in assoc.maximum_likelihood(d2, log_det, self._gate, self._new)]
+            ambiguous = self._ambiguous(rows, cols, distance[close], d2, M, N)
+            d2[ambiguous] = np.inf
+        pairing = assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+        return [assoc.DISCARD if ambiguous[i] else int(candidates[j]) if j >= 0 else j for i, j in enumerate(pairing)]
+
+    def _ambiguous(self, rows: np.ndarray, cols: np.ndarray, distance: np.ndarray, d2: np.ndarray, M: int,
+                   N: int) -> np.ndarray:
+        """The observations whose best descriptor among the points inside their gate is not clearly
+        better than the second best (Lowe's ratio test, as the odometry's matching): a repeated texture
+        seen from a pose decimetres uncertain, where the likeliest point is as often a copy."""
+        descriptor = np.full((M, N), np.inf)
+        descriptor[rows, cols] = distance
+        descriptor[~(d2 < self._gate)] = np.inf
+        if N < 2:
+            return np.zeros(M, bool)
+        two = np.partition(descriptor, 1, axis=1)[:, :2]
+        return np.isfinite(two[:, 1]) & (two[:, 0] > self.visual.descriptor_ratio * two[:, 1])
 
     def _by_track(self, keyframe: VisualKeyframe, observed: _Observed, h: np.ndarray, H_theta: np.ndarray) -> list[int]:
         """The visual odometry's track ids as the pairing where they name a point in the filter, each

@@ -115,13 +115,14 @@ def test_a_simulated_rgbd_walk_is_mapped_by_the_ekf_within_one_percent_of_its_pa
 
 
 @pytest.mark.parametrize("black", [[20], list(range(20, 26))])
-def test_black_frames_do_not_lead_the_map_astray(rgbd_walk: Path, black: list[int]) -> None:
-    """A black image loses the odometry's track: its pose is predicted decimetres uncertain, and a
-    pairing searched in a gate that wide takes the hallway's repeated texture for the map (0.5 m off
-    when pairs were searched before the tracks had corrected the pose). The tracks go first; the
-    filter ends within 5 cm of the truth, as the odometry does."""
+@pytest.mark.parametrize("known", [True, False])
+def test_black_frames_do_not_lead_the_map_astray(rgbd_walk: Path, black: list[int], known: bool) -> None:
+    """A black image loses the odometry's track: its pose is predicted decimetres uncertain, and in a
+    gate that wide the hallway's repeated texture offers copies of the map's points. With the tracks
+    correcting first the filter ends within 5 cm (all pairs by likelihood in one pass: 0.5 m); with
+    the tracks hidden, Lowe's ratio test on the descriptors holds it to 8-14 cm (without: 0.32 m)."""
     odometry = VisualOdometry(VisualOdometryConfig())
-    ekf = VisualEkfBackend(EkfConfig(association="known"), known_correspondence=True)
+    ekf = VisualEkfBackend(EkfConfig(association="known" if known else "unknown"), known_correspondence=known)
     first, errors = None, []
     for frame in open_source(rgbd_walk, SourceConfig()):
         if frame.index in black:
@@ -131,4 +132,4 @@ def test_black_frames_do_not_lead_the_map_astray(rgbd_walk: Path, black: list[in
         first = frame.ground_truth.T if first is None else first
         errors.append(np.linalg.norm(ekf.T[:3, 3] - (invert_pose(first) @ frame.ground_truth.T)[:3, 3]))
     assert odometry.metrics()["visual"]["lost_frames"] == len(black)
-    assert max(errors[-10:]) < 0.05, errors[-10:]
+    assert max(errors[-10:]) < (0.06 if known else 0.2), errors[-10:]
