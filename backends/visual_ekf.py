@@ -57,6 +57,14 @@ class _Observed:
     rows: np.ndarray
 
 
+def _skews(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrices [v]x of the rows of ``v``: (N, 3) -> (N, 3, 3)."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return out
+
+
 class VisualEkfBackend:
     """EKF-SLAM over a camera log's steps and its keyframes' 3D points, with a bounded local map."""
 
@@ -154,10 +162,7 @@ class VisualEkfBackend:
         R, t = self.T[:3, :3], self.T[:3, 3]
         offsets = self.points - t
         h = offsets @ R
-        crosses = np.zeros((len(offsets), 3, 3))
-        crosses[:, 0, 1], crosses[:, 0, 2], crosses[:, 1, 2] = -offsets[:, 2], offsets[:, 1], -offsets[:, 0]
-        crosses[:, 1, 0], crosses[:, 2, 0], crosses[:, 2, 1] = offsets[:, 2], -offsets[:, 1], offsets[:, 0]
-        return h, np.einsum("ji,njk->nik", R, crosses)
+        return h, np.einsum("ji,njk->nik", R, _skews(offsets))
 
     def _blocks(self, j: np.ndarray, H_theta: np.ndarray) -> np.ndarray:
         """H P H^T (len(j), 3, 3) of the points ``j`` (their H blocks in dtheta ``H_theta``)."""
@@ -235,17 +240,16 @@ class VisualEkfBackend:
         h, H_theta = self._predicted()
         R = self.T[:3, :3]
         n, m = len(self.P), len(rows)
-        blocks = np.zeros((m, 3, n))  # one 3-row block per pair: -R^T in dt, its dtheta block, R^T in its point
-        blocks[:, :, :3] = -R.T
-        blocks[:, :, 3:_POSE] = H_theta[cols]
-        for c in range(3):
-            blocks[np.arange(m), :, _POSE + 3 * cols + c] = R.T[:, c]
-        H = blocks.reshape(3 * m, n)
+        # H has, per pair, -R^T in dt, its dtheta block and R^T in its point: P H^T and H P H^T are
+        # gathered from those columns instead of multiplied by the mostly zero 3m x n matrix.
+        points = _POSE + 3 * cols[:, None] + np.arange(3)  # (m, 3): each pair's point columns
+        PHt = (-(self.P[:, :3] @ R)[:, None, :] + np.einsum("nc,kdc->nkd", self.P[:, 3:_POSE], H_theta[cols])
+               + self.P[:, points] @ R).reshape(n, 3 * m)
+        HPHt = (-(R.T @ PHt[:3])[None] + np.einsum("kdc,cj->kdj", H_theta[cols], PHt[3:_POSE])
+                + np.einsum("cd,kcj->kdj", R, PHt[points]))
+        S = HPHt.reshape(3 * m, 3 * m) + block_diag(*observed.R[rows])
         nu = (observed.z[rows] - h[cols]).reshape(-1)
-        noise = block_diag(*observed.R[rows])
-        PHt = self.P @ H.T
-        S = H @ PHt + noise
-        S_blocks = np.stack([S[3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(m)])
+        S_blocks = S.reshape(m, 3, m, 3)[np.arange(m), :, np.arange(m), :]
         nu_blocks = nu.reshape(m, 3)
         self.nis += np.einsum("ni,ni->n", nu_blocks, np.linalg.solve(S_blocks, nu_blocks[:, :, None])[:, :, 0]).tolist()
         factor = np.linalg.cholesky(S)
@@ -268,14 +272,14 @@ class VisualEkfBackend:
         self.counts["not_mapped"] += len(order) - len(taken)
         R, t = self.T[:3, :3], self.T[:3, 3]
         world = observed.z[taken] @ R.T
-        A = np.zeros((3 * len(taken), _POSE))  # d p / d (dt, dtheta), stacked
-        A[:, :3] = np.tile(np.eye(3), (len(taken), 1))
-        for k, offset in enumerate(world):
-            A[3 * k:3 * k + 3, 3:] = -skew(offset)
+        k = len(taken)
+        jacobians = np.zeros((k, 3, _POSE))  # d p / d (dt, dtheta) of each new point
+        jacobians[:, :, :3] = np.eye(3)
+        jacobians[:, :, 3:] = -_skews(world)
+        A = jacobians.reshape(3 * k, _POSE)
         cross = A @ self.P[:_POSE, :]
         own = A @ self.P[:_POSE, :_POSE] @ A.T
-        for k, i in enumerate(taken.tolist()):
-            own[3 * k:3 * k + 3, 3 * k:3 * k + 3] += R @ observed.R[i] @ R.T
+        own.reshape(k, 3, k, 3)[np.arange(k), :, np.arange(k), :] += np.einsum("ij,njk,lk->nil", R, observed.R[taken], R)
         self.P = np.block([[self.P, cross.T], [cross, own]])
         self.points = np.vstack((self.points, world + t))
         for i in taken.tolist():
