@@ -51,6 +51,23 @@ class PoleConfig(BaseModel):
 _SURFACE_MARGIN_M = 0.1  # points this far beyond the fitted surface are not the trunk's own
 _GROUND_CELL_M = 2.0
 _GROUND_MAX_Z_M = 1.0  # only points lower than this (base frame) can be ground
+_DENSE_GROUND_CELLS = 1 << 16  # up to this many cells the ground is found on a dense grid
+
+
+def _inverse_3x3(A: np.ndarray) -> np.ndarray:
+    """The inverses of a stack (K, 3, 3) of symmetric matrices by their adjugates, and pseudo-inverses
+    where one is singular (a cluster of one column of points): numpy's batched inv and pinv cost
+    more than the Gauss-Newton step itself on a frame's 20-odd clusters."""
+    a, b, c, d, e, f = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2], A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    adjugate = np.stack([np.stack([c00, c01, c02], -1), np.stack([c01, c11, c12], -1), np.stack([c02, c12, c22], -1)], 1)
+    regular = np.abs(det) > 1e-9 * np.abs(a * d * f)
+    inverse = adjugate / np.where(regular, det, 1.0)[:, None, None]
+    if not regular.all():
+        inverse[~regular] = np.linalg.pinv(A[~regular])
+    return inverse
 
 
 def fit_circle(xy: np.ndarray, point_sigma: float, radius_prior: tuple[float, float] | None = None,
@@ -72,23 +89,30 @@ def fit_circles(xy: np.ndarray, group: np.ndarray, count: int, point_sigma: floa
     (Kasa) fit. A far trunk shows a few points of its near side, which fix its near surface well
     but its radius, and so its centre, badly: ``radius_prior`` (mean, sigma) adds the weak knowledge
     of how thick trunks are, and the covariance, (J^T W J)^-1, carries it. All clusters of a frame are
-    solved together, each step's 3x3 normal equations summed per cluster by bincount: one fit at a
-    time cost a millisecond of numpy calls, 29 ms of a park sweep's 23 trunks.
+    solved together, each step's 3x3 normal equations summed per cluster by one reduceat over the
+    points sorted by cluster: one fit at a time cost a millisecond of numpy calls, 29 ms of a park
+    sweep's 23 trunks.
     """
-    def per_cluster(values: np.ndarray) -> np.ndarray:
-        return np.bincount(group, weights=values, minlength=count)
+    order = np.argsort(group, kind="stable")  # each cluster's points together: one reduceat sums them all
+    xy, group = xy[order], group[order]
+    sizes = np.bincount(group, minlength=count)
+    starts = np.minimum(np.cumsum(sizes) - sizes, max(len(xy) - 1, 0))
 
-    n = np.maximum(per_cluster(np.ones(len(xy))), 1.0)
-    mean = np.column_stack((per_cluster(xy[:, 0]), per_cluster(xy[:, 1]))) / n[:, None]
+    def per_cluster(values: np.ndarray) -> np.ndarray:
+        """Each cluster's sum of ``values`` (N,) or (N, m)."""
+        sums = np.add.reduceat(values, starts, axis=0) if len(values) else np.zeros((count, *values.shape[1:]))
+        sums[sizes == 0] = 0.0  # reduceat gives an empty cluster its next point, not nothing
+        return sums
+
+    n = np.maximum(sizes, 1).astype(float)
+    mean = per_cluster(xy) / n[:, None]
     local = xy - mean[group]  # each cluster about its centroid: the normal equations stay well conditioned
     x, y = local[:, 0], local[:, 1]
     b = x * x + y * y
-    sx, sy = per_cluster(x), per_cluster(y)
-    sxy = per_cluster(x * y)
-    AtA = np.stack([np.stack([4 * per_cluster(x * x), 4 * sxy, 2 * sx], -1),
-                    np.stack([4 * sxy, 4 * per_cluster(y * y), 2 * sy], -1), np.stack([2 * sx, 2 * sy, n], -1)], 1)
-    Atb = np.stack([2 * per_cluster(x * b), 2 * per_cluster(y * b), per_cluster(b)], -1)
-    kasa = np.einsum("kij,kj->ki", np.linalg.pinv(AtA), Atb)
+    sx, sy, sxx, sxy, syy, sxb, syb, sb = per_cluster(np.column_stack((x, y, x * x, x * y, y * y, x * b, y * b, b))).T
+    AtA = np.stack([np.stack([4 * sxx, 4 * sxy, 2 * sx], -1),
+                    np.stack([4 * sxy, 4 * syy, 2 * sy], -1), np.stack([2 * sx, 2 * sy, n], -1)], 1)
+    kasa = np.einsum("kij,kj->ki", _inverse_3x3(AtA), np.column_stack((2 * sxb, 2 * syb, sb)))
     radius = np.sqrt(np.maximum(kasa[:, 2] + kasa[:, 0] ** 2 + kasa[:, 1] ** 2, 1e-12))
     if radius_prior is not None:  # the algebraic fit of a short, flat arc: start from a typical trunk
         radius = np.where((radius_prior[0] / 4 < radius) & (radius < 4 * radius_prior[0]), radius, radius_prior[0])
@@ -96,31 +120,32 @@ def fit_circles(xy: np.ndarray, group: np.ndarray, count: int, point_sigma: floa
     # circle in front of it, on the sensor's side, which no trunk can be.
     away = mean / np.maximum(np.linalg.norm(mean, axis=1), 1e-9)[:, None]
     params = np.column_stack((radius[:, None] * away, radius))  # the centre about the cluster's centroid
+    weight = 1.0 / point_sigma ** 2
 
     def normal_equations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """J^T W J, J^T W r and the geometric residuals, J = -(u_x, u_y, 1) for u the unit vector from the centre."""
         d = local - p[group, :2]
         dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
         geometric = dist - p[group, 2]
-        J = np.column_stack((-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(xy)))) / point_sigma
-        JtJ = np.empty((count, 3, 3))
-        for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)):
-            JtJ[:, i, j] = JtJ[:, j, i] = per_cluster(J[:, i] * J[:, j])
-        residual = geometric / point_sigma
-        gradient = np.column_stack([per_cluster(J[:, i] * residual) for i in range(3)])
+        ux, uy = d[:, 0] / dist, d[:, 1] / dist
+        s = per_cluster(np.column_stack((ux * ux, ux * uy, ux, uy * uy, uy, ux * geometric, uy * geometric,
+                                         geometric))) * weight
+        JtJ = np.stack([s[:, [0, 1, 2]], s[:, [1, 3, 4]], np.column_stack((s[:, 2], s[:, 4], n * weight))], 1)
+        gradient = -s[:, 5:8]
         if radius_prior is not None:
             JtJ[:, 2, 2] += 1.0 / radius_prior[1] ** 2
             gradient[:, 2] += (p[:, 2] - radius_prior[0]) / radius_prior[1] ** 2
         return JtJ, gradient, geometric
 
-    for _ in range(iterations):  # pinv, not solve: a cluster of one column of points has singular equations
+    for _ in range(iterations):
         JtJ, gradient, _ = normal_equations(params)
-        step = -np.einsum("kij,kj->ki", np.linalg.pinv(JtJ), gradient)
+        step = -np.einsum("kij,kj->ki", _inverse_3x3(JtJ), gradient)
         params += step
         if np.abs(step).max() < 1e-6:
             break
     JtJ, _, geometric = normal_equations(params)
     rms = np.sqrt(per_cluster(geometric ** 2) / n)
-    return mean + params[:, :2], params[:, 2].copy(), np.linalg.pinv(JtJ), rms
+    return mean + params[:, :2], params[:, 2].copy(), _inverse_3x3(JtJ), rms
 
 
 def _away_from_sensor(xy: np.ndarray) -> np.ndarray:
@@ -139,10 +164,20 @@ def base_points(frame: SensorFrame) -> np.ndarray:
 
 def ground_height(points: np.ndarray) -> np.ndarray:
     """Per point, the ground under it: the lowest low point of its 2 m cell (0 where there is none)."""
-    cells = np.floor(points[:, :2] / _GROUND_CELL_M).astype(np.int64)
-    # One int64 a cell (x above, y's low 32 bits below): numpy's unique on it is many times its unique on rows.
-    keys, inverse = np.unique((cells[:, 0] << 32) + (cells[:, 1] & 0xFFFFFFFF), return_inverse=True)
-    lowest = np.full(len(keys), np.inf)
+    if len(points) == 0:
+        return np.zeros(0)
+    # Per column: numpy's reductions along axis 0 of an (N, 2) array are several times slower.
+    gx = np.floor(points[:, 0] / _GROUND_CELL_M).astype(np.int64)
+    gy = np.floor(points[:, 1] / _GROUND_CELL_M).astype(np.int64)
+    x0, y0 = gx.min(), gy.min()
+    nx, ny = int(gx.max() - x0) + 1, int(gy.max() - y0) + 1
+    if nx * ny <= _DENSE_GROUND_CELLS:  # a sweep's cells in range: a dense grid, no sort
+        inverse, cell_count = (gx - x0) * ny + (gy - y0), nx * ny
+    else:
+        # One int64 a cell (x above, y's low 32 bits below): numpy's unique on it is many times its unique on rows.
+        keys, inverse = np.unique((gx << 32) + (gy & 0xFFFFFFFF), return_inverse=True)
+        cell_count = len(keys)
+    lowest = np.full(cell_count, np.inf)
     low = points[:, 2] < _GROUND_MAX_Z_M
     np.minimum.at(lowest, inverse[low], points[low, 2])
     lowest[~np.isfinite(lowest)] = 0.0
@@ -167,7 +202,7 @@ class PoleExtractor(ExtractorDefaults):
         cfg = self.config
         if len(points) == 0:
             return []
-        points = points[np.hypot(points[:, 0], points[:, 1]) < cfg.max_range_m]
+        points = points[points[:, 0] ** 2 + points[:, 1] ** 2 < cfg.max_range_m ** 2]
         if len(points) == 0:
             return []
         height = points[:, 2] - ground_height(points)
@@ -197,34 +232,32 @@ class PoleExtractor(ExtractorDefaults):
         np.minimum.at(z_min, point_label, band[:, 2])
         np.maximum.at(z_max, point_label, band[:, 2])
         np.maximum.at(z_max, column_label[column_label >= 0], column[inside][column_label >= 0, 2])
-        slices = ndimage.find_objects(labels)
+        # Each cluster's extent in cells (its bounding box, as ndimage.find_objects gives, at a tenth of the cost).
+        extent = np.zeros(count, dtype=np.int64)
+        for axis in (0, 1):
+            low, high = np.full(count, np.iinfo(np.int64).max), np.full(count, -1)
+            np.minimum.at(low, point_label, cell[:, axis])
+            np.maximum.at(high, point_label, cell[:, axis])
+            extent = np.maximum(extent, high - low + 1)
         from scipy.spatial import cKDTree  # here: importing scipy.spatial costs a fifth of a second of start-up
 
-        candidates = []
-        for k in np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)).tolist():
-            rows, cols = slices[k]
-            if max(rows.stop - rows.start, cols.stop - cols.start) * cfg.cell_m <= cfg.max_width_m:
-                candidates.append(k)
-        if not candidates:
+        candidates = np.flatnonzero((sizes >= cfg.min_points) & (z_max - z_min >= cfg.min_vertical_extent_m)
+                                    & (extent * cfg.cell_m <= cfg.max_width_m))
+        if not len(candidates):
             return []
         number = np.full(count, -1)
         number[candidates] = np.arange(len(candidates))
         chosen = number[point_label] >= 0
-        fitted = self._fit_all(band[chosen, :2], number[point_label[chosen]], len(candidates))
-        observations: list[LandmarkObservation] = []
-        tree = None
-        for k, observation in zip(candidates, fitted):
-            if observation is None:
-                continue
-            if cfg.isolation_m > 0:
-                assert observation.signature is not None  # a fitted pole has its radius
-                tree = tree if tree is not None else cKDTree(band[:, :2])
-                around = band[tree.query_ball_point(observation.z, observation.signature + cfg.isolation_m), :2]
-                beyond = np.hypot(*(around - observation.z).T) > observation.signature + _SURFACE_MARGIN_M
-                if np.count_nonzero(beyond) > max(3, 3 * sizes[k] // 4):
-                    continue  # part of something larger: a wall, a car, a hedge
-            observations.append(observation)
-        return observations
+        centres, radii, covariances, good = self._fit_all(band[chosen, :2], number[point_label[chosen]], len(candidates))
+        if cfg.isolation_m > 0 and good.any():
+            # A trunk stands free: few band points between its surface and isolation_m beyond it.
+            tree = cKDTree(band[:, :2])
+            kept = np.flatnonzero(good)
+            within = tree.query_ball_point(centres[kept], radii[kept] + cfg.isolation_m, return_length=True)
+            on = tree.query_ball_point(centres[kept], radii[kept] + _SURFACE_MARGIN_M, return_length=True)
+            limit = np.maximum(3, 3 * sizes[candidates[kept]] // 4)
+            good[kept[within - on > limit]] = False  # part of something larger: a wall, a car, a hedge
+        return self._observations(centres[good], radii[good], covariances[good])
 
     def visible(self, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray, kinds: np.ndarray) -> np.ndarray:
         """Which true poles and trunks of the (deskewed) frame it could have found."""
@@ -245,8 +278,9 @@ class PoleExtractor(ExtractorDefaults):
                 seen[j] = np.ptp(on @ across) >= cfg.min_arc_width_m
         return seen
 
-    def _fit_all(self, xy: np.ndarray, group: np.ndarray, count: int) -> list[LandmarkObservation | None]:
-        """Each cluster's trunk (its points ``xy`` numbered by ``group``), or None where it is none."""
+    def _fit_all(self, xy: np.ndarray, group: np.ndarray, count: int) -> tuple[np.ndarray, ...]:
+        """Each cluster's circle (its points ``xy`` numbered by ``group``): centres (K, 2), radii (K,),
+        covariances of (cx, cy, r) (K, 3, 3), and whether it is a trunk (K,)."""
         cfg = self.config
         n = np.maximum(np.bincount(group, minlength=count), 1)
         centroid = np.column_stack([np.bincount(group, weights=xy[:, i], minlength=count) for i in range(2)]) / n[:, None]
@@ -276,17 +310,20 @@ class PoleExtractor(ExtractorDefaults):
         good = (wide & (cfg.min_radius_m <= radii) & (radii <= cfg.max_radius_m) & (rms <= cfg.max_fit_rms_m)
                 & (np.linalg.norm(centres - centroid, axis=1) <= 2 * radii + cfg.cell_m)  # not a fit far from its points
                 & (ranges >= centroid_ranges))  # the centre of a seen surface lies behind it
-        return [self._observation(centres[k], float(radii[k]), covs[k]) if good[k] else None for k in range(count)]
+        return centres, radii, covs, good
 
-    def _observation(self, centre: np.ndarray, radius: float, cov: np.ndarray) -> LandmarkObservation:
-        """The trunk as a landmark: its centre with the fit's covariance and what the fit does not see."""
+    def _observations(self, centres: np.ndarray, radii: np.ndarray, covariances: np.ndarray) -> list[LandmarkObservation]:
+        """The trunks as landmarks: their centres with the fits' covariances and what a fit does not see."""
         cfg = self.config
         # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): farther out the visible arc
         # spans two or three columns, the fitted radius comes out short and the centre near; the
         # fit's own covariance does not see that bias, so it is added as variance along the ray.
-        ray = centre / max(float(np.linalg.norm(centre)), 1e-9)
-        far = cfg.far_radial_sigma_per_m * max(0.0, float(np.linalg.norm(centre)) - cfg.far_start_m)
-        R = cov[:2, :2] + np.eye(2) * cfg.position_floor_m ** 2 + far ** 2 * np.outer(ray, ray)
+        ranges = np.linalg.norm(centres, axis=1)
+        ray = centres / np.maximum(ranges, 1e-9)[:, None]
+        far = cfg.far_radial_sigma_per_m * np.maximum(0.0, ranges - cfg.far_start_m)
+        R = (covariances[:, :2, :2] + np.eye(2) * cfg.position_floor_m ** 2
+             + (far ** 2)[:, None, None] * np.einsum("ki,kj->kij", ray, ray))
         # The radius shares the far bias (it is what makes the centre near) and a floor for the facets.
-        signature_variance = float(cov[2, 2]) + cfg.radius_floor_m ** 2 + far ** 2
-        return LandmarkObservation(centre.copy(), R, signature=radius, signature_variance=signature_variance)
+        signature_variance = covariances[:, 2, 2] + cfg.radius_floor_m ** 2 + far ** 2
+        return [LandmarkObservation(centres[k].copy(), R[k], signature=float(radii[k]),
+                                    signature_variance=float(signature_variance[k])) for k in range(len(centres))]

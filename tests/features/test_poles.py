@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from features.poles import PoleConfig, PoleExtractor, fit_circle
+from features.poles import PoleConfig, PoleExtractor, fit_circle, fit_circles
 from pipeline.config import SlamkitConfig
 from pipeline.feature_survey import survey
 from pipeline.simulation.config import SimulationConfig
@@ -25,6 +25,21 @@ def test_circle_fit_recovers_a_partial_arc_with_an_honest_covariance() -> None:
         errors.append(np.linalg.solve(np.linalg.cholesky(cov[:2, :2]), c - centre))
         assert abs(r - radius) < 0.05 and rms < 3 * sigma
     assert 0.7 < np.var(errors) < 1.4  # unit variance: the covariance is the fit's real spread
+
+
+def test_a_degenerate_cluster_does_not_disturb_the_others_fitted_with_it() -> None:
+    """Clusters are fitted together; one whose points are a single column (singular normal equations,
+    solved by the pseudo-inverse) leaves its neighbour's fit as it is alone."""
+    rng = np.random.default_rng(4)
+    angles = np.linspace(np.pi - 1.0, np.pi + 1.0, 20)
+    arc = np.array([10.0, 0.0]) + 0.3 * np.column_stack((np.cos(angles), np.sin(angles))) + rng.normal(0, 0.01, (20, 2))
+    column = np.tile([5.0, 4.0], (12, 1))
+    alone = fit_circle(arc, 0.01, (0.25, 0.15))
+    centres, radii, covariances, rms = fit_circles(np.vstack((column, arc)), np.r_[np.zeros(12, int), np.ones(20, int)], 2,
+                                                   0.01, (0.25, 0.15))
+    np.testing.assert_allclose(centres[1], alone[0], atol=1e-9)
+    np.testing.assert_allclose(covariances[1], alone[2], rtol=1e-6)
+    assert np.all(np.isfinite(centres)) and np.all(np.isfinite(covariances)) and abs(radii[1] - 0.3) < 0.05
 
 
 def test_a_wall_and_a_single_column_are_not_trunks() -> None:
