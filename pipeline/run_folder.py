@@ -26,7 +26,6 @@ from pipeline.mapping.cloud_map import assemble, write_point_cloud
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.dense import KeyframeImages
 from pipeline.mapping.occupancy import OccupancyGrid, build_grid, write_map_server
-from pipeline.mapping.results_mcap import write_results_mcap
 from pipeline.mapping.scan_store import INDEX, KeptScan, ScanStore
 from pipeline.output_config import FORMATS
 from pipeline.outputs import (atomic_write_bytes, write_json, write_kitti, write_landmarks, write_coloured_points, write_text,
@@ -116,6 +115,9 @@ def write_outputs(folder: Path, record: RunRecord, mapping: MappingConfig, forma
     if "g2o" in formats:
         written.append(_write_graph(folder / "pose_graph.g2o", record, estimate))
     if "mcap" in formats:
+        # Here, not at the top: Foxglove's protobuf schemas take 40 ms to import, before the first frame otherwise.
+        from pipeline.mapping.results_mcap import write_results_mcap
+
         # The truth where the estimate starts, so both begin together in Foxglove's map frame.
         written.append(write_results_mcap(folder / "results.mcap", estimate, _truth_from_start(record), record.landmarks,
                                           cloud, grid))
