@@ -125,7 +125,9 @@ class SubmapEkfBackend:
         since = len(self.submaps) - self._joined_at
         if self._loops_since_join and since >= max(self.settings.join_every, self.settings.join_growth * self._joined_at):
             self._solve()
+        noise = local.noise
         self.current = EkfSlamBackend(self.config, self.known)
+        self.current.noise = noise  # one estimate of the log's noise over every submap, not one a submap
         self._frames_in_current, self._path_in_current = 0, 0.0
 
     def _identify(self, submap: ClosedSubmap, records: list[LandmarkRecord]) -> bool:
@@ -266,6 +268,8 @@ class SubmapEkfBackend:
                    "submaps": len(self.submaps), "loop_closures": self.loops, "joins": self.joins,
                    "association": "known" if self.known else "maximum_likelihood",
                    "max_landmarks_per_submap": self.settings.max_landmarks}
+        if self.current.noise is not None:
+            metrics["noise_scales"] = self.current.noise.metrics()
         return Estimate(trajectory, table, list(self.associations), list(self.decisions), list(self.nis), 2,
                         metrics=metrics)
 

@@ -114,6 +114,19 @@ def test_hidden_ids_are_found_within_and_across_submaps(world: list) -> None:
     assert _path_rmse(world, estimate) <= 2.0 * _path_rmse(world, full)
 
 
+def test_the_noise_scales_are_estimated_over_every_submap(tmp_path: Path) -> None:
+    """A log stating a fifth of its noise's sigma: one estimate carried from submap to submap reports
+    the variance about 25 times the stated, as the full EKF does, and over all the log's pairings."""
+    log = tmp_path / "understated.txt"
+    simulate_landmark_world(LandmarkWorldConfig(landmarks=100, seed=3, stated_noise_scale=0.2), log)
+    frames = list(LandmarkLogSource(log))
+    backend = _submaps("known")
+    scales = feed(backend, frames).metrics["noise_scales"]
+    assert len(backend.submaps) >= 4 and not scales["applied"]
+    assert scales["samples"] > 5 * SubmapConfig().max_landmarks, scales  # more than the last submap's pairings
+    assert 10 <= scales["observation_along"] <= 60 and 10 <= scales["observation_across"] <= 60, scales
+
+
 def test_it_pickles_mid_run_for_checkpoints(world: list) -> None:
     backend = _submaps("known")
     for frame in world[:300]:
