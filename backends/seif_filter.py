@@ -59,29 +59,40 @@ class SparseInformationFilter:
     # -- the block of the pose and the active landmarks ------------------------------------------------
 
     def _gather(self, landmarks: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Omega, xi and mu on the pose and ``landmarks`` (dense, 3 + 2k)."""
+        """Omega, xi and mu on the pose and ``landmarks`` (dense, 3 + 2k). The blocks are written by one
+        fancy assignment each kind, not one slice at a time: at 40 active that was 4 ms a frame."""
         k = len(landmarks)
         n = 3 + 2 * k
         omega = np.zeros((n, n))
         omega[:3, :3] = self.omega_xx
         xi, mu = np.empty(n), np.empty(n)
         xi[:3], mu[:3] = self.xi_x, self.mu_x
-        position = {j: 3 + 2 * a for a, j in enumerate(landmarks)}
-        for j, r in position.items():
-            omega[r:r + 2, r:r + 2] = self.omega[j]
-            xi[r:r + 2], mu[r:r + 2] = self.xi[j], self.mu[j]
-            link = self.pose_links.get(j)
-            if link is not None:
-                omega[:3, r:r + 2] = link
-                omega[r:r + 2, :3] = link.T
+        if not k:
+            return omega, xi, mu
+        index = np.asarray(landmarks)
+        xi[3:], mu[3:] = self.xi[index].ravel(), self.mu[index].ravel()
+        view = omega[3:, 3:].reshape(k, 2, k, 2)  # view[a, :, b, :] is the block of landmarks a and b
+        everyone = np.arange(k)
+        view[everyone, :, everyone, :] = self.omega[index]
+        linked = [(a, link) for a, j in enumerate(landmarks) if (link := self.pose_links.get(j)) is not None]
+        if linked:
+            rows = np.array([a for a, _ in linked])
+            pose = omega[:3, 3:].reshape(3, k, 2)
+            pose[:, rows, :] = np.stack([link for _, link in linked], axis=1)
+            omega[3:, :3] = omega[:3, 3:].T
+        pairs, blocks = [], []
         for a, j in enumerate(landmarks):
-            r, links = 3 + 2 * a, self.links[j]
+            links = self.links[j]
             for b in range(a + 1, k):
                 block = links.get(landmarks[b])
                 if block is not None:
-                    c = 3 + 2 * b
-                    omega[r:r + 2, c:c + 2] = block
-                    omega[c:c + 2, r:r + 2] = block.T
+                    pairs.append((a, b))
+                    blocks.append(block)
+        if pairs:
+            a, b = np.array(pairs).T
+            stacked = np.stack(blocks)
+            view[a, :, b, :] = stacked
+            view[b, :, a, :] = stacked.transpose(0, 2, 1)
         return omega, xi, mu
 
     def _scatter(self, landmarks: list[int], omega: np.ndarray, xi: np.ndarray, pose_linked: set[int]) -> None:
@@ -89,19 +100,30 @@ class SparseInformationFilter:
         linked: the motion update fills the block in, and so does sparsification."""
         self.omega_xx = 0.5 * (omega[:3, :3] + omega[:3, :3].T)
         self.xi_x = xi[:3].copy()
-        for a, j in enumerate(landmarks):
-            r = 3 + 2 * a
-            self.omega[j] = 0.5 * (omega[r:r + 2, r:r + 2] + omega[r:r + 2, r:r + 2].T)
-            self.xi[j] = xi[r:r + 2]
+        k = len(landmarks)
+        if not k:
+            return
+        index = np.asarray(landmarks)
+        view = omega[3:, 3:].reshape(k, 2, k, 2)
+        everyone = np.arange(k)
+        own = view[everyone, :, everyone, :]
+        self.omega[index] = 0.5 * (own + own.transpose(0, 2, 1))
+        self.xi[index] = xi[3:].reshape(k, 2)
+        pose = omega[:3, 3:].reshape(3, k, 2).transpose(1, 0, 2).copy()  # (k, 3, 2), a copy per landmark below
+        a, b = np.triu_indices(k, 1)
+        blocks = view[a, :, b, :]  # (pairs, 2, 2): fancy indexing copies, so no block below is a view of omega
+        pair = 0
+        for r, j in enumerate(landmarks):
             if j in pose_linked:
-                self.pose_links[j] = omega[:3, r:r + 2].copy()
+                self.pose_links[j] = pose[r].copy()
             else:
                 self.pose_links.pop(j, None)
-            for b in range(a + 1, len(landmarks)):
-                i, c = landmarks[b], 3 + 2 * b
-                block = omega[r:r + 2, c:c + 2].copy()
-                self.links[j][i] = block
+            links = self.links[j]
+            for i in landmarks[r + 1:]:
+                block = blocks[pair].copy()
+                links[i] = block
                 self.links[i][j] = block.T
+                pair += 1
 
     # -- the three updates --------------------------------------------------------------------------
 
@@ -184,10 +206,15 @@ class SparseInformationFilter:
         omega, xi, _ = self._gather(landmarks)
         rhs = xi.copy()
         inside = set(landmarks)
+        rows, blocks, passive = [], [], []  # each active landmark's links to passive ones, applied at once
         for a, j in enumerate(landmarks):
             for i, block in self.links[j].items():
                 if i not in inside:
-                    rhs[3 + 2 * a:5 + 2 * a] -= block @ self.mu[i]
+                    rows.append(a)
+                    blocks.append(block)
+                    passive.append(i)
+        if rows:
+            np.subtract.at(rhs[3:].reshape(-1, 2), rows, np.einsum("pij,pj->pi", np.stack(blocks), self.mu[passive]))
         covariance = np.linalg.inv(omega)
         solved = covariance @ rhs
         self.pose_covariance = covariance[:3, :3]  # given the passive landmarks: a lower bound
