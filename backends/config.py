@@ -349,8 +349,9 @@ class SeifConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["seif"] = Field("seif", description="The estimator: none, ekf, graph, fastslam or seif (--backend)")
-    max_active: int = Field(30, ge=1, description="Landmarks linked to the pose at most; beyond, the most weakly linked "
-                            "are deactivated (sparsification): the cost of every update depends on this, not on the map")
+    max_active: int = Field(40, ge=1, description="Landmarks linked to the pose at most; beyond, the most weakly linked "
+                            "are deactivated (sparsification): the cost of every update depends on this, not on the map; "
+                            "fewer make each deactivation's approximation count for more (docs/backends.md, SEIF)")
     relax_per_frame: int = Field(20, ge=0, description="Passive landmarks whose mean is relaxed each frame (Gauss-Seidel, "
                                  "round robin): the amortized mean recovery")
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ), as the EKF does: "

@@ -183,7 +183,7 @@ class SparseInformationFilter:
         excess = len(landmarks) - self.max_active
         if excess <= 0:
             return 0
-        # The weakest links go: on Victoria Park (30 active) that leaves the map 2.1 m RMS from the optimum
+        # The weakest links go: on Victoria Park (30 active) that left the map 2.1 m RMS from the optimum
         # against 6.6 m when the least recently seen go, and 0.21 m from the EKF after 1500 frames against 0.83.
         landmarks.sort(key=lambda j: float(np.linalg.norm(self.pose_links[j])))
         leaving, staying = landmarks[:excess], landmarks[excess:]
