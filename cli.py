@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable, Iterable, Iterator
@@ -24,6 +25,12 @@ from rich.table import Table
 from rich.text import Text
 
 from pipeline.errors import BadConfigError, SlamkitError
+
+# numpy's OpenBLAS starts a thread per core for every product. slamkit's are small (a SEIF block of 83, an EKF's
+# rank-6 correction), gain nothing from threads, and two runs side by side (slamkit batch --jobs 2) spin against each
+# other: three times the time (benchmarks/blas_threads.py). Set before numpy loads (the commands import it); a
+# user's own setting wins, and the runs a batch starts inherit it.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 if TYPE_CHECKING:  # the commands import what they use: `slamkit --help` should not load pydantic's models or numpy
     from pipeline.config import SlamkitConfig
