@@ -109,9 +109,10 @@ class SparseInformationFilter:
         own = view[everyone, :, everyone, :]
         self.omega[index] = 0.5 * (own + own.transpose(0, 2, 1))
         self.xi[index] = xi[3:].reshape(k, 2)
-        pose = omega[:3, 3:].reshape(3, k, 2).transpose(1, 0, 2).copy()  # (k, 3, 2), a copy per landmark below
+        # Each block kept is its own copy: a view into these stacks would keep a whole frame's stack alive.
+        pose = omega[:3, 3:].reshape(3, k, 2).transpose(1, 0, 2)  # (k, 3, 2)
         a, b = np.triu_indices(k, 1)
-        blocks = view[a, :, b, :]  # (pairs, 2, 2): fancy indexing copies, so no block below is a view of omega
+        blocks = view[a, :, b, :]  # (pairs, 2, 2)
         pair = 0
         for r, j in enumerate(landmarks):
             if j in pose_linked:
