@@ -325,5 +325,5 @@ class PoleExtractor(ExtractorDefaults):
              + (far ** 2)[:, None, None] * np.einsum("ki,kj->kij", ray, ray))
         # The radius shares the far bias (it is what makes the centre near) and a floor for the facets.
         signature_variance = covariances[:, 2, 2] + cfg.radius_floor_m ** 2 + far ** 2
-        return [LandmarkObservation(centres[k].copy(), R[k], signature=float(radii[k]),
+        return [LandmarkObservation(centres[k].copy(), R[k].copy(), signature=float(radii[k]),
                                     signature_variance=float(signature_variance[k])) for k in range(len(centres))]
