@@ -35,9 +35,11 @@ class Outcome:
 
 
 def completed(folder: Path) -> bool:
-    """A run folder whose metrics.json (written last) says the run went through every frame."""
+    """A run folder whose metrics.json says the run went through every frame and whose batch outcome
+    was written after it: a batch killed between the two would otherwise skip the run on resuming
+    and report it as not run."""
     metrics = folder / "metrics.json"
-    if not metrics.is_file():
+    if not metrics.is_file() or not (folder / "batch_outcome.json").is_file():
         return False
     try:
         return json.loads(metrics.read_text()).get("interrupted") is None

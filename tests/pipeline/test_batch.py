@@ -96,6 +96,17 @@ def test_local_pool_and_ray_give_one_table(plan_folder: Path, tmp_path: Path) ->
     assert len(report(tmp_path / "ray")) == 12 and (tmp_path / "ray" / "batch.csv").is_file()
 
 
+def test_a_run_killed_before_its_outcome_is_written_is_not_complete(tmp_path: Path) -> None:
+    """The runner writes metrics.json, then the batch its outcome: a kill between the two leaves a run
+    that a resumed batch must run again, or its table row says "not run" (seen once under load)."""
+    (tmp_path / "metrics.json").write_text('{"interrupted": null}')
+    assert not completed(tmp_path)
+    (tmp_path / "batch_outcome.json").write_text('{"status": "ok"}')
+    assert completed(tmp_path)
+    (tmp_path / "metrics.json").write_text('{"interrupted": "interrupted by the user"}')
+    assert not completed(tmp_path)
+
+
 @pytest.mark.timeout(300)
 def test_a_killed_batch_reruns_only_the_missing_runs(plan_folder: Path, tmp_path: Path) -> None:
     batch = tmp_path / "killed"
