@@ -28,7 +28,7 @@ from pipeline.errors import BadConfigError, SlamkitError
 
 # numpy's OpenBLAS starts a thread per core for every product. slamkit's are small (a SEIF block of 83, an EKF's
 # rank-6 correction), gain nothing from threads, and two runs side by side (slamkit batch --jobs 2) spin against each
-# other: three times the time (benchmarks/blas_threads.py). Set before numpy loads (the commands import it); a
+# other: 3 to 14 times the time (benchmarks/blas_threads.py). Set before numpy loads (the commands import it); a
 # user's own setting wins, and the runs a batch starts inherit it.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
