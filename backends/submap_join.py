@@ -25,6 +25,7 @@ from pipeline.geometry import wrap_angle
 
 B, L = gtsam.symbol_shorthand.B, gtsam.symbol_shorthand.L
 _PRIOR_SIGMA = 1e-6  # the first submap's frame is the map's origin
+_FIRST_DAMPING, _MAX_DAMPING = 1e-5, 1e5  # Levenberg-Marquardt's damping when a step first fails, and where it gives up
 
 
 @dataclass
@@ -123,11 +124,49 @@ def join(submaps: list[ClosedSubmap], bases: np.ndarray, landmarks: np.ndarray) 
     seen = sorted({g for submap in submaps for g in submap.landmarks})
     for g in seen:
         initial.insert(L(g), gtsam.Point2(*landmarks[g]))
-    parameters = gtsam.LevenbergMarquardtParams()
-    parameters.setMaxIterations(50)
-    values = gtsam.LevenbergMarquardtOptimizer(graph, initial, parameters).optimize()
+    dimensions = [(B(k), 3) for k in range(len(bases))] + [(L(g), 2) for g in seen]
+    values = levenberg_marquardt(graph, initial, dimensions)
     solved_bases = np.array([[p.x(), p.y(), p.theta()] for p in (values.atPose2(B(k)) for k in range(len(bases)))])
     solved = landmarks.copy()
     for g in seen:
         solved[g] = values.atPoint2(L(g))
     return JoinedMap(solved_bases, solved, graph.error(values), graph, values)
+
+
+def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, dimensions: list[tuple[int, int]],
+                        max_iterations: int = 50, relative_tolerance: float = 1e-5) -> gtsam.Values:
+    """Levenberg-Marquardt over ``graph`` from ``values`` (each key with its tangent dimension), Gauss-Newton
+    steps first, damped only where a step raises the error.
+
+    Written out rather than GTSAM's optimizer because that one holds its Values in C++: every call of
+    a CustomFactor then copies the whole Values into Python, so each linearization costs the number of
+    submaps times the number of variables (12 s against 0.6 s for 1,000 submaps and 10,000 landmarks).
+    Here the Values are Python's own and are passed through as they are.
+    """
+    error = graph.error(values)
+    damping = 0.0
+    for _ in range(max_iterations):
+        linear = graph.linearize(values)
+        while True:
+            system = linear if damping == 0.0 else _damped(linear, dimensions, damping)
+            candidate = values.retract(system.optimize())
+            candidate_error = graph.error(candidate)
+            if candidate_error <= error:
+                break
+            damping = _FIRST_DAMPING if damping == 0.0 else 10.0 * damping
+            if damping > _MAX_DAMPING:  # no step lowers the error: at a minimum, as far as it can tell
+                return values
+        decrease, values, error = error - candidate_error, candidate, candidate_error
+        damping = 0.0 if damping <= _FIRST_DAMPING else damping / 10.0
+        if decrease <= relative_tolerance * error:
+            break
+    return values
+
+
+def _damped(linear: gtsam.GaussianFactorGraph, dimensions: list[tuple[int, int]], damping: float) -> gtsam.GaussianFactorGraph:
+    """``linear`` with Levenberg-Marquardt's damping: a prior of weight ``damping`` on every variable's step."""
+    damped = linear.clone()
+    unit = {d: gtsam.noiseModel.Unit.Create(d) for d in {d for _, d in dimensions}}
+    for key, d in dimensions:
+        damped.add(gtsam.JacobianFactor(key, np.sqrt(damping) * np.eye(d), np.zeros(d), unit[d]))
+    return damped
