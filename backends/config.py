@@ -174,9 +174,6 @@ class SubmapConfig(BaseModel):
     join_growth: float = Field(0.5, ge=0, description="... and once the submaps closed since then are this share of "
                                "those joined then: each join is a batch solve over every submap, so joins spaced "
                                "geometrically cost a few times the last one in all (0: every join_every)")
-    marginal_covariance_limit: int = Field(
-        2000, ge=0, description="Up to this many landmarks their covariances are the joined graph's marginals; beyond, each "
-        "one's covariance in its submap plus its submap frame's marginal")
     recover_paths: bool = Field(True, description="Once joined, each submap's path is solved again against the joined "
                                 "map (its steps and sightings, the landmarks held fixed); False: the local filters' path")
     seed: int = Field(0, description="Seed of the loop search's random hypotheses")

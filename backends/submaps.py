@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
 from scipy.special import expit
 
@@ -31,6 +30,7 @@ from backends.ekf_backend import EkfSlamBackend, LandmarkRecord
 from backends.submap_join import B, L, ClosedSubmap, JoinedMap, join
 from backends.submap_matching import match_older, match_previous, rigid_motion
 from backends.submap_paths import recover_path
+from backends.tree_marginals import marginal_covariances
 from pipeline.errors import BadConfigError
 from pipeline.geometry import planar_from_pose, wrap_angle
 from pipeline.motion_models import compose_jacobians, compose_motion
@@ -216,18 +216,15 @@ class SubmapEkfBackend:
         return joined
 
     def _finish(self) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray]]:
-        """Close the open submap and solve once: the bases and landmarks, and their covariances."""
+        """Close the open submap and solve once: the bases and landmarks, and their marginal covariances."""
         if self._frames_in_current:
             self._close()
         joined = self._solve()
-        marginals = gtsam.Marginals(joined.graph, joined.values)
-        base_covariances = [marginals.marginalCovariance(B(k)) for k in range(len(self.bases))]
+        dimensions = {B(k): 3 for k in range(len(self.bases))} | {L(g): 2 for g in range(len(self.landmarks))}
+        marginals = marginal_covariances(joined.graph, joined.values, dimensions)
         bases, points = np.array(self.bases), np.array(self.points).reshape(-1, 2)
-        if len(self.landmarks) <= self.settings.marginal_covariance_limit:
-            point_covariances = [marginals.marginalCovariance(L(g)) for g in range(len(self.landmarks))]
-        else:  # its covariance in its last submap plus that frame's position uncertainty (the heading's left out)
-            point_covariances = [entry.covariance + base_covariances[entry.last_submap][:2, :2] for entry in self.landmarks]
-        return bases, points, base_covariances, point_covariances
+        return (bases, points, [marginals[B(k)] for k in range(len(self.bases))],
+                [marginals[L(g)] for g in range(len(self.landmarks))])
 
     def _paths(self, bases: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Every frame's world pose, each submap's path solved again against the joined map."""
