@@ -2,8 +2,9 @@
 
 For each size N a world of N landmarks is written by ``slamkit simulate --landmarks N`` (one landmark per 64 m^2,
 the serpentine driven forth and back), then ``slamkit run`` runs each backend on it in a subprocess. Printed per
-run: wall time per frame, path RMSE (in the start frame, and SE(3)-aligned by evo), NEES in its 95% band; and per
-size each backend's time as a ratio to the EKF's in the same command. The EKF's update is quadratic in the landmarks
+run: wall time per frame (and with the estimator's final solve after the frames spread over them), path RMSE (in
+the start frame, and SE(3)-aligned by evo), NEES in its 95% band; and per size each backend's time as a ratio to
+the EKF's in the same command. The EKF's update is quadratic in the landmarks
 it holds: beyond ``--ekf-max`` it is left out (and the graph beyond ``--graph-max``, for time).
 Run: ``.venv/bin/python benchmarks/landmark_scaling.py [--sizes 100 1000] [--ekf-max 1000] [--graph-max N]
 [--backends ...] [--plot]``.
@@ -62,11 +63,13 @@ def main(argv: list[str] | None = None) -> dict[str, dict[int, dict]]:
             accuracy = metrics["accuracy"]
             seconds[backend] = metrics["runtime_s"]
             per_frame.setdefault(backend, []).append((size, metrics["runtime_s"] / metrics["frames"]))
+            finish = metrics.get("estimator_finish_s", 0.0)
             figures.setdefault(backend, {})[size] = {"ms_per_frame": 1e3 * metrics["runtime_s"] / metrics["frames"],
-                                                     "ate_m": accuracy["ape"]["rmse_m"],
+                                                     "finish_s": finish, "ate_m": accuracy["ape"]["rmse_m"],
                                                      "rmse_m": accuracy["estimate"]["rmse_m"]}
             print(f"N = {size}, {backend}: {metrics['frames']} frames in {metrics['runtime_s']:.1f} s "
-                  f"({1e3 * metrics['runtime_s'] / metrics['frames']:.2f} ms a frame), "
+                  f"({1e3 * metrics['runtime_s'] / metrics['frames']:.2f} ms a frame; "
+                  f"{1e3 * (metrics['runtime_s'] + finish) / metrics['frames']:.2f} with the final solve of {finish:.1f} s), "
                   f"{metrics['estimator']['landmarks']} landmarks, path RMSE {accuracy['estimate']['rmse_m']:.3f} m "
                   f"(odometry {accuracy['estimate']['odometry_rmse_m']:.2f} m), "
                   f"ATE SE(3)-aligned {accuracy['ape']['rmse_m']:.3f} m, "

@@ -16,6 +16,7 @@ FIGURES = [
     ("odometry.distance_m", "distance travelled (odometry) [m]", "{:.1f}"),
     ("runtime_s", "runtime [s]", "{:.2f}"),
     ("frames_per_second", "frames per second", "{:.1f}"),
+    ("estimator_finish_s", "estimator's final solve, after the frames [s]", "{:.2f}"),
     ("accuracy.odometry.final_error_m", "odometry: final position error, from the start [m]", "{:.3f}"),
     ("accuracy.odometry.drift_percent", "odometry: final position error / distance [%]", "{:.2f}"),
     ("accuracy.odometry.kitti_drift_percent", "odometry: KITTI drift (100-800 m segments) [%]", "{:.2f}"),

@@ -153,9 +153,12 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
         with guard.holding():
             if whole:  # what remains (the estimate, the outputs) can be redone from here after a kill
                 save_checkpoint(folder, state, _progress_of(state))
+            finishing = time.perf_counter()
             estimate = stages.estimator.result() if stages.estimator is not None else None
+            finish_s = time.perf_counter() - finishing
             record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
             record.metrics = _metrics(state.log_path, config, stages, streamed, estimate)
+            record.metrics["estimator_finish_s"] = finish_s  # the final solve after the frames (joins, batch, marginals)
             scored, record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
             record.metrics["accuracy"] = scored.as_dict()
             _write(folder, record, config)
