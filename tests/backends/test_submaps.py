@@ -7,13 +7,14 @@ import pickle
 from dataclasses import replace
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
 from backends.config import EkfConfig, SubmapConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.landmark_graph import solve_landmark_log
-from backends.submap_join import ClosedSubmap, submap_error
+from backends.submap_join import ClosedSubmap, levenberg_marquardt, submap_error
 from backends.submap_matching import match_older
 from backends.submaps import SubmapEkfBackend
 from pipeline.errors import BadConfigError
@@ -21,6 +22,7 @@ from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_lan
 from pipeline.sources.landmark_log import LandmarkLogSource
 from pipeline.types import EstimatorInput
 from tests.backends.landmark_sim import feed, scored
+from tests.backends.planar_graphs import planar_landmark_graph
 from tests.conftest import run_cli, shared_file
 
 
@@ -168,3 +170,17 @@ def test_steps_too_uncertain_for_the_rule_do_not_make_a_submap_of_every_frame(wo
         backend.step(EstimatorInput(frame.index, frame.stamp_ns, control, frame.observations, scanned=frame.scanned))
     assert np.sqrt(backend.current.control_covariance(np.zeros(3), control)[2, 2]) > np.radians(1.0)
     assert len(backend.submaps) == 200 // SubmapConfig().min_frames
+
+
+def test_the_joins_levenberg_marquardt_reaches_gtsams_minimum_from_far_off() -> None:
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    dimensions = planar_landmark_graph(np.random.default_rng(2), 0, 30, 20, graph, values)
+    far = gtsam.Values()
+    rng = np.random.default_rng(5)
+    for key, dimension in dimensions.items():  # headings off by up to 0.4 rad: Gauss-Newton's first steps overshoot
+        far.insert(key, values.atPose2(key).retract(rng.normal(scale=[0.5, 0.5, 0.2])) if dimension == 3
+                   else values.atPoint2(key) + rng.normal(scale=1.0, size=2))
+    ours = levenberg_marquardt(graph, far, list(dimensions.items()))
+    theirs = gtsam.LevenbergMarquardtOptimizer(graph, far, gtsam.LevenbergMarquardtParams()).optimize()
+    assert graph.error(ours) < 0.01 * graph.error(far)
+    assert graph.error(ours) == pytest.approx(graph.error(theirs), rel=1e-4)
