@@ -6,7 +6,9 @@ number of keys times a dense solve of the largest cliques (31 s for the 1,044 fr
 10,000-landmark submap join, and some 3 s a key at 50,000). One top-down pass computes each
 clique's joint covariance from its conditional and its parent's, the recursion of Kaess and
 Dellaert's covariance recovery (2009), at about the cost of the elimination itself; GTSAM does not
-expose that pass, hence it is written here.
+expose that pass, hence it is written here. It pays where cliques are large (a submap's factor
+joins all its landmarks); on a pose graph of small cliques its Python loop loses to GTSAM's per-key
+answers (Intel's 1,728 poses: 0.79 against 0.11 s), so the pose-graph backends keep those.
 
 A clique's conditional is ``R x_F + S x_S = d`` (unit noise after whitening), so with
 ``X = R^-1 S``: ``Sigma_FS = -X Sigma_SS`` and ``Sigma_FF = R^-1 R^-T - Sigma_FS X^T``, where the
