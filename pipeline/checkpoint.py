@@ -20,7 +20,7 @@ from typing import IO, Any
 
 from pipeline.errors import BadConfigError
 from pipeline.geometry import quat_wxyz_from_matrix
-from pipeline.outputs import TUM_HEADER, atomic_write_bytes, tum_line, write_json
+from pipeline.outputs import TUM_HEADER, atomic_pickle, tum_line, write_json
 from pipeline.types import OdometryStep
 
 CHECKPOINT_DIR = "checkpoint"
@@ -57,11 +57,9 @@ def save_checkpoint(folder: Path, state: Any, progress: dict) -> float:
     started = time.perf_counter()
     directory = folder / CHECKPOINT_DIR
     directory.mkdir(exist_ok=True)
-    data = pickle.dumps({"format": _FORMAT, "slamkit": version("slamkit"), "state": state},
-                        protocol=pickle.HIGHEST_PROTOCOL)
-    atomic_write_bytes(directory / _STATE, data)
+    size = atomic_pickle(directory / _STATE, {"format": _FORMAT, "slamkit": version("slamkit"), "state": state})
     seconds = time.perf_counter() - started
-    write_json(directory / _PROGRESS, {**progress, "checkpoint_bytes": len(data), "checkpoint_seconds": seconds,
+    write_json(directory / _PROGRESS, {**progress, "checkpoint_bytes": size, "checkpoint_seconds": seconds,
                                        "written": datetime.now().isoformat(timespec="seconds")})
     return seconds
 
@@ -77,7 +75,8 @@ def load_checkpoint(folder: Path) -> Any:
                              + ("the run there is complete" if complete else
                                 "the run was stopped before its first checkpoint: run the log again"))
     try:
-        saved = pickle.loads(path.read_bytes())
+        with path.open("rb") as file:  # read as it is unpickled: the file can be gigabytes
+            saved = pickle.load(file)
     except Exception as exc:  # a damaged file, or classes this version of slamkit no longer has
         raise BadConfigError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc}); "
                              "it is damaged or was written by another slamkit: run the log again") from exc

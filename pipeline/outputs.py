@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import tempfile
 from collections.abc import Callable
 from datetime import datetime
@@ -35,6 +36,14 @@ def atomic_write(path: Path, write: Callable[[IO[str]], object]) -> Path:
 def atomic_write_bytes(path: Path, data: bytes) -> Path:
     """Write a binary file to a temporary name beside it, then rename it."""
     return _atomic(path, "wb", lambda f: f.write(data))
+
+
+def atomic_pickle(path: Path, value: object) -> int:
+    """Pickle ``value`` into a temporary file beside ``path``, then rename it; the pickle is written
+    frame by frame, never held whole in memory (a 50,000-landmark run's state is gigabytes). Returns
+    its size in bytes."""
+    _atomic(path, "wb", lambda f: pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL))
+    return path.stat().st_size
 
 
 def _atomic(path: Path, mode: str, write: Callable[[IO], object]) -> Path:
