@@ -74,10 +74,45 @@ def planar_covariance(covariance: np.ndarray) -> np.ndarray:
     return covariance[_PLANAR_ROWS, _PLANAR_COLUMNS]
 
 
+def _shepperd_formulas() -> tuple[np.ndarray, np.ndarray]:
+    """Shepperd's four formulas for a quaternion (w, x, y, z, unnormalized) from a rotation matrix,
+    each linear in the matrix's nine entries: (4 formulas, 4 components, 9 entries) and the constants."""
+    A, b = np.zeros((4, 4, 9)), np.zeros((4, 4))
+    entry = {(i, j): 3 * i + j for i in range(3) for j in range(3)}
+    b[0, 0] = 1.0  # from the trace: w = 1 + trace, (x, y, z) = the antisymmetric part
+    A[0, 0, [0, 4, 8]] = 1.0
+    for axis, (j, i) in enumerate(((2, 1), (0, 2), (1, 0))):
+        A[0, 1 + axis, entry[j, i]], A[0, 1 + axis, entry[i, j]] = 1.0, -1.0
+    for i in range(3):  # from the diagonal entry i
+        j, k = (i + 1) % 3, (i + 2) % 3
+        b[1 + i, 1 + i] = 1.0
+        A[1 + i, 1 + i, [0, 4, 8]] = -1.0
+        A[1 + i, 1 + i, entry[i, i]] += 2.0
+        A[1 + i, 0, entry[k, j]], A[1 + i, 0, entry[j, k]] = 1.0, -1.0
+        A[1 + i, 1 + j, [entry[j, i], entry[i, j]]] = 1.0
+        A[1 + i, 1 + k, [entry[k, i], entry[i, k]]] = 1.0
+    return A, b
+
+
+_SHEPPERD = _shepperd_formulas()
+_DECISION = np.zeros((9, 4))  # the trace and the three diagonal entries, which pick the formula
+_DECISION[[0, 4, 8], 0], _DECISION[[0, 4, 8], [1, 2, 3]] = 1.0, 1.0
+
+
 def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
-    """The w, x, y, z unit quaternion of a rotation matrix (or of each of (N, 3, 3)), with w >= 0."""
-    q = Rotation.from_matrix(R).as_quat(scalar_first=True)
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+    """The w, x, y, z unit quaternion of a rotation matrix (or of each of (N, 3, 3)), with w >= 0.
+
+    Shepperd's method, as scipy's ``Rotation.from_matrix`` uses for a rotation matrix (the largest of
+    the trace and the diagonal picks the stable formula), written as one product because the TUM
+    rows of every frame are written a matrix at a time and scipy's call costs several times this
+    (16 s of a 65,000-frame landmark run went there)."""
+    R = np.asarray(R, dtype=float)
+    entries = R.reshape(-1, 9)
+    A, b = _SHEPPERD
+    formula = np.argmax(entries @ _DECISION, axis=1)
+    q = np.einsum("nqk,nk->nq", A[formula], entries) + b[formula]
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0) / np.linalg.norm(q, axis=1, keepdims=True)
+    return q.reshape(R.shape[:-2] + (4,))
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The closed-form geometry against the libraries' own: local surfaces against LAPACK's
-eigendecomposition, pose interpolation against scipy's Slerp."""
+eigendecomposition, pose interpolation against scipy's Slerp, quaternions against scipy's Rotation."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from pipeline.geometry import interpolate_pose, local_surfaces, planar_from_pose, with_planar_state
+from pipeline.geometry import interpolate_pose, local_surfaces, planar_from_pose, quat_wxyz_from_matrix, with_planar_state
 
 
 def _patches(rng: np.random.Generator, count: int, spread: tuple[float, float, float]) -> np.ndarray:
@@ -92,3 +92,17 @@ def test_orthonormalized_is_the_nearest_rotation_and_leaves_a_rotation_alone() -
     fixed = orthonormalized(skewed)
     assert np.allclose(fixed[:3, :3].T @ fixed[:3, :3], np.eye(3), atol=1e-12) and np.linalg.det(fixed[:3, :3]) > 0
     assert np.allclose(fixed[:3, :3], T[:3, :3], atol=0.01) and np.allclose(fixed[:3, 3], T[:3, 3])
+
+
+def test_quaternions_from_matrices_are_scipys_even_near_half_turns() -> None:
+    rng = np.random.default_rng(4)
+    axes = rng.normal(size=(300, 3))
+    angles = np.concatenate((rng.uniform(0, np.pi, 200), np.pi - np.logspace(-12, -3, 100)))  # half turns: w near 0
+    turns = Rotation.from_rotvec(axes / np.linalg.norm(axes, axis=1, keepdims=True) * angles[:, None])
+    ours = quat_wxyz_from_matrix(turns.as_matrix())
+    theirs = turns.as_quat(scalar_first=True)
+    theirs *= np.where(theirs[:, :1] < 0, -1.0, 1.0)
+    same_sign = np.minimum(np.abs(ours - theirs).max(axis=1), np.abs(ours + theirs).max(axis=1))  # w = 0: q and -q
+    assert same_sign.max() < 1e-12
+    assert np.all(ours[:, 0] >= 0)
+    np.testing.assert_allclose(quat_wxyz_from_matrix(turns.as_matrix()[7]), ours[7], atol=1e-15)
