@@ -158,7 +158,8 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
             finish_s = time.perf_counter() - finishing
             record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
             record.metrics = _metrics(state.log_path, config, stages, streamed, estimate)
-            record.metrics["estimator_finish_s"] = finish_s  # the final solve after the frames (joins, batch, marginals)
+            if estimate is not None:  # the final solve after the frames (joins, batch, marginals)
+                record.metrics["estimator_finish_s"] = finish_s
             scored, record.nees = accuracy(streamed.steps, estimate, truth, record.planar)
             record.metrics["accuracy"] = scored.as_dict()
             _write(folder, record, config)
