@@ -140,8 +140,8 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
 
     Written out rather than GTSAM's optimizer because that one holds its Values in C++: every call of
     a CustomFactor then copies the whole Values into Python, so each linearization costs the number of
-    submaps times the number of variables (12 s against 0.6 s for 1,000 submaps and 10,000 landmarks).
-    Here the Values are Python's own and are passed through as they are.
+    submaps times the number of variables (a Gauss-Newton step 12 s against 1.5 s here, for 1,043
+    submaps and 10,000 landmarks). Here the Values are Python's own and are passed through as they are.
     """
     error = graph.error(values)
     damping = 0.0
