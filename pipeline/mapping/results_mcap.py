@@ -55,8 +55,10 @@ def _poses(poses: np.ndarray) -> list[Pose]:
             for (px, py, pz), (w, x, y, z) in zip(positions, quats)]
 
 
-def _path(trajectory: Trajectory) -> PosesInFrame:
-    return PosesInFrame(timestamp=_stamp(trajectory.stamps_ns[-1]), frame_id=FRAME, poses=_poses(trajectory.poses))
+def _path(trajectory: Trajectory, poses: list[Pose] | None = None) -> PosesInFrame:
+    """The whole trajectory as one message (``poses``: its protobuf poses, when already made)."""
+    return PosesInFrame(timestamp=_stamp(trajectory.stamps_ns[-1]), frame_id=FRAME,
+                        poses=_poses(trajectory.poses) if poses is None else poses)
 
 
 def _landmarks(landmarks: list[dict], stamp_ns: int) -> SceneUpdate:
@@ -102,10 +104,11 @@ def write_results_mcap(path: Path, estimate: Trajectory, truth: Trajectory | Non
     end_ns = int(estimate.stamps_ns[-1])
     with open(temporary, "wb") as stream:
         writer = Writer(stream)
-        for stamp, pose in zip(estimate.stamps_ns.tolist(), _poses(estimate.poses)):
+        poses = _poses(estimate.poses)
+        for stamp, pose in zip(estimate.stamps_ns.tolist(), poses):
             writer.write_message("/slamkit/pose", PoseInFrame(timestamp=_stamp(stamp), frame_id=FRAME, pose=pose),
                                  log_time=stamp, publish_time=stamp)
-        writer.write_message("/slamkit/trajectory", _path(estimate), log_time=end_ns, publish_time=end_ns)
+        writer.write_message("/slamkit/trajectory", _path(estimate, poses), log_time=end_ns, publish_time=end_ns)
         if truth is not None and len(truth):
             writer.write_message("/slamkit/ground_truth", _path(truth), log_time=end_ns, publish_time=end_ns)
         if landmarks:
