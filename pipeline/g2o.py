@@ -75,8 +75,7 @@ def write_planar_graph(path: Path, poses: np.ndarray, steps: list[OdometryStep],
     landmarks = landmarks or {}
     edges = steps[1:len(poses)]
     planar = np.array([s.covariance for s in edges]).reshape(-1, 6, 6)[:, _PLANAR][:, :, _PLANAR]
-    T = np.array([s.T_delta for s in edges]).reshape(-1, 4, 4)
-    deltas = np.column_stack((T[:, 0, 3], T[:, 1, 3], np.arctan2(T[:, 1, 0], T[:, 0, 0])))  # planar_from_pose, at once
+    deltas = planar_from_pose(np.array([s.T_delta for s in edges]).reshape(-1, 4, 4))
     seen = observations or []
     measured = np.array([o.z for _, _, o in seen]).reshape(-1, 2)
     noise = np.array([o.R for _, _, o in seen]).reshape(-1, 2, 2)

@@ -37,8 +37,10 @@ def planar_pose(x: float, y: float, theta: float) -> np.ndarray:
 
 
 def planar_from_pose(T: np.ndarray) -> np.ndarray:
-    """(x, y, theta) of a 4x4 pose, theta being its yaw."""
-    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+    """(x, y, theta) of a 4x4 pose (or of each of (N, 4, 4)), theta being its yaw."""
+    planar = np.empty(T.shape[:-2] + (3,))
+    planar[..., 0], planar[..., 1], planar[..., 2] = T[..., 0, 3], T[..., 1, 3], np.arctan2(T[..., 1, 0], T[..., 0, 0])
+    return planar
 
 
 def planar_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
