@@ -3,9 +3,10 @@
 ``run`` resolves the config for the log, builds and checks every stage (``pipeline.registry``)
 before it makes the run folder, streams the log through them timing each, gathers the truth beside
 the estimator (which never sees it), scores the estimate (``pipeline.evaluation``) and writes the
-run folder, also with whatever was computed when the run is interrupted or a stage fails. While it
-streams it appends the odometry and checkpoints the stages (``pipeline.checkpoint``); ``resume``
-goes on from a killed or interrupted run's last checkpoint.
+run folder, also with whatever was computed when the run is interrupted or a stage fails (a fault
+of slamkit's own is raised once the folder is written). While it streams it appends the odometry
+and checkpoints the stages (``pipeline.checkpoint``); ``resume`` goes on from a killed or
+interrupted run's last checkpoint.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 Progress = Callable[[Iterator, int | None], Iterator]
 T = TypeVar("T")
+_INTERNAL_ERROR_EXIT = 70  # EX_SOFTWARE, as the CLI's own last line of defence
 
 
 @dataclass
@@ -148,13 +150,20 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
     streamed, config, truth = state.streamed, state.config, state.truth
     if "plots" in config.output.formats:
         plot_worker.start()  # matplotlib loads in the drawing process while the frames go through
+    failure: Exception | None = None
     with guard.installed():
-        whole = streamed.complete or _stream(folder, state, stages, guard, progress)
+        try:
+            whole = streamed.complete or _stream(folder, state, stages, guard, progress)
+        except Exception as exc:  # a fault of slamkit's own: the folder is written from the frames before, then it is raised
+            whole, failure = False, exc
+            streamed.interrupted = (f"stopped by an internal error at frame {len(streamed.steps)}: "
+                                    f"{type(exc).__name__}: {exc}")
+            streamed.exit_code = _INTERNAL_ERROR_EXIT
         with guard.holding():
             if whole:  # what remains (the estimate, the outputs) can be redone from here after a kill
                 save_checkpoint(folder, state, _progress_of(state))
             finishing = time.perf_counter()
-            estimate = stages.estimator.result() if stages.estimator is not None else None
+            estimate = _estimate(stages.estimator, failure)
             finish_s = time.perf_counter() - finishing
             record = _record(streamed, estimate, truth, source.kind in (SensorKind.LANDMARKS, SensorKind.SCAN))
             record.metrics = _metrics(state.log_path, config, stages, streamed, estimate)
@@ -167,6 +176,8 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
                 remove_checkpoint(folder)
     if streamed.interrupted and not streamed.interrupted.startswith("interrupted"):
         log.error("%s; the run folder %s holds the %d frames processed", streamed.interrupted, folder, len(record.steps))
+    if failure is not None:
+        raise failure
     return RunResult(folder, record, record.metrics, streamed.interrupted, stages.estimator, streamed.exit_code)
 
 
@@ -227,6 +238,21 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
         appender.close()
         out.wall_s += time.perf_counter() - started
     return False
+
+
+def _estimate(estimator: Estimator | None, failure: Exception | None) -> Estimate | None:
+    """The estimator's result; after an internal error, None where its state cannot give one (the
+    folder then holds the odometry alone)."""
+    if estimator is None:
+        return None
+    try:
+        return estimator.result()
+    except Exception as exc:  # after a fault, the state it left behind: the odometry is still worth writing
+        if failure is None:
+            raise
+        log.error("the estimator's state after the internal error gives no estimate (%s: %s); writing the odometry",
+                  type(exc).__name__, exc)
+        return None
 
 
 def _progress_of(state: _Checkpoint) -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from pipeline.config import load_config
 from pipeline.errors import BadConfigError
 from pipeline.runner import run
 from pipeline.simulation.config import SimulationConfig
+from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
 from pipeline.simulation.simulate import simulate
 
 
@@ -92,3 +94,28 @@ def test_a_truncated_simulated_log_runs_every_backend_without_its_attachment(par
         result = run(cut, load_config(backend=backend), tmp_path / backend)
         assert result.exit_code == 0 and result.metrics["frames"] >= 10, result.interrupted
     assert "true landmarks (attachment landmarks.json) cannot be read" in caplog.text
+
+
+def test_a_fault_inside_a_stage_is_raised_after_the_folder_is_written(tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """An internal error at frame 40 of a landmark log: the folder holds the 40 frames before it (trajectory,
+    map, metrics with the error's exit code) and the error itself reaches the caller."""
+    from backends.seif_filter import SparseInformationFilter
+
+    log = tmp_path / "world.txt"
+    simulate_landmark_world(LandmarkWorldConfig(landmarks=50, seed=1), log)
+    sparsify = SparseInformationFilter.sparsify
+    calls = iter(range(10**6))
+
+    def failing(self: SparseInformationFilter) -> int:
+        if next(calls) == 40:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return sparsify(self)
+
+    monkeypatch.setattr(SparseInformationFilter, "sparsify", failing)
+    with pytest.raises(np.linalg.LinAlgError, match="Singular"):
+        run(log, load_config(None, ["output.formats=[tum,landmarks]"], backend="seif"), tmp_path / "runs",
+            folder=tmp_path / "run")
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["frames"] == 40 and metrics["estimator"]["landmarks"] > 0
+    assert len(np.loadtxt(tmp_path / "run" / "trajectory.tum", ndmin=2)) == 40
