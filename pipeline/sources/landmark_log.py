@@ -66,7 +66,12 @@ def observation_covariance(z: np.ndarray, c11: float, c12: float, c22: float, re
         return cartesian
     along, across = np.array([np.cos(b), np.sin(b)]), np.array([-np.sin(b), np.cos(b)])
     # The bearing-range Gaussian pushed through z = r (cos b, sin b): bearing noise moves the point across the ray.
-    return c11 * np.outer(along, along) + (r * r * c11 / _LOAD2D_RANGE_PER_BEARING) * np.outer(across, across)
+    # Within its own range noise of the sensor (r < sigma_r) a point's bearing is not defined, and that image would
+    # claim a spread across the ray of r sigma_b, nothing at r -> 0: a sighting 10 um off gave the SEIF 1e12 of
+    # information and broke it. There the spread is held at its value at r = sigma_r, the floor of the second moment
+    # (r^2 + sigma_r^2) sigma_b^2; nothing changes beyond (Victoria Park's nearest tree: 4.6 m, sigma_r 0.63 m).
+    spread = max(r * r, c11) * c11 / _LOAD2D_RANGE_PER_BEARING
+    return c11 * np.outer(along, along) + spread * np.outer(across, across)
 
 
 def read_truth_beside(path: Path) -> np.ndarray | None:

@@ -31,8 +31,12 @@ def test_the_log_reads_back_with_its_truth(tmp_path: Path) -> None:
             truth = np.array([c * true_xy[0] + s * true_xy[1], -s * true_xy[0] + c * true_xy[1]])
             bearing, rng, covariance = bearing_range_covariance(obs.z, obs.R)
             errors.append((wrap_angle(bearing - np.arctan2(truth[1], truth[0])), rng - np.hypot(*truth)))
-            stated.append(np.diag(covariance))
-    np.testing.assert_allclose(stated, np.tile([0.004, 0.04], (len(stated), 1)), rtol=1e-9)
+            stated.append((*np.diag(covariance), rng))
+    stated = np.array(stated)
+    beyond_range_noise = stated[:, 2] >= 0.2  # nearer, the bearing's variance is held up (the next-but-one test)
+    np.testing.assert_allclose(stated[beyond_range_noise, :2], np.tile([0.004, 0.04], (beyond_range_noise.sum(), 1)),
+                               rtol=1e-9)
+    assert np.all(stated[~beyond_range_noise, 0] > 0.004) and beyond_range_noise.mean() > 0.99
     np.testing.assert_allclose(np.std(errors, axis=0), [0.2 / np.sqrt(10), 0.2], rtol=0.05)
     csv = np.loadtxt(tmp_path / "world.landmarks.csv", delimiter=",", skiprows=1)
     np.testing.assert_allclose(csv[:, 1:], world.landmarks, atol=1e-5)
@@ -75,3 +79,15 @@ def test_simulate_then_run_scores_against_the_truth(tmp_path: Path) -> None:
     assert 0.85 <= accuracy["consistency"]["nees_in_95_band"], accuracy["consistency"]
     refused = run_cli("simulate", "--landmarks", "60", "--world", "park", "--out", str(log))
     assert refused.returncode == 2 and "--world" in refused.stderr
+
+
+def test_a_sighting_within_its_range_noise_of_the_sensor_claims_no_more_than_at_that_range(tmp_path: Path) -> None:
+    """load2D's bearing noise across the ray shrinks with the range; within sigma_r of the sensor it is held at
+    its value there, so a sighting 10 um off does not state 1e12 of information; farther off nothing changes."""
+    log = tmp_path / "log.txt"
+    log.write_text("ODOMETRY 0 1 1 0 0 0.0001 0 0 4e-06 0 4e-06\n"
+                   "LANDMARK 1 5 0 0.00001 0.04 0 0.04\nLANDMARK 1 6 0.1 0.1 0.04 0 0.04\nLANDMARK 1 7 0 0.3 0.04 0 0.04\n")
+    at_10um, at_14cm, at_30cm = [o for f in LandmarkLogSource(log) for o in f.observations]
+    np.testing.assert_allclose(at_10um.R, np.diag([0.04 * 0.004, 0.04]), atol=1e-15)  # across the ray: x
+    np.testing.assert_allclose(np.linalg.eigvalsh(at_14cm.R), [0.04 * 0.004, 0.04], rtol=1e-9)
+    np.testing.assert_allclose(bearing_range_covariance(at_30cm.z, at_30cm.R)[2], np.diag([0.004, 0.04]), atol=1e-15)
