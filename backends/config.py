@@ -349,6 +349,10 @@ class SeifConfig(BaseModel):
     max_active: int = Field(40, ge=1, description="Landmarks linked to the pose at most; beyond, the most weakly linked "
                             "are deactivated (sparsification): the cost of every update depends on this, not on the map; "
                             "fewer make each deactivation's approximation count for more (docs/backends.md, SEIF)")
+    sparsification: Literal["weakest_links", "relocalization"] = Field(
+        "weakest_links", description="How the pose is unlinked from landmarks beyond max_active: weakest_links, the "
+        "book's approximation on the most weakly linked (overconfident); relocalization, ESEIF's exact marginalization of "
+        "the pose and its relocalization from two sightings held back (conservative; the book's where a frame has fewer)")
     relax_per_frame: int = Field(20, ge=0, description="Passive landmarks whose mean is relaxed each frame (Gauss-Seidel, "
                                  "round robin): the amortized mean recovery")
     first_estimate_jacobians: bool = Field(True, description="Linearize at first estimates (FEJ), as the EKF does: "

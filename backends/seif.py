@@ -42,6 +42,7 @@ class SeifBackend:
         self.decisions: list[tuple[int, int, int | None]] = []
         self.associations: list[tuple[int, int, LandmarkObservation]] = []
         self.deactivated = 0
+        self.relocalizations = 0
         self._gate = assoc.chi2_threshold(config.gate_probability, 2)
         self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
         self._solved = False
@@ -52,6 +53,7 @@ class SeifBackend:
         scale = self.config.observation_covariance_scale
         observations = frame.observations
         pairing = self._associate(observations, scale)
+        held = self._held_back(observations, pairing)
         for i, (obs, j) in enumerate(zip(observations, pairing)):
             if j == assoc.DISCARD:
                 self.decisions.append((frame.index, i, None))
@@ -61,16 +63,37 @@ class SeifBackend:
                 self.landmarks.append(_Landmark(obs.landmark_id if self.known else None))
                 if self.known and obs.landmark_id is not None:
                     self.by_log_id[obs.landmark_id] = j
-            self.filter.update(j, obs.z, obs.R * scale)
+            if i not in held:
+                self.filter.update(j, obs.z, obs.R * scale)
             self.landmarks[j].sightings += 1
             self.decisions.append((frame.index, i, j))
             self.associations.append((frame.index, j, obs))
-        self.deactivated += self.filter.sparsify()
+        if held:
+            self.deactivated += self.filter.relocalize([(pairing[i], observations[i].z, observations[i].R * scale)
+                                                        for i in held])
+            self.relocalizations += 1
+        else:
+            self.deactivated += self.filter.sparsify()
         self.filter.recover(self.config.relax_per_frame)
         self._solved = False
         pose = self.filter.mu_x.copy()
         pose[2] = wrap_angle(pose[2])
         self.trajectory.append(PoseRecord(frame.stamp_ns, pose, self.filter.pose_covariance.copy()))
+
+    def _held_back(self, observations: tuple[LandmarkObservation, ...], pairing: list[int]) -> list[int]:
+        """With ``sparsification: relocalization``, when this frame's sightings would take the active landmarks past
+        ``max_active``: the two sightings of mapped landmarks farthest apart (the most the pose's heading can be
+        found from), held back to relocalize the pose. Otherwise none, and the book's sparsification runs."""
+        if self.config.sparsification != "relocalization":
+            return []
+        mapped = [i for i, j in enumerate(pairing) if j >= 0]
+        active = set(self.filter.active) | {pairing[i] for i in mapped}
+        if len(mapped) < 2 or len(active) + pairing.count(assoc.NEW) <= self.config.max_active:
+            return []
+        z = np.array([observations[i].z for i in mapped])
+        apart = np.linalg.norm(z[:, None] - z[None], axis=-1)
+        a, b = np.unravel_index(np.argmax(apart), apart.shape)
+        return [mapped[a], mapped[b]]
 
     def _predict(self, frame: EstimatorInput) -> None:
         if not self.trajectory:  # the first frame is the origin
@@ -136,6 +159,7 @@ class SeifBackend:
         N = self.filter.n_landmarks
         return {"mode": "seif", "association": "known" if self.known else "maximum_likelihood", "landmarks": N,
                 "confirmed_landmarks": N, "max_active": self.config.max_active, "deactivated": self.deactivated,
+                "sparsification": self.config.sparsification, "relocalizations": self.relocalizations,
                 "landmark_links": sum(len(links) for links in self.filter.links) // 2,
                 "landmark_covariance": "marginal" if N <= self.config.marginal_covariance_limit else "conditional"}
 

@@ -10,7 +10,8 @@ cost depends on ``max_active``, not on the map's size:
   xi' = xi + Omega'_BB mu'_B - Omega_BB mu_B;
 - measurement: Omega += H^T Q^-1 H, xi += H^T Q^-1 (z - h(mu) + H mu), which activates the landmark;
 - sparsification: the pose's links to the landmarks it deactivates are removed by the book's
-  approximation (conditioning the deactivated landmarks' information away from the pose's);
+  approximation (conditioning the deactivated landmarks' information away from the pose's), or, as the
+  ESEIF does, the pose is marginalized out and relocalized from a few sightings held back from the update;
 - mean recovery: B is solved exactly given the passive landmarks' means, and a few passive landmarks
   are relaxed each frame (Gauss-Seidel), round robin: the amortized recovery.
 
@@ -198,6 +199,23 @@ class SparseInformationFilter:
         approx = omega_1 - omega_2 + omega_3
         self._scatter(order, approx, xi + (approx - omega) @ mu, set(staying))
         return excess
+
+    def relocalize(self, held: list[tuple[int, np.ndarray, np.ndarray]]) -> int:
+        """ESEIF's sparsification (Walter, Eustice and Leonard 2007): the pose marginalized out exactly, then found
+        again from the ``held`` sightings (landmark, z, R) alone, so it is linked to their landmarks only. Nothing is
+        approximated: the information the old pose shared with the new is dropped, which is conservative. Returns
+        how many landmarks were deactivated."""
+        landmarks = self.active
+        omega, xi, _ = self._gather(landmarks)
+        gain = np.linalg.solve(omega[:3, :3], omega[:3, 3:])
+        marginal = np.zeros_like(omega)
+        marginal[3:, 3:] = omega[3:, 3:] - omega[3:, :3] @ gain
+        reduced = np.zeros_like(xi)
+        reduced[3:] = xi[3:] - gain.T @ xi[:3]
+        self._scatter(landmarks, marginal, reduced, set())
+        for j, z, R in held:
+            self.update(j, z, R)
+        return len(set(landmarks) - {j for j, _, _ in held})
 
     # -- the mean ----------------------------------------------------------------------------------
 

@@ -48,6 +48,39 @@ def test_sparsification_moves_no_mean_and_no_map_marginal_and_unlinks_the_pose()
         assert (np.abs(after[:3, 3 + 2 * j:5 + 2 * j]).max() > 0) == (j in seif.active)
 
 
+def test_relocalization_keeps_the_mean_adds_only_the_held_sightings_to_the_map_and_links_their_landmarks() -> None:
+    """ESEIF's sparsification: the pose marginalized out exactly and found again from two held-back sightings that
+    agree with the mean. The mean stays; the map gains what two sightings (4 equations) say beyond a pose (3): rank 1."""
+    rng = np.random.default_rng(3)
+    seif = SparseInformationFilter(max_active=10, first_estimates=False)
+    for _ in range(5):
+        seif.add_landmark(rng.normal(size=2) * 5 + 10)
+    for motion in (np.array([1.0, 0.2, 0.05]), np.array([0.8, -0.1, 0.02])):
+        for k in range(5):
+            seif.update(k, rng.normal(size=2) + 8, np.eye(2) * 0.3)
+        seif.predict(motion, np.eye(3), np.diag([0.01, 0.01, 0.001]))
+    seif.solve_mean()
+    before = seif.sparse_information().toarray()
+    mean = np.linalg.solve(before, np.concatenate((seif.xi_x, seif.xi.ravel())))
+    held = [(j, seif.predicted(j)[0], np.eye(2) * 0.2) for j in (1, 3)]  # exactly what the mean predicts
+    assert seif.relocalize(held) == 3 and sorted(seif.active) == [1, 3]
+    after = seif.sparse_information().toarray()
+    np.testing.assert_allclose(np.linalg.solve(after, np.concatenate((seif.xi_x, seif.xi.ravel()))), mean, atol=1e-9)
+    gained = np.linalg.eigvalsh(_marginalized(after, np.arange(3)) - _marginalized(before, np.arange(3)))
+    assert gained[-1] > 1e-3 and np.all(gained[:-1] > -1e-9) and np.all(np.abs(gained[:-1]) < 1e-9), gained
+
+
+def test_relocalizing_instead_of_sparsifying_keeps_the_bound_and_the_ids(world: list) -> None:
+    backend = SeifBackend(SeifConfig(association="unknown", max_active=10, sparsification="relocalization"), False)
+    estimate = feed(backend, world, hide=True)
+    assert estimate.metrics["relocalizations"] > 10 and len(backend.filter.active) <= 10
+    association = scored(world, estimate)["association"]
+    assert association["precision"] >= 0.98 and association["recall"] >= 0.95, association
+    truth = {f.index: f.ground_truth for f in world}
+    error = np.sqrt(np.mean([np.sum((r.pose[:2] - truth[k][:2]) ** 2) for k, r in enumerate(estimate.trajectory)]))
+    assert error < 0.6, error  # measured 0.47 m, with 14 relocalizations; the book's sparsification 0.77 m
+
+
 def test_without_sparsification_it_is_the_ekf(world: list) -> None:
     """The information form of the same linearization (first estimates) is the same filter."""
     ekf = feed(EkfSlamBackend(EkfConfig(association="known", adaptive=AdaptiveNoiseConfig(mode="none")), True), world)
