@@ -4,7 +4,8 @@ controls and landmark observations, with the EKF backend's outputs.
 Per frame: the motion update, the observations folded in (the log's ids, or maximum likelihood
 against the landmarks near the observation, each gated by the covariance of the pose and the
 landmark over their Markov blanket, the book's local covariance), sparsification to
-``max_active`` landmarks, and the mean recovered for the pose and the active landmarks, with a few
+``max_active`` landmarks (the book's approximation, or ESEIF's relocalization from two sightings held
+back from the update), and the mean recovered for the pose and the active landmarks, with a few
 passive ones relaxed. At the end the information form is solved once for its exact mean
 (``final_solve``), and the map is written with each landmark's covariance.
 """
