@@ -73,7 +73,10 @@ def test_intel_lab_scan_matching_beats_wheel_odometry() -> None:
     scan_ate = aligned_ate_rmse(np.array(matched)[ours], reference[theirs, :2])
     wheel_ate = aligned_ate_rmse(np.array(wheel)[ours], reference[theirs, :2])
     print(f"Intel lab ATE against the corrected log: scan matching {scan_ate:.3f} m, wheel odometry {wheel_ate:.3f} m")
-    assert scan_ate < 1.0 and scan_ate < wheel_ate / 10  # measured 0.56 m and 24.0 m
+    # The ATE is chaotic in the last bits: 1.05 m with numpy's AVX-512 kernels, 0.37 m without them
+    # (NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL"), 0.34-1.29 m (median 0.47) over eight runs with the ranges
+    # perturbed by 1e-6 of themselves; 24.0 m for the wheels. The bound holds for all of them.
+    assert scan_ate < 1.5 and scan_ate < wheel_ate / 10
 
 
 def test_unusual_scans_run_with_warnings_not_errors(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
