@@ -28,16 +28,22 @@ def _landmarks(estimate) -> dict[int, np.ndarray]:
     return {lm["log_id"]: np.array([lm["x"], lm["y"]]) for lm in estimate.landmarks}
 
 
-def test_sparsification_moves_no_mean_and_no_map_marginal_and_unlinks_the_pose() -> None:
-    rng = np.random.default_rng(0)
-    seif = SparseInformationFilter(max_active=2, first_estimates=False)
-    for _ in range(4):
+def _two_steps_among(landmarks: int, max_active: int, seed: int) -> SparseInformationFilter:
+    """A filter that saw ``landmarks`` random landmarks from two poses, with its exact mean."""
+    rng = np.random.default_rng(seed)
+    seif = SparseInformationFilter(max_active=max_active, first_estimates=False)
+    for _ in range(landmarks):
         seif.add_landmark(rng.normal(size=2) * 5 + 10)
     for motion in (np.array([1.0, 0.2, 0.05]), np.array([0.8, -0.1, 0.02])):
-        for k in range(4):
+        for k in range(landmarks):
             seif.update(k, rng.normal(size=2) + 8, np.eye(2) * 0.3)
         seif.predict(motion, np.eye(3), np.diag([0.01, 0.01, 0.001]))
-    seif.solve_mean()  # sparsification keeps the mean it is given: the exact one here
+    seif.solve_mean()
+    return seif
+
+
+def test_sparsification_moves_no_mean_and_no_map_marginal_and_unlinks_the_pose() -> None:
+    seif = _two_steps_among(4, max_active=2, seed=0)  # sparsification keeps the mean it is given: the exact one here
     before = seif.sparse_information().toarray()
     mean = np.linalg.solve(before, np.concatenate((seif.xi_x, seif.xi.ravel())))
     assert seif.sparsify() == 2 and len(seif.active) == 2
@@ -51,15 +57,7 @@ def test_sparsification_moves_no_mean_and_no_map_marginal_and_unlinks_the_pose()
 def test_relocalization_keeps_the_mean_adds_only_the_held_sightings_to_the_map_and_links_their_landmarks() -> None:
     """ESEIF's sparsification: the pose marginalized out exactly and found again from two held-back sightings that
     agree with the mean. The mean stays; the map gains what two sightings (4 equations) say beyond a pose (3): rank 1."""
-    rng = np.random.default_rng(3)
-    seif = SparseInformationFilter(max_active=10, first_estimates=False)
-    for _ in range(5):
-        seif.add_landmark(rng.normal(size=2) * 5 + 10)
-    for motion in (np.array([1.0, 0.2, 0.05]), np.array([0.8, -0.1, 0.02])):
-        for k in range(5):
-            seif.update(k, rng.normal(size=2) + 8, np.eye(2) * 0.3)
-        seif.predict(motion, np.eye(3), np.diag([0.01, 0.01, 0.001]))
-    seif.solve_mean()
+    seif = _two_steps_among(5, max_active=10, seed=3)
     before = seif.sparse_information().toarray()
     mean = np.linalg.solve(before, np.concatenate((seif.xi_x, seif.xi.ravel())))
     held = [(j, seif.predicted(j)[0], np.eye(2) * 0.2) for j in (1, 3)]  # exactly what the mean predicts
