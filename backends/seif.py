@@ -87,8 +87,9 @@ class SeifBackend:
         found from), held back to relocalize the pose. Otherwise none, and the book's sparsification runs."""
         if self.config.sparsification != "relocalization":
             return []
-        mapped = [i for i, j in enumerate(pairing) if j >= 0]
-        active = set(self.filter.active) | {pairing[i] for i in mapped}
+        first_sighting = {j: i for i, j in reversed(list(enumerate(pairing))) if j >= 0}
+        mapped = sorted(first_sighting.values())  # one sighting a landmark: two of one would leave the heading open
+        active = set(self.filter.active) | set(first_sighting)
         if len(mapped) < 2 or len(active) + pairing.count(assoc.NEW) <= self.config.max_active:
             return []
         z = np.array([observations[i].z for i in mapped])
