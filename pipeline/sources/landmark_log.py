@@ -10,7 +10,8 @@ of c11 m^2, so a run optimizes the same model as GTSAM's own solution of the fil
 (where load2D gives up and uses unit noise) is the x-y covariance it says it is. ``cartesian`` reads
 every one as x-y. The backends take the observation as a point with a Cartesian covariance; a
 bearing-range noise is given to them as its exact image at the point, which maps back to the same
-bearing-range factor. The file has no times: frame k is stamped k seconds. A ``<log>.truth.tum``
+bearing-range factor (except within the range noise of the sensor, where a bearing means nothing:
+see ``observation_covariance``). The file has no times: frame k is stamped k seconds. A ``<log>.truth.tum``
 beside it (as ``slamkit simulate --landmarks`` writes) gives each frame its true pose. It has no scan marker
 either, so a pose counts as scanned when something was seen from it (negative information is only
 applied there). Read line by line; a malformed line is an error naming the file and the line.
