@@ -259,31 +259,38 @@ class SparseInformationFilter:
         return np.linalg.inv(omega)[:5, :5]
 
     def sparse_information(self) -> scipy.sparse.csc_matrix:
-        """The whole Omega as a sparse matrix (pose first, then the landmarks' x, y)."""
-        rows, cols, values = [], [], []
-
-        def put(r0: int, c0: int, block: np.ndarray) -> None:
-            r, c = np.meshgrid(np.arange(block.shape[0]) + r0, np.arange(block.shape[1]) + c0, indexing="ij")
-            rows.append(r.ravel())
-            cols.append(c.ravel())
-            values.append(block.ravel())
-
-        put(0, 0, self.omega_xx)
-        for j in range(self.n_landmarks):
-            put(3 + 2 * j, 3 + 2 * j, self.omega[j])
-            for i, block in self.links[j].items():
-                put(3 + 2 * j, 3 + 2 * i, block)
-        for j, block in self.pose_links.items():
-            put(0, 3 + 2 * j, block)
-            put(3 + 2 * j, 0, block.T)
-        n = 3 + 2 * self.n_landmarks
-        return scipy.sparse.csc_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), (n, n))
+        """The whole Omega as a sparse matrix (pose first, then the landmarks' x, y). Each kind of block is placed
+        by one stacked index computation: one block at a time, 50,000 landmarks' took minutes."""
+        N = self.n_landmarks
+        starts = 3 + 2 * np.arange(N)
+        parts = [_placed(np.zeros(1, np.int64), np.zeros(1, np.int64), self.omega_xx[None]), _placed(starts, starts, self.omega)]
+        counts = np.fromiter((len(links) for links in self.links), np.int64, N)
+        if counts.sum():
+            others = np.fromiter((i for links in self.links for i in links), np.int64, counts.sum())
+            stack = np.stack([block for links in self.links for block in links.values()])
+            parts.append(_placed(np.repeat(starts, counts), 3 + 2 * others, stack))
+        if self.pose_links:
+            linked = np.fromiter(self.pose_links, np.int64, len(self.pose_links))
+            stack = np.stack(list(self.pose_links.values()))
+            parts.append(_placed(np.zeros(len(linked), np.int64), 3 + 2 * linked, stack))
+            parts.append(_placed(3 + 2 * linked, np.zeros(len(linked), np.int64), stack.transpose(0, 2, 1)))
+        rows, cols, values = (np.concatenate(part) for part in zip(*parts))
+        n = 3 + 2 * N
+        return scipy.sparse.csc_matrix((values, (rows, cols)), (n, n))
 
     def solve_mean(self) -> None:
         """The exact mean of the information form (one sparse solve)."""
         xi = np.concatenate((self.xi_x, self.xi.ravel()))
         solved = scipy.sparse.linalg.spsolve(self.sparse_information(), xi)
         self.mu_x, self.mu = solved[:3], solved[3:].reshape(-1, 2)
+
+
+def _placed(rows0: np.ndarray, cols0: np.ndarray, stack: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row and column indices and values of the blocks ``stack`` (B, h, w) whose top-left corners are (rows0, cols0)."""
+    h, w = stack.shape[1:]
+    rows = np.broadcast_to(rows0[:, None, None] + np.arange(h)[None, :, None], stack.shape)
+    cols = np.broadcast_to(cols0[:, None, None] + np.arange(w)[None, None, :], stack.shape)
+    return rows.ravel(), cols.ravel(), stack.ravel()
 
 
 def _marginalized(omega: np.ndarray, out: np.ndarray) -> np.ndarray:
