@@ -99,7 +99,7 @@ def test_a_truncated_simulated_log_runs_every_backend_without_its_attachment(par
 def test_a_fault_inside_a_stage_is_raised_after_the_folder_is_written(tmp_path: Path,
                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """An internal error at frame 40 of a landmark log: the folder holds the 40 frames before it (trajectory,
-    map, metrics with the error's exit code) and the error itself reaches the caller."""
+    map, metrics saying why it stopped) and the error itself reaches the caller."""
     from backends.seif_filter import SparseInformationFilter
 
     log = tmp_path / "world.txt"
@@ -118,4 +118,5 @@ def test_a_fault_inside_a_stage_is_raised_after_the_folder_is_written(tmp_path: 
             folder=tmp_path / "run")
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["frames"] == 40 and metrics["estimator"]["landmarks"] > 0
+    assert metrics["interrupted"].startswith("stopped by an internal error at frame 40: LinAlgError")
     assert len(np.loadtxt(tmp_path / "run" / "trajectory.tum", ndmin=2)) == 40
