@@ -24,7 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColum
 from rich.table import Table
 from rich.text import Text
 
-from pipeline.errors import BadConfigError, SlamkitError
+from pipeline.errors import INTERNAL_ERROR_EXIT, BadConfigError, SlamkitError
 
 # numpy's OpenBLAS starts a thread per core for every product. slamkit's are small (a SEIF block of 83, an EKF's
 # rank-6 correction), gain nothing from threads, and two runs side by side (slamkit batch --jobs 2) spin against each
@@ -622,7 +622,7 @@ def main() -> None:
         if debug:
             err.print_exception()
         err.print(f"[red]internal error:[/] {type(exc).__name__}: {exc} (rerun with --debug for the traceback; please report it)")
-        sys.exit(70)
+        sys.exit(INTERNAL_ERROR_EXIT)
 
 
 if __name__ == "__main__":

@@ -6,6 +6,8 @@ the CLI turns each kind into an exit code and never shows a traceback for them.
 
 from __future__ import annotations
 
+INTERNAL_ERROR_EXIT = 70  # EX_SOFTWARE: a fault of slamkit's own, not of its input
+
 
 class SlamkitError(Exception):
     """Base of every error slamkit raises on purpose."""

@@ -27,7 +27,7 @@ from backends.config import EkfConfig, FastSlamConfig, GraphConfig
 from pipeline import plot_worker
 from pipeline.config import SlamkitConfig, config_as_yaml, resolve
 from pipeline.checkpoint import CheckpointSchedule, TumAppender, load_checkpoint, remove_checkpoint, save_checkpoint
-from pipeline.errors import BadConfigError, SlamkitError
+from pipeline.errors import INTERNAL_ERROR_EXIT, BadConfigError, SlamkitError
 from pipeline.evaluation import RunTruth, accuracy, folder_ape, hide_ids
 from pipeline.geometry import with_planar_state
 from pipeline.interrupts import InterruptGuard
@@ -50,7 +50,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 Progress = Callable[[Iterator, int | None], Iterator]
 T = TypeVar("T")
-_INTERNAL_ERROR_EXIT = 70  # EX_SOFTWARE, as the CLI's own last line of defence
 
 
 @dataclass
@@ -158,7 +157,7 @@ def _go(folder: Path, state: _Checkpoint, source: Source, progress: Progress | N
             whole, failure = False, exc
             streamed.interrupted = (f"stopped by an internal error at frame {len(streamed.steps)}: "
                                     f"{type(exc).__name__}: {exc}")
-            streamed.exit_code = _INTERNAL_ERROR_EXIT
+            streamed.exit_code = INTERNAL_ERROR_EXIT
         with guard.holding():
             if whole:  # what remains (the estimate, the outputs) can be redone from here after a kill
                 save_checkpoint(folder, state, _progress_of(state))
