@@ -104,10 +104,23 @@ class AdaptiveNoiseConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["report", "apply", "none"] = Field(
-        "report", description="report: estimated and reported in metrics.json (noise_scales); apply: also applied to the "
-        "noise the filter uses (mends a log that understates white noise; shrinks the noise of temporally correlated "
-        "sightings such as Victoria Park's, docs/backends.md); none: not estimated")
+    mode: Literal["auto", "bank", "observation", "apply", "report", "none"] = Field(
+        "auto", description="auto: bank on a landmark log with its ids hidden (the noise it states decides the "
+        "association there), else report (a LiDAR or laser log's steps carry slamkit's own covariance); "
+        "bank: a bank of EKF-SLAM filters, one per control scale in control_scales, each applying its observation "
+        "scales, the one the observations make most probable written (backends.noise_bank); observation: the "
+        "observation scales applied, the control as stated; apply: both scales applied (mends a log that understates "
+        "white noise; shrinks the noise of temporally correlated sightings such as Victoria Park's, docs/backends.md); "
+        "report: estimated and reported in metrics.json (noise_scales); none: not estimated")
+    control_scales: tuple[float, ...] = Field(
+        (1.0, 3.16, 10.0, 31.6, 100.0), min_length=1, description="bank: the control variance scales tried (times the "
+        "stated and control_covariance_scale), a half decade apart from the stated noise to a hundred times it")
+    try_odometry_bias: bool = Field(
+        True, description="bank: also run each control scale with the odometry-bias state (backend.odometry_bias), so the "
+        "observations choose whether the odometry's heading drifts one way")
+    prune_margin: float = Field(
+        1000.0, gt=0, description="bank: a filter whose log-evidence falls this far (nats) behind the best's stops; "
+        "sightings of a tree from frame to frame are correlated, so the evidence's ratios overstate and the margin is wide")
     window: int = Field(300, ge=10, description="Observations in the exponential window the scales are estimated over")
     min_samples: int = Field(30, ge=1, description="Observations before the first estimate (the copies a misstated log "
         "makes until then stay in the map)")

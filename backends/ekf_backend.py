@@ -37,6 +37,7 @@ from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, Odomet
 ObservationRef = tuple[int, int]  # (frame, index of the observation in its frame)
 
 _LINEAR_SIGMAS = 3.0  # a bearing update needs the landmark farther than this many standard deviations
+_LOG_2PI = float(np.log(2 * np.pi))
 
 
 @dataclass
@@ -82,8 +83,13 @@ class EkfSlamBackend:
         self._signature_gate = assoc.chi2_threshold(config.gate_probability, 1)
         self.candidates = CandidateBuffer(self._gate, config.candidate_sightings, config.candidate_max_age)
         self._bearing_gate = assoc.chi2_threshold(config.gate_probability, 1)
-        adaptive = config.adaptive.mode
-        self.noise = None if adaptive == "none" else NoiseAdaptation(config.adaptive, applied=adaptive == "apply")
+        adaptive = config.adaptive.mode  # auto and bank build a bank of these where the ids are hidden (registry)
+        self.noise = None if adaptive == "none" else NoiseAdaptation(
+            config.adaptive, applied=adaptive in ("apply", "observation"), adapt_control=adaptive == "apply")
+        # The log-likelihood ratio of the sightings so far against all of them being new landmarks: what the
+        # noise bank compares its filters by. A new landmark is uniform over the view, a circular sector.
+        self.log_evidence = 0.0
+        self._log_view_area = float(np.log(self._view_range_m**2 * self._view_half_angle))
         self._ambiguous: set[int] = set()  # this frame's observations with more than one landmark in their gate
         self._known_gate = (np.inf if config.known_gate_probability is None
                             else assoc.chi2_threshold(config.known_gate_probability, 2))
@@ -191,6 +197,7 @@ class EkfSlamBackend:
             if j >= 0:
                 nu, S = self.filter.update(j, obs.z, obs.R)
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
+                self.log_evidence += self._log_view_area - 0.5 * (self.nis[-1] + np.log(np.linalg.det(S))) - _LOG_2PI
                 if self.noise is not None and i not in self._ambiguous:
                     self.noise.record(obs.z, nu, S, obs.R)
                 self._sighted(self.records[j], obs, ref)

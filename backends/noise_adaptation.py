@@ -12,9 +12,11 @@ misstated apart:
 
 Innovations only say what they see: a pairing beyond the gate (a revisit after drift) becomes a
 new landmark and never enters the window, and sightings whose errors are correlated from frame to
-frame look less noisy than they are. So the EKF reports the scales by default and applies them
-only when asked (``backend.adaptive.mode``; the measurements are in docs/backends.md). Written here
-because no library estimates a filter's noise online.
+frame look less noisy than they are. So with the ids known the EKF reports the scales and applies
+them only when asked (``backend.adaptive.mode``); with the ids hidden the default bank
+(``backends.noise_bank``) applies the observation scales and lets the observations' evidence choose
+the control scale, which these innovations cannot see (the measurements are in docs/backends.md).
+Written here because no library estimates a filter's noise online.
 """
 
 from __future__ import annotations
@@ -38,11 +40,13 @@ def _ray_frame(z: np.ndarray) -> np.ndarray:
 
 class NoiseAdaptation:
     """The control scale and the observation's two scales, estimated from what the filter sees;
-    applied to the noise the filter uses only when ``applied``, else estimated and reported."""
+    applied to the noise the filter uses only when ``applied`` (the control's only when ``adapt_control``
+    as well), else estimated and reported."""
 
-    def __init__(self, config: AdaptiveNoiseConfig, applied: bool) -> None:
+    def __init__(self, config: AdaptiveNoiseConfig, applied: bool, adapt_control: bool = True) -> None:
         self.config = config
         self.applied = applied
+        self.adapt_control = adapt_control
         self.control = 1.0
         self.along = 1.0
         self.across = 1.0
@@ -56,7 +60,7 @@ class NoiseAdaptation:
 
     def control_covariance(self, Q: np.ndarray) -> np.ndarray:
         """The control covariance the filter should use."""
-        return Q * self.control if self.applied else Q
+        return Q * self.control if self.applied and self.adapt_control else Q
 
     def _axis_scales(self) -> np.ndarray:
         return np.sqrt(np.array([self.along, self.across])) if self.applied else np.ones(2)
@@ -91,13 +95,14 @@ class NoiseAdaptation:
             return
         low, high = self.config.observation_scale_bounds
         self.along, self.across = np.clip(np.maximum(self._matched, 0) / self._stated, low, high).tolist()
-        if self.applied:
+        if self.applied and self.adapt_control:
             ratio = max(self._nis / self._weight, 1e-3) / _DOF
             low, high = self.config.control_scale_bounds
             self.control = float(np.clip(self.control * ratio**self.config.control_rate, low, high))
 
     def metrics(self) -> dict:
         """The estimated scales (of variances), whether they were applied, and the window's mean NIS."""
-        return {"applied": self.applied, "control": round(self.control, 4), "observation_along": round(self.along, 4),
+        return {"applied": self.applied, "control_applied": self.applied and self.adapt_control,
+                "control": round(self.control, 4), "observation_along": round(self.along, 4),
                 "observation_across": round(self.across, 4), "samples": self.samples,
                 "window_mean_nis": round(self._nis / self._weight, 4) if self._weight else None}

@@ -12,6 +12,8 @@
 # within 0.005 (10 with 0.35, and 14 with 0.25, fall apart: a second map again).
 # Found with the LANDMARK covariance read as the x-y covariance it says (source.landmark_noise=cartesian);
 # under load2D's reading (bearing sigma 0.2 rad) these scales give 232 landmarks, precision 0.936.
+# Without this file the default noise bank (backend.adaptive.mode=auto) finds its own: 137 landmarks, precision
+# 0.962, recall 0.960 (docs/backends.md). This file's scales are its own model, so the bank is off here.
 source:
   landmark_noise: cartesian
 backend:
@@ -21,3 +23,5 @@ backend:
   control_covariance_scale: 7
   odometry_bias: true
   min_sightings: 1
+  adaptive:
+    mode: report

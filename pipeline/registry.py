@@ -54,6 +54,9 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.visual_ekf import VisualEkfBackend
 
         return VisualEkfBackend(backend, known_correspondence=known)
+    if backend.adaptive.mode == "bank" and (backend.map is not None or backend.submaps.enabled or known):
+        raise BadConfigError("backend.adaptive.mode=bank runs EKF-SLAM filters over hidden ids "
+                             "(backend.association=unknown), not localization, submaps or known ids: use auto or report")
     if backend.map is not None:
         from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 
@@ -64,6 +67,10 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.submaps import SubmapEkfBackend
 
         return SubmapEkfBackend(backend, known_correspondence=known)
+    if backend.adaptive.mode == "bank" or (backend.adaptive.mode == "auto" and not known and kind is SensorKind.LANDMARKS):
+        from backends.noise_bank import NoiseBankBackend
+
+        return NoiseBankBackend(backend, known_correspondence=known)
     from backends.ekf_backend import EkfSlamBackend
 
     return EkfSlamBackend(backend, known_correspondence=known)

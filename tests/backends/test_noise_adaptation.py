@@ -1,4 +1,5 @@
-"""The EKF's online noise scales on simulated landmark worlds whose logs state their noise right or wrong."""
+"""The EKF's online noise scales, and the bank of filters over the control scale, on simulated landmark
+worlds whose logs state their noise right or wrong."""
 
 from __future__ import annotations
 
@@ -10,8 +11,13 @@ import pytest
 from backends.config import AdaptiveNoiseConfig, EkfConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.noise_adaptation import NoiseAdaptation
+from backends.noise_bank import NoiseBankBackend
+from pipeline.config import SlamkitConfig, resolve
+from pipeline.errors import BadConfigError
+from pipeline.registry import BACKENDS
 from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
 from pipeline.sources.landmark_log import LandmarkLogSource
+from pipeline.types import SensorKind
 from tests.backends.landmark_sim import feed, scored
 
 LANDMARKS = 100
@@ -25,7 +31,8 @@ def _world(tmp_path: Path, stated_noise_scale: float) -> list:
 
 def _hidden_ids_run(frames: list, mode: str) -> dict:
     config = EkfConfig(association="unknown", adaptive=AdaptiveNoiseConfig(mode=mode))
-    estimate = feed(EkfSlamBackend(config, known_correspondence=False), frames, hide=True)
+    backend = NoiseBankBackend(config, False) if mode == "bank" else EkfSlamBackend(config, known_correspondence=False)
+    estimate = feed(backend, frames, hide=True)
     return {**estimate.metrics, **scored(frames, estimate)["association"]}
 
 
@@ -62,3 +69,51 @@ def test_applied_scales_mend_a_log_that_understates_its_noise_five_times(worlds:
     assert scales["applied"] and scales["observation_along"] > 5 and scales["control"] > 5, scales
     assert applied["landmarks"] <= 1.35 * right["landmarks"], applied  # measured 121 against 100
     assert applied["precision"] >= right["precision"] - 0.03 and applied["recall"] >= right["recall"] - 0.05, applied
+
+
+def test_the_bank_gives_a_log_understating_its_noise_the_association_of_one_stated_right(worlds: dict) -> None:
+    """The evidence keeps the stated control noise where it is right and raises it where the log states
+    a fifth of its sigmas (a variance 25 times too small). Measured: right, scale 1, 101 landmarks,
+    precision 0.987, recall 0.983; understated, scale 31.6, 118, 0.983, 0.975 (as stated: 739)."""
+    right = _hidden_ids_run(worlds[1.0], "bank")
+    understated = _hidden_ids_run(worlds[0.2], "bank")
+    assert right["noise_bank"]["chosen"]["control_scale"] <= 3.16, right["noise_bank"]
+    assert abs(right["landmarks"] - LANDMARKS) <= 10 and right["precision"] >= 0.97, right
+    assert understated["noise_bank"]["chosen"]["control_scale"] >= 10, understated["noise_bank"]
+    assert understated["landmarks"] <= 1.25 * right["landmarks"], understated
+    assert understated["precision"] >= right["precision"] - 0.01, understated
+    assert understated["recall"] >= right["recall"] - 0.02, understated
+
+
+def test_the_bank_stops_filters_that_fall_behind_and_writes_the_best(worlds: dict) -> None:
+    config = EkfConfig(association="unknown", adaptive=AdaptiveNoiseConfig(mode="bank", prune_margin=20,
+                                                                           try_odometry_bias=False))
+    bank = NoiseBankBackend(config, False)
+    estimate = feed(bank, worlds[0.2], hide=True)
+    filters = estimate.metrics["noise_bank"]["filters"]
+    stopped = [f for f in filters if f["stopped_at_frame"] is not None]
+    running = [f for f in filters if f["stopped_at_frame"] is None]
+    assert len(filters) == 5 and stopped and running, filters
+    best = max(running, key=lambda f: f["log_evidence"])
+    assert estimate.metrics["noise_bank"]["chosen"]["control_scale"] == best["control_scale"]
+    assert all(0 < f["stopped_at_frame"] < len(worlds[0.2]) for f in stopped), filters
+    assert len(estimate.trajectory) == len(worlds[0.2])
+    assert all(not m.backend.trajectory for m in bank.members if m.stopped_at is not None)  # their history let go
+
+
+@pytest.mark.parametrize(("kind", "association", "mode", "expected"), [
+    (SensorKind.LANDMARKS, "unknown", "auto", "NoiseBankBackend"),  # a log's stated noise decides its association
+    (SensorKind.LANDMARKS, "known", "auto", "EkfSlamBackend"),  # the ids decide it: the stated noise is the model
+    (SensorKind.LIDAR, "unknown", "auto", "EkfSlamBackend"),  # the steps' covariance is slamkit's own
+    (SensorKind.LIDAR, "unknown", "bank", "NoiseBankBackend"),
+])
+def test_where_the_bank_is_the_default(kind: SensorKind, association: str, mode: str, expected: str) -> None:
+    config = resolve(SlamkitConfig(backend=EkfConfig(association=association, adaptive=AdaptiveNoiseConfig(mode=mode))),
+                     kind)
+    assert type(BACKENDS["ekf"].build(config, kind)).__name__ == expected
+
+
+def test_a_bank_over_known_ids_is_refused() -> None:
+    config = resolve(SlamkitConfig(backend=EkfConfig(adaptive=AdaptiveNoiseConfig(mode="bank"))), SensorKind.LANDMARKS)
+    with pytest.raises(BadConfigError, match="hidden ids"):
+        BACKENDS["ekf"].build(config, SensorKind.LANDMARKS)

@@ -141,3 +141,19 @@ def test_graph_backend_reaches_the_batch_optimum_beside_the_ekf(frames: list, tm
     assert len(errors) == 151 and np.sqrt(np.mean(np.square(errors))) <= 1.35
     with pytest.raises(BadConfigError, match="needs the log's landmark ids"):
         GraphSlamBackend(GraphConfig(), known_correspondence=False)
+
+
+def test_hidden_ids_with_no_config_get_the_map_of_the_tuned_one(tmp_path) -> None:
+    """The plain command with the ids hidden and no dataset config: the default noise bank chooses the
+    control scale (and the odometry-bias state) by the evidence and gets issue 23's association.
+    Measured: 137 landmarks, precision 0.962, recall 0.960 (report mode alone: 312, 0.817, 0.793)."""
+    result = run_cli("run", str(shared_file(VICTORIA)), "--backend", "ekf", "--set", "backend.association=unknown",
+                     "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "latest" / "metrics.json").read_text())
+    association, estimator = metrics["accuracy"]["association"], metrics["estimator"]
+    assert association["precision"] >= 0.96 and association["recall"] >= 0.95, association
+    assert 136 <= estimator["landmarks"] <= 166, estimator["landmarks"]
+    bank = estimator["noise_bank"]
+    assert bank["chosen"]["control_scale"] > 1 and len(bank["filters"]) == 10, bank
+    assert estimator["noise_scales"]["applied"] and not estimator["noise_scales"]["control_applied"]

@@ -1,0 +1,86 @@
+"""A bank of EKF-SLAM filters over the control noise's scale, chosen by the observations' evidence.
+
+Multiple-model adaptive estimation (Magill 1965; Maybeck, Stochastic Models vol. 2, ch. 10): where
+the ids are hidden, a control noise stated too small turns each revisit after drift into a second
+landmark, and those sightings never reach the innovations an online estimate is fed
+(``backends.noise_adaptation``), so no window of innovations can say the scale is wrong. Each filter
+of the bank runs the same frames with one control scale (and, by default, with and without the
+odometry-bias state), applying its own observation scales; each keeps the log-likelihood ratio of
+its sightings against all of them being new landmarks (``EkfSlamBackend.log_evidence``), the model's
+evidence by the prediction-error decomposition. A filter that falls ``prune_margin`` nats behind the
+best stops, and the run writes the best one's path and map. Written here because no library runs a
+bank of SLAM filters with their own maps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from backends.config import EkfConfig, with_sensor_defaults
+from backends.ekf_backend import EkfSlamBackend
+from pipeline.types import Estimate, EstimatorInput
+
+
+@dataclass
+class _Member:
+    """One filter of the bank and what it stands for."""
+
+    control_scale: float
+    odometry_bias: bool
+    backend: EkfSlamBackend
+    stopped_at: int | None = None  # the frame where it fell too far behind
+
+    def summary(self) -> dict:
+        return {"control_scale": self.control_scale, "odometry_bias": self.odometry_bias,
+                "log_evidence": round(self.backend.log_evidence, 2), "landmarks": self.backend.filter.n_landmarks,
+                "stopped_at_frame": self.stopped_at}
+
+
+class NoiseBankBackend:
+    """EKF-SLAM with hidden ids, its control scale and odometry-bias state chosen by the evidence."""
+
+    def __init__(self, config: EkfConfig, known_correspondence: bool) -> None:
+        config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)  # as each filter would
+        adaptive, base = config.adaptive, config.control_covariance_scale
+        assert base is not None  # filled in just above
+        biases = (False, True) if adaptive.try_odometry_bias and not config.odometry_bias else (config.odometry_bias,)
+        self.members = [
+            _Member(scale, bias, EkfSlamBackend(config.model_copy(update={
+                "odometry_bias": bias, "adaptive": adaptive.model_copy(update={"mode": "observation"}),
+                "control_covariance_scale": base * scale}), known_correspondence))
+            for bias in biases for scale in adaptive.control_scales]
+        self.margin = adaptive.prune_margin
+
+    @property
+    def running(self) -> list[_Member]:
+        return [m for m in self.members if m.stopped_at is None]
+
+    @property
+    def best(self) -> _Member:
+        return max(self.running, key=lambda m: m.backend.log_evidence)
+
+    def step(self, frame: EstimatorInput) -> None:
+        """Every running filter takes the frame; those too far behind the best stop."""
+        running = self.running
+        for member in running:
+            member.backend.step(frame)
+        leader = max(m.backend.log_evidence for m in running)
+        for member in running:
+            if member.backend.log_evidence < leader - self.margin:
+                member.stopped_at = frame.index
+                member.backend = _stopped(member.backend)
+
+    def result(self) -> Estimate:
+        """The best filter's estimate, with every filter's evidence in the metrics."""
+        best = self.best
+        estimate = best.backend.result()
+        estimate.metrics["noise_bank"] = {"chosen": {"control_scale": best.control_scale,
+                                                     "odometry_bias": best.odometry_bias},
+                                          "filters": [m.summary() for m in self.members]}
+        return estimate
+
+
+def _stopped(backend: EkfSlamBackend) -> EkfSlamBackend:
+    """A stopped filter keeps its figures for the metrics; its history goes (it is never written)."""
+    backend.trajectory, backend.associations, backend.decisions, backend.nis = [], [], [], []
+    return backend
