@@ -47,7 +47,13 @@ def test_scaling_acts_across_and_along_the_ray_apart() -> None:
 @pytest.fixture(scope="module")
 def worlds(tmp_path_factory: pytest.TempPathFactory) -> dict[float, list]:
     folder = tmp_path_factory.mktemp("worlds")
-    return {scale: _world(folder, scale) for scale in (1.0, 0.2)}
+    return {scale: _world(folder, scale) for scale in (1.0, 0.2, 5.0)}
+
+
+@pytest.fixture(scope="module")
+def banked(worlds: dict) -> dict[float, dict]:
+    """The default bank's run on each world (ids hidden)."""
+    return {scale: _hidden_ids_run(frames, "bank") for scale, frames in worlds.items()}
 
 
 def test_a_log_that_states_its_noise_right_is_reported_so(worlds: dict) -> None:
@@ -71,18 +77,29 @@ def test_applied_scales_mend_a_log_that_understates_its_noise_five_times(worlds:
     assert applied["precision"] >= right["precision"] - 0.03 and applied["recall"] >= right["recall"] - 0.05, applied
 
 
-def test_the_bank_gives_a_log_understating_its_noise_the_association_of_one_stated_right(worlds: dict) -> None:
+def test_the_bank_gives_a_log_understating_its_noise_the_association_of_one_stated_right(banked: dict) -> None:
     """The evidence keeps the stated control noise where it is right and raises it where the log states
     a fifth of its sigmas (a variance 25 times too small). Measured: right, scale 1, 101 landmarks,
     precision 0.987, recall 0.983; understated, scale 31.6, 118, 0.983, 0.975 (as stated: 739)."""
-    right = _hidden_ids_run(worlds[1.0], "bank")
-    understated = _hidden_ids_run(worlds[0.2], "bank")
+    right, understated = banked[1.0], banked[0.2]
     assert right["noise_bank"]["chosen"]["control_scale"] <= 3.16, right["noise_bank"]
     assert abs(right["landmarks"] - LANDMARKS) <= 10 and right["precision"] >= 0.97, right
     assert understated["noise_bank"]["chosen"]["control_scale"] >= 10, understated["noise_bank"]
     assert understated["landmarks"] <= 1.25 * right["landmarks"], understated
     assert understated["precision"] >= right["precision"] - 0.01, understated
     assert understated["recall"] >= right["recall"] - 0.02, understated
+
+
+def test_the_bank_mends_a_log_that_overstates_its_noise_five_times(worlds: dict, banked: dict) -> None:
+    """Stated sigmas five times the drawn: as stated, the wide gates merge neighbours (measured: 98
+    landmarks, precision 0.412); the bank's observation scales shrink R and its evidence keeps the
+    control as stated (measured: 109, 0.980, 0.971)."""
+    right, mended = banked[1.0], banked[5.0]
+    as_stated = _hidden_ids_run(worlds[5.0], "report")
+    assert as_stated["precision"] < 0.6, as_stated
+    assert mended["precision"] >= right["precision"] - 0.02 and mended["recall"] >= right["recall"] - 0.03, mended
+    assert abs(mended["landmarks"] - LANDMARKS) <= 15, mended
+    assert mended["noise_scales"]["observation_along"] < 0.2, mended["noise_scales"]  # drawn: 1/25 of the stated
 
 
 def test_the_bank_stops_filters_that_fall_behind_and_writes_the_best(worlds: dict) -> None:
