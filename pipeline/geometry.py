@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pipeline.errors import BadDataError
 
@@ -22,9 +21,23 @@ def pose_from_translation_quat(translation_xyz: np.ndarray, quat_wxyz: np.ndarra
     if not np.isfinite(largest):
         raise BadDataError(f"quaternion {q.tolist()} has NaN or Inf entries")
     if largest > 0:  # scaled first: a quaternion of 1e-200 or 1e200 entries squares to 0 or inf
-        T[:3, :3] = Rotation.from_quat(q / largest, scalar_first=True).as_matrix()
+        T[:3, :3] = _quaternion_matrix(q / largest)
     T[:3, 3] = translation_xyz
     return T
+
+
+def _quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """The rotation of a nonzero w, x, y, z quaternion (normalized here): the textbook formula, which
+    spares a log's first message the import of scipy.spatial (a quarter of a second)."""
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N, 3) moved by the 4x4 pose T."""
+    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def planar_pose(x: float, y: float, theta: float) -> np.ndarray:
@@ -148,10 +161,10 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
 
 def interpolate_pose(T0: np.ndarray, T1: np.ndarray, fraction: float) -> np.ndarray:
     """Pose at ``fraction`` in [0, 1] between T0 and T1: linear in translation, slerp in rotation
-    (the relative rotation's vector scaled: the same geodesic as scipy's Slerp, a quarter of its time)."""
+    (the relative rotation raised to the fraction: the same geodesic as scipy's Slerp)."""
     R0 = T0[:3, :3]
     out = np.eye(4)
-    out[:3, :3] = R0 @ Rotation.from_rotvec(fraction * Rotation.from_matrix(R0.T @ T1[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, :3] = R0 @ rotation_power(R0.T @ T1[:3, :3], fraction)
     out[:3, 3] = (1.0 - fraction) * T0[:3, 3] + fraction * T1[:3, 3]
     return out
 
@@ -160,9 +173,20 @@ def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
     """The motion ``s`` times as large as T (rotation vector and translation scaled; s may be
     negative or above 1): a constant-velocity motion over a different duration."""
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(T[:3, :3]).as_rotvec() * s).as_matrix()
+    out[:3, :3] = rotation_power(T[:3, :3], s)
     out[:3, 3] = T[:3, 3] * s
     return out
+
+
+def rotation_power(R: np.ndarray, s: float) -> np.ndarray:
+    """R^s: the rotation about R's axis by s times its angle (in [0, pi]), as scipy's
+    ``Rotation.from_rotvec(s * rotvec)`` gives it, through the quaternion (written out because it runs
+    at a log's first frame, where importing scipy.spatial would cost a quarter of a second)."""
+    q = quat_wxyz_from_matrix(R)
+    sin_half = float(np.linalg.norm(q[1:]))
+    half = float(np.arctan2(sin_half, q[0]))
+    factor = np.sin(s * half) / sin_half if sin_half > 1e-12 else s  # sin(s h) / sin(h) -> s as h -> 0
+    return _quaternion_matrix(np.concatenate(([np.cos(s * half)], factor * q[1:])))
 
 
 def local_surfaces(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

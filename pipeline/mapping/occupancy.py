@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.special import expit
 
 from pipeline.mapping.config import MappingConfig
 from pipeline.mapping.scan_store import ScanStore
@@ -36,6 +35,8 @@ class OccupancyGrid:
 
     def probabilities(self) -> np.ndarray:
         """Each cell's occupancy probability (the logistic of its log-odds, without overflow)."""
+        from scipy.special import expit  # imported here: a run that never writes a grid need not load scipy.special
+
         return expit(self.log_odds)
 
     def trinary(self) -> np.ndarray:

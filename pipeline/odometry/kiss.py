@@ -21,14 +21,15 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import invert_pose
+from pipeline.geometry import invert_pose, transform_points
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.covariance import StepCovariance
 from pipeline.odometry.deskew import Deskewer, TimeReport
 from pipeline.odometry.fusion import StepFusion
 from pipeline.odometry.health import Degeneracy, RobustnessReport
+from pipeline.odometry.kiss_settings import kiss_config
 from pipeline.odometry.prediction import Guess, Predictor
-from pipeline.odometry.tracking import Track, Tracker, transform, voxelized
+from pipeline.odometry.tracking import Track, Tracker, voxelized
 from pipeline.types import OdometryStep, PointCloud, SensorFrame
 
 _DESKEW_BINS = 256  # times within a sweep the gyroscope's rotation is taken at (200 deg/s, 0.1 s: 0.08 deg apart)
@@ -45,17 +46,6 @@ class _Sweep:
     initial: np.ndarray
     deskewed: bool
     searched: bool  # the heading search overruled the prediction
-
-
-def kiss_config(config: OdometryConfig) -> KISSConfig:
-    """KISS-ICP's config from slamkit's (the voxel size max_range / 100 unless given, as KISS-ICP does)."""
-    kiss = KISSConfig()
-    kiss.data.min_range, kiss.data.max_range = config.min_range_m, config.max_range_m
-    kiss.mapping.voxel_size = config.voxel_size_m or config.max_range_m / 100.0
-    kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
-    kiss.registration.max_num_iterations = config.max_iterations
-    kiss.registration.convergence_criterion = config.convergence
-    return kiss
 
 
 class KissOdometry:
@@ -99,7 +89,7 @@ class KissOdometry:
 
     def deskewed_points_base(self) -> np.ndarray:
         """The last frame's points at full resolution, deskewed and range-limited, in its reported base frame."""
-        return transform(self._T_base_scan, self._deskewed)
+        return transform_points(self._T_base_scan, self._deskewed)
 
     def step(self, frame: SensorFrame) -> OdometryStep:
         """Predict, deskew, voxelize, register to the local map (checked, recovered), update the map."""
@@ -196,7 +186,7 @@ class KissOdometry:
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, sweep.deskewed, guess)
         self._T_base_scan = invert_pose(T_odom_base) @ T_bs @ pose_end  # the deskewed scan in the reported base
         self._deskewed = sweep.points
-        self.last_points_base = transform(self._T_base_scan, sweep.frame_points)
+        self.last_points_base = transform_points(self._T_base_scan, sweep.frame_points)
         self.sensor_origin_base = T_bs[:3, 3].copy()
         self._last_reported = T_odom_base
         self._index += 1

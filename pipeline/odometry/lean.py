@@ -15,10 +15,9 @@ from kiss_icp.kiss_icp import KissICP
 from kiss_icp.voxelization import voxel_down_sample
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import invert_pose
+from pipeline.geometry import invert_pose, transform_points
 from pipeline.odometry.config import OdometryConfig
-from pipeline.odometry.kiss import kiss_config
-from pipeline.odometry.tracking import transform
+from pipeline.odometry.kiss_settings import kiss_config
 from pipeline.types import OdometryStep, PointCloud, SensorFrame
 
 _NO_COVARIANCE = np.zeros((6, 6))
@@ -45,12 +44,12 @@ class LeanKissOdometry:
     def last_points_base(self) -> np.ndarray | None:
         """The last sweep thinned as KISS-ICP's map takes it, in its base frame (made once a frame, when asked)."""
         if self._thinned is None and len(self._deskewed):
-            self._thinned = transform(self._T_base_scan,
+            self._thinned = transform_points(self._T_base_scan,
                                       voxel_down_sample(self._deskewed, self._kiss_config.mapping.voxel_size * 0.5))
         return self._thinned
 
     def deskewed_points_base(self) -> np.ndarray:
-        return transform(self._T_base_scan, self._deskewed)
+        return transform_points(self._T_base_scan, self._deskewed)
 
     def metrics(self) -> dict:
         return {"profile": "lean", "deskew": bool(self._kiss_config.data.deskew)}

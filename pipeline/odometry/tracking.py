@@ -24,7 +24,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from pipeline.errors import BadDataError
-from pipeline.geometry import invert_pose
+from pipeline.geometry import invert_pose, transform_points
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.continuous import SweepMotion, register_sweep
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
@@ -54,10 +54,6 @@ class FittedSweep:
     motion: SweepMotion
     points: np.ndarray
     frame_points: np.ndarray
-
-
-def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def voxel_sample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -144,7 +140,7 @@ class Tracker:
         if self.detector is None or not self.config.robustness.heading_search:
             return None
         sample = source[:: max(1, len(source) // _SEARCH_SAMPLE)]
-        predicted = float(self.detector.overlaps(transform(initial, sample)).mean())
+        predicted = float(self.detector.overlaps(transform_points(initial, sample)).mean())
         if predicted >= self.config.robustness.min_fitness:
             return None
         searched, share = heading_search(sample, self.detector.overlaps, last_pose)
@@ -196,10 +192,10 @@ class Tracker:
         """A frame judged lost: recovered globally, or fitted in continuous time, or kept as the best
         of registration, prediction and recovery (and counted lost)."""
         assert self.detector is not None
-        candidates = [(fitness, pose), (self.detector.fitness(transform(initial, source))[0], initial)]
+        candidates = [(fitness, pose), (self.detector.fitness(transform_points(initial, source))[0], initial)]
         if self.config.robustness.recover:
             recovered = self.recover(source, frame_points, sigma)
-            recovered_fitness = self.detector.fitness(transform(recovered, source))[0]
+            recovered_fitness = self.detector.fitness(transform_points(recovered, source))[0]
             if recovered_fitness >= self.config.robustness.min_fitness and recovered_fitness > fitness:
                 self.robustness.recovered.append(index)
                 self.robustness.fitness.append(recovered_fitness)
@@ -208,7 +204,7 @@ class Tracker:
         best_fitness, best = max(candidates, key=lambda c: c[0])
         if bent is not None:
             fitted, fitted_source = self.fit_sweep(*bent, best, sigma)
-            fitted_fitness = self.detector.fitness(transform(fitted, fitted_source))[0]
+            fitted_fitness = self.detector.fitness(transform_points(fitted, fitted_source))[0]
             if fitted_fitness >= self.config.robustness.min_fitness:
                 self.robustness.recovered.append(index)
                 self.robustness.fitness.append(fitted_fitness)

@@ -106,3 +106,23 @@ def test_quaternions_from_matrices_are_scipys_even_near_half_turns() -> None:
     assert same_sign.max() < 1e-12
     assert np.all(ours[:, 0] >= 0)
     np.testing.assert_allclose(quat_wxyz_from_matrix(turns.as_matrix()[7]), ours[7], atol=1e-15)
+
+
+def test_a_rotation_raised_to_a_power_is_scipys_from_none_to_half_a_turn() -> None:
+    from pipeline.geometry import pose_from_translation_quat, rotation_power, scale_motion
+
+    rng = np.random.default_rng(11)
+    for angle in (0.0, 1e-9, 1e-4, 0.3, 2.0, np.pi - 1e-6):
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
+        for s in (-1.5, 0.0, 0.3, 1.0, 2.7):
+            expected = Rotation.from_rotvec(s * Rotation.from_matrix(R).as_rotvec()).as_matrix()
+            np.testing.assert_allclose(rotation_power(R, s), expected, atol=1e-12)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, rng.normal(size=3)
+        half = scale_motion(T, 0.5)
+        np.testing.assert_allclose(half[:3, :3] @ half[:3, :3], R, atol=1e-12)  # two halves of the turn are the turn
+        np.testing.assert_allclose(half[:3, 3], T[:3, 3] / 2, atol=1e-15)
+    for q in rng.normal(size=(50, 4)):
+        np.testing.assert_allclose(pose_from_translation_quat(np.zeros(3), q)[:3, :3],
+                                   Rotation.from_quat(q, scalar_first=True).as_matrix(), atol=1e-12)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +17,7 @@ from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
 from pipeline.sources.config import SourceConfig
 from pipeline.sources.mcap_source import McapSource
-from tests.conftest import run_cli
+from tests.conftest import ROOT, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +55,14 @@ def test_the_run_takes_it_with_no_estimator_only(city: Path, tmp_path: Path) -> 
     assert len(np.loadtxt(tmp_path / "latest" / "trajectory.tum", ndmin=2)) == 15
     refused = run_cli("run", str(city), "--backend", "ekf", "--set", "odometry.profile=lean", "--out", str(tmp_path))
     assert refused.returncode == 2 and "--backend none" in refused.stderr, refused.stderr
+
+
+def test_the_lean_profile_loads_no_scipy_before_its_first_frame() -> None:
+    """Its modules, the MCAP reader and the truth's interpolation stay off scipy (a fifth of a second at
+    every start: scipy.spatial and scipy.special); the robust profile needs its k-d trees."""
+    code = ("import sys; import cli, pipeline.runner, pipeline.odometry.lean, pipeline.sources.mcap_source; "
+            "import numpy as np; from pipeline.geometry import interpolate_pose, pose_from_translation_quat; "
+            "interpolate_pose(np.eye(4), pose_from_translation_quat(np.ones(3), np.array([0.9, 0.1, 0.2, 0.3])), 0.5); "
+            "print(sorted(m for m in sys.modules if m.startswith('scipy')))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert done.stdout.strip() == "[]", done.stdout
