@@ -153,3 +153,27 @@ def test_a_killed_camera_graph_run_resumes_to_the_same_trajectory(tmp_path: Path
     assert sorted(p.name for p in (folder / "keyframes").iterdir()) == sorted(
         p.name for p in (reference / "keyframes").iterdir())
     assert (folder / "dense_map.ply").stat().st_size == (reference / "dense_map.ply").stat().st_size
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_noise_bank_run_resumes_to_the_same_trajectory(tmp_path: Path) -> None:
+    """The default bank of filters on a landmark log with its ids hidden (ten EKFs, their evidence and
+    the stopped ones) comes back from the checkpoint and writes the same chosen filter's path."""
+    from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
+
+    log = tmp_path / "world.txt"
+    simulate_landmark_world(LandmarkWorldConfig(landmarks=60, seed=4, stated_noise_scale=0.2), log)
+    options = ["--backend", "ekf", "--set", "backend.association=unknown", "--set", "output.checkpoint_every_frames=40"]
+    assert run_cli("run", str(log), "--out", str(tmp_path / "reference"), *options).returncode == 0
+    reference = (tmp_path / "reference" / "latest").resolve()
+    frames = len(np.loadtxt(reference / "trajectory.tum"))
+    code, folder = _stopped_run(_command(log, tmp_path / "killed", *options), tmp_path / "killed",
+                                int(_RNG.integers(50, frames // 2)), (signal.SIGKILL,))
+    assert code == -signal.SIGKILL
+    _resumed(folder)
+    _same_trajectory(folder, reference)
+    ours, theirs = (json.loads((f / "metrics.json").read_text())["estimator"]["noise_bank"] for f in (folder, reference))
+    assert ours["chosen"] == theirs["chosen"] and len(ours["filters"]) == 10
+    for a, b in zip(ours["filters"], theirs["filters"]):
+        assert a["stopped_at_frame"] == b["stopped_at_frame"] and a["landmarks"] == b["landmarks"]
+        assert a["log_evidence"] == pytest.approx(b["log_evidence"], abs=0.02)
