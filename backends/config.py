@@ -121,6 +121,9 @@ class AdaptiveNoiseConfig(BaseModel):
     prune_margin: float = Field(
         1000.0, gt=0, description="bank: a filter whose log-evidence falls this far (nats) behind the best's stops; "
         "sightings of a tree from frame to frame are correlated, so the evidence's ratios overstate and the margin is wide")
+    bank_max_landmarks: int = Field(
+        1500, ge=1, description="bank: once a filter maps this many landmarks only the best runs on (each filter is a "
+        "full EKF, whose covariance of N landmarks holds (2N)^2 numbers: ten of 1,500 landmarks hold 720 MB)")
     window: int = Field(300, ge=10, description="Observations in the exponential window the scales are estimated over")
     min_samples: int = Field(30, ge=1, description="Observations before the first estimate (the copies a misstated log "
         "makes until then stay in the map)")

@@ -23,17 +23,27 @@ from pipeline.types import Estimate, EstimatorInput
 
 @dataclass
 class _Member:
-    """One filter of the bank and what it stands for."""
+    """One filter of the bank and what it stands for; a stopped one keeps only its figures."""
 
     control_scale: float
     odometry_bias: bool
-    backend: EkfSlamBackend
-    stopped_at: int | None = None  # the frame where it fell too far behind
+    backend: EkfSlamBackend | None
+    stopped_at: int | None = None  # the frame where it stopped
+    stopped_figures: dict | None = None
 
     def summary(self) -> dict:
+        if self.stopped_figures is not None:
+            return self.stopped_figures
+        assert self.backend is not None
         return {"control_scale": self.control_scale, "odometry_bias": self.odometry_bias,
                 "log_evidence": round(self.backend.log_evidence, 2), "landmarks": self.backend.filter.n_landmarks,
                 "stopped_at_frame": self.stopped_at}
+
+    def stop(self, frame: int) -> None:
+        """Stop at ``frame``: its figures stay for the metrics, its filter goes (it is never written)."""
+        self.stopped_at = frame
+        self.stopped_figures = self.summary()
+        self.backend = None
 
 
 class NoiseBankBackend:
@@ -50,37 +60,30 @@ class NoiseBankBackend:
                 "control_covariance_scale": base * scale}), known_correspondence))
             for bias in biases for scale in adaptive.control_scales]
         self.margin = adaptive.prune_margin
+        self.max_landmarks = adaptive.bank_max_landmarks
 
     @property
-    def running(self) -> list[_Member]:
-        return [m for m in self.members if m.stopped_at is None]
-
-    @property
-    def best(self) -> _Member:
-        return max(self.running, key=lambda m: m.backend.log_evidence)
+    def running(self) -> list[tuple[_Member, EkfSlamBackend]]:
+        return [(m, m.backend) for m in self.members if m.backend is not None]
 
     def step(self, frame: EstimatorInput) -> None:
-        """Every running filter takes the frame; those too far behind the best stop."""
+        """Every running filter takes the frame; those too far behind the best stop, and all but the
+        best once one maps ``bank_max_landmarks`` (each is a full EKF: the bank holds them all)."""
         running = self.running
-        for member in running:
-            member.backend.step(frame)
-        leader = max(m.backend.log_evidence for m in running)
-        for member in running:
-            if member.backend.log_evidence < leader - self.margin:
-                member.stopped_at = frame.index
-                member.backend = _stopped(member.backend)
+        for _, backend in running:
+            backend.step(frame)
+        leader = max(backend.log_evidence for _, backend in running)
+        crowded = max(backend.filter.n_landmarks for _, backend in running) >= self.max_landmarks
+        best = max(running, key=lambda mb: mb[1].log_evidence)[0]
+        for member, backend in running:
+            if member is not best and (crowded or backend.log_evidence < leader - self.margin):
+                member.stop(frame.index)
 
     def result(self) -> Estimate:
         """The best filter's estimate, with every filter's evidence in the metrics."""
-        best = self.best
-        estimate = best.backend.result()
+        best, backend = max(self.running, key=lambda mb: mb[1].log_evidence)
+        estimate = backend.result()
         estimate.metrics["noise_bank"] = {"chosen": {"control_scale": best.control_scale,
                                                      "odometry_bias": best.odometry_bias},
                                           "filters": [m.summary() for m in self.members]}
         return estimate
-
-
-def _stopped(backend: EkfSlamBackend) -> EkfSlamBackend:
-    """A stopped filter keeps its figures for the metrics; its history goes (it is never written)."""
-    backend.trajectory, backend.associations, backend.decisions, backend.nis = [], [], [], []
-    return backend

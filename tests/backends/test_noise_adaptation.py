@@ -115,7 +115,18 @@ def test_the_bank_stops_filters_that_fall_behind_and_writes_the_best(worlds: dic
     assert estimate.metrics["noise_bank"]["chosen"]["control_scale"] == best["control_scale"]
     assert all(0 < f["stopped_at_frame"] < len(worlds[0.2]) for f in stopped), filters
     assert len(estimate.trajectory) == len(worlds[0.2])
-    assert all(not m.backend.trajectory for m in bank.members if m.stopped_at is not None)  # their history let go
+    assert all(m.backend is None for m in bank.members if m.stopped_at is not None)  # their filters let go
+
+
+def test_a_bank_whose_maps_grow_large_runs_on_with_its_best_filter_alone(worlds: dict) -> None:
+    """Ten full EKFs of N landmarks hold ten times one's covariance: past bank_max_landmarks the best goes on alone."""
+    config = EkfConfig(association="unknown", adaptive=AdaptiveNoiseConfig(mode="bank", bank_max_landmarks=30))
+    estimate = feed(NoiseBankBackend(config, False), worlds[1.0], hide=True)
+    filters = estimate.metrics["noise_bank"]["filters"]
+    running = [f for f in filters if f["stopped_at_frame"] is None]
+    assert len(running) == 1 and len({f["stopped_at_frame"] for f in filters} - {None}) == 1, filters
+    assert max(f["landmarks"] for f in filters) >= 30, filters
+    assert estimate.metrics["landmarks"] == running[0]["landmarks"] and len(estimate.trajectory) == len(worlds[1.0])
 
 
 @pytest.mark.parametrize(("kind", "association", "mode", "expected"), [
