@@ -107,10 +107,11 @@ class AdaptiveNoiseConfig(BaseModel):
     mode: Literal["auto", "bank", "observation", "apply", "report", "none"] = Field(
         "auto", description="auto: bank on a landmark log with its ids hidden (the noise it states decides the "
         "association there), else report (a LiDAR or laser log's steps carry slamkit's own covariance); "
-        "bank: a bank of EKF-SLAM filters, one per control scale in control_scales, each applying its observation "
-        "scales, the one the observations make most probable written (backends.noise_bank); observation: the "
-        "observation scales applied, the control as stated; apply: both scales applied (mends a log that understates "
-        "white noise; shrinks the noise of temporally correlated sightings such as Victoria Park's, docs/backends.md); "
+        "bank: a bank of the estimator's filters (EKF-SLAM or SEIF), one per control scale in control_scales, each "
+        "applying its observation scales, the one the observations make most probable written (backends.noise_bank); "
+        "observation: the observation scales applied, the control as stated; apply: both scales applied (mends a log "
+        "that understates white noise; shrinks the noise of temporally correlated sightings such as Victoria Park's, "
+        "docs/backends.md); "
         "report: estimated and reported in metrics.json (noise_scales); none: not estimated")
     control_scales: tuple[float, ...] = Field(
         (1.0, 3.16, 10.0, 31.6, 100.0), min_length=1, description="bank: the control variance scales tried (times the "
@@ -122,8 +123,8 @@ class AdaptiveNoiseConfig(BaseModel):
         1000.0, gt=0, description="bank: a filter whose log-evidence falls this far (nats) behind the best's stops; "
         "sightings of a tree from frame to frame are correlated, so the evidence's ratios overstate and the margin is wide")
     bank_max_landmarks: int = Field(
-        1500, ge=1, description="bank: once a filter maps this many landmarks only the best runs on (each filter is a "
-        "full EKF, whose covariance of N landmarks holds (2N)^2 numbers: ten of 1,500 landmarks hold 720 MB)")
+        1500, ge=1, description="bank: once a filter maps this many landmarks only the best runs on (each EKF of the bank "
+        "holds a full covariance, (2N)^2 numbers: ten of 1,500 landmarks hold 720 MB; ten SEIFs take ten times the time)")
     window: int = Field(300, ge=10, description="Observations in the exponential window the scales are estimated over")
     min_samples: int = Field(30, ge=1, description="Observations before the first estimate (the copies a misstated log "
         "makes until then stay in the map)")
@@ -388,6 +389,9 @@ class SeifConfig(BaseModel):
         description="Beyond this chi-square quantile of every landmark an observation starts a new one")
     candidate_radius_m: float = Field(
         10.0, gt=0, description="Only landmarks whose mean is this close to where the observation puts it are scored")
+    adaptive: AdaptiveNoiseConfig = Field(default_factory=AdaptiveNoiseConfig, description="Noise scales estimated "
+        "online from the innovations, and with the ids hidden the bank of filters over the control scale, as the EKF's "
+        "(backends.noise_adaptation, backends.noise_bank; no odometry-bias state)")
 
 
 class NoBackendConfig(BaseModel):

@@ -1,4 +1,4 @@
-"""A bank of EKF-SLAM filters over the control noise's scale, chosen by the observations' evidence.
+"""A bank of landmark filters (EKF-SLAM or SEIF) over the control noise's scale, chosen by the observations' evidence.
 
 Multiple-model adaptive estimation (Magill 1965; Maybeck, Stochastic Models vol. 2, ch. 10): where
 the ids are hidden, a control noise stated too small turns each revisit after drift into a second
@@ -6,7 +6,7 @@ landmark, and those sightings never reach the innovations an online estimate is 
 (``backends.noise_adaptation``), so no window of innovations can say the scale is wrong. Each filter
 of the bank runs the same frames with one control scale (and, by default, with and without the
 odometry-bias state), applying its own observation scales; each keeps the log-likelihood ratio of
-its sightings against all of them being new landmarks (``EkfSlamBackend.log_evidence``), the model's
+its sightings against all of them being new landmarks (``log_evidence`` of each backend), the model's
 evidence by the prediction-error decomposition. A filter that falls ``prune_margin`` nats behind the
 best stops, and the run writes the best one's path and map. Written here because no library runs a
 bank of SLAM filters with their own maps.
@@ -16,9 +16,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from backends.config import EkfConfig, with_sensor_defaults
+from backends.config import EkfConfig, SeifConfig, with_sensor_defaults
 from backends.ekf_backend import EkfSlamBackend
+from backends.seif import SeifBackend
 from pipeline.types import Estimate, EstimatorInput
+
+Filter = EkfSlamBackend | SeifBackend
 
 
 @dataclass
@@ -27,7 +30,7 @@ class _Member:
 
     control_scale: float
     odometry_bias: bool
-    backend: EkfSlamBackend | None
+    backend: Filter | None
     stopped_at: int | None = None  # the frame where it stopped
     stopped_figures: dict | None = None
 
@@ -47,23 +50,31 @@ class _Member:
 
 
 class NoiseBankBackend:
-    """EKF-SLAM with hidden ids, its control scale and odometry-bias state chosen by the evidence."""
+    """EKF-SLAM or the SEIF with hidden ids, its control scale (and the EKF's odometry-bias state) chosen by the evidence."""
 
-    def __init__(self, config: EkfConfig, known_correspondence: bool) -> None:
+    def __init__(self, config: EkfConfig | SeifConfig, known_correspondence: bool) -> None:
         config = with_sensor_defaults(config, spinning_lidar=False, pole_range_m=0.0)  # as each filter would
         adaptive, base = config.adaptive, config.control_covariance_scale
         assert base is not None  # filled in just above
-        biases = (False, True) if adaptive.try_odometry_bias and not config.odometry_bias else (config.odometry_bias,)
-        self.members = [
-            _Member(scale, bias, EkfSlamBackend(config.model_copy(update={
-                "odometry_bias": bias, "adaptive": adaptive.model_copy(update={"mode": "observation"}),
-                "control_covariance_scale": base * scale}), known_correspondence))
-            for bias in biases for scale in adaptive.control_scales]
+        bias = config.odometry_bias if isinstance(config, EkfConfig) else False
+        biases = (False, True) if isinstance(config, EkfConfig) and adaptive.try_odometry_bias and not bias else (bias,)
+        self.members = []
+        for with_bias in biases:
+            for scale in adaptive.control_scales:
+                update: dict = {"adaptive": adaptive.model_copy(update={"mode": "observation"}),
+                                "control_covariance_scale": base * scale}
+                member: Filter
+                if isinstance(config, EkfConfig):
+                    member = EkfSlamBackend(config.model_copy(update={**update, "odometry_bias": with_bias}),
+                                            known_correspondence)
+                else:
+                    member = SeifBackend(config.model_copy(update=update), known_correspondence)
+                self.members.append(_Member(scale, with_bias, member))
         self.margin = adaptive.prune_margin
         self.max_landmarks = adaptive.bank_max_landmarks
 
     @property
-    def running(self) -> list[tuple[_Member, EkfSlamBackend]]:
+    def running(self) -> list[tuple[_Member, Filter]]:
         return [(m, m.backend) for m in self.members if m.backend is not None]
 
     def step(self, frame: EstimatorInput) -> None:

@@ -12,16 +12,19 @@ passive ones relaxed. At the end the information form is solved once for its exa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from backends import association as assoc
 from backends.config import SeifConfig, with_sensor_defaults
+from backends.noise_adaptation import NoiseAdaptation
 from backends.seif_filter import SparseInformationFilter
 from pipeline.geometry import planar_covariance, planar_from_pose, wrap_angle
 from pipeline.motion_models import compose_jacobians
 from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
+
+_LOG_2PI = float(np.log(2 * np.pi))
 
 
 @dataclass
@@ -47,12 +50,23 @@ class SeifBackend:
         self._gate = assoc.chi2_threshold(config.gate_probability, 2)
         self._new = assoc.chi2_threshold(config.new_landmark_probability, 2)
         self._solved = False
+        mode = config.adaptive.mode  # auto and bank build a bank of these where the ids are hidden (registry)
+        self.noise = None if mode == "none" else NoiseAdaptation(
+            config.adaptive, applied=mode in ("apply", "observation"), adapt_control=mode == "apply")
+        # As the EKF's (EkfSlamBackend.log_evidence): the sightings' log-likelihood ratio against all of them being new
+        # landmarks, here uniform over the disc searched around each sighting.
+        self.log_evidence = 0.0
+        self._log_new_area = float(np.log(np.pi * config.candidate_radius_m ** 2))
+        self._innovations: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # this frame's: observation -> (nu, S)
+        self._ambiguous: set[int] = set()  # this frame's observations with more than one landmark in their gate
 
     def step(self, frame: EstimatorInput) -> None:
         """Motion, observations, sparsification, mean recovery."""
         self._predict(frame)
         scale = self.config.observation_covariance_scale
         observations = frame.observations
+        if self.noise is not None and self.noise.applied:
+            observations = tuple(replace(o, R=self.noise.observation_covariance(o.z, o.R)) for o in observations)
         pairing = self._associate(observations, scale)
         held = self._held_back(observations, pairing)
         for i, (obs, j) in enumerate(zip(observations, pairing)):
@@ -66,6 +80,7 @@ class SeifBackend:
                     self.by_log_id[obs.landmark_id] = j
             if i not in held:
                 self.filter.update(j, obs.z, obs.R * scale)
+                self._weigh(i, obs, obs.R * scale)
             self.landmarks[j].sightings += 1
             self.decisions.append((frame.index, i, j))
             self.associations.append((frame.index, j, obs))
@@ -77,9 +92,23 @@ class SeifBackend:
             self.deactivated += self.filter.sparsify()
         self.filter.recover(self.config.relax_per_frame)
         self._solved = False
+        if self.noise is not None:
+            self.noise.end_frame()
         pose = self.filter.mu_x.copy()
         pose[2] = wrap_angle(pose[2])
         self.trajectory.append(PoseRecord(frame.stamp_ns, pose, self.filter.pose_covariance.copy()))
+
+    def _weigh(self, i: int, obs: LandmarkObservation, R: np.ndarray) -> None:
+        """A corrected sighting's innovation (found by the association; none with the ids known) into the evidence
+        and the noise scales' window."""
+        innovation = self._innovations.get(i)
+        if innovation is None:
+            return
+        nu, S = innovation
+        self.log_evidence += self._log_new_area - 0.5 * (float(nu @ np.linalg.solve(S, nu)) + np.log(np.linalg.det(S))) \
+            - _LOG_2PI
+        if self.noise is not None and i not in self._ambiguous:
+            self.noise.record(obs.z, nu, S, R)
 
     def _held_back(self, observations: tuple[LandmarkObservation, ...], pairing: list[int]) -> list[int]:
         """With ``sparsification: relocalization``, when this frame's sightings would take the active landmarks past
@@ -103,18 +132,22 @@ class SeifBackend:
         u = planar_from_pose(frame.control.T_delta)
         assert self.config.control_covariance_scale is not None
         Q = planar_covariance(frame.control.covariance) * self.config.control_covariance_scale
+        if self.noise is not None:
+            Q = self.noise.control_covariance(Q)
         G, V = compose_jacobians(self.filter.mu_x, u)
         c, s = np.cos(self.filter.mu_x[2]), np.sin(self.filter.mu_x[2])
         delta = np.array([c * u[0] - s * u[1], s * u[0] + c * u[1], u[2]])  # the heading unwrapped
         self.filter.predict(delta, G, V @ Q @ V.T)
 
     def _associate(self, observations: tuple[LandmarkObservation, ...], scale: float) -> list[int]:
+        self._innovations = {}
         if self.known:
             return [assoc.DISCARD if o.landmark_id is None else self.by_log_id.get(o.landmark_id, assoc.NEW)
                     for o in observations]
         N = self.filter.n_landmarks
         d2 = np.full((len(observations), N), np.inf)
         log_det = np.zeros((len(observations), N))
+        scored: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         pose = self.filter.mu_x
         c, s = np.cos(pose[2]), np.sin(pose[2])
         for i, obs in enumerate(observations):
@@ -129,7 +162,12 @@ class SeifBackend:
                 nu = obs.z - h
                 d2[i, j] = float(nu @ np.linalg.solve(S, nu))
                 log_det[i, j] = float(np.log(np.linalg.det(S)))
-        return assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+                scored[(i, int(j))] = (nu, S)
+        pairing = assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
+        # An observation with a second landmark inside its gate says little about the noise: which one it is may be wrong.
+        self._ambiguous = set(np.flatnonzero((d2 < self._gate).sum(axis=1) > 1).tolist())
+        self._innovations = {i: scored[(i, j)] for i, j in enumerate(pairing) if j >= 0}
+        return pairing
 
     def _final(self) -> None:
         if self.config.final_solve and not self._solved and self.filter.n_landmarks:
@@ -163,7 +201,8 @@ class SeifBackend:
                 "confirmed_landmarks": N, "max_active": self.config.max_active, "deactivated": self.deactivated,
                 "sparsification": self.config.sparsification, "relocalizations": self.relocalizations,
                 "landmark_links": sum(len(links) for links in self.filter.links) // 2,
-                "landmark_covariance": "marginal" if N <= self.config.marginal_covariance_limit else "conditional"}
+                "landmark_covariance": "marginal" if N <= self.config.marginal_covariance_limit else "conditional",
+                **({} if self.noise is None or self.known else {"noise_scales": self.noise.metrics()})}
 
     def result(self) -> Estimate:
         return Estimate(list(self.trajectory), self.landmark_table(), list(self.associations), list(self.decisions),

@@ -107,9 +107,17 @@ def _fastslam(config: SlamkitConfig, kind: SensorKind) -> Estimator:
 def _seif(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     backend = config.backend
     assert isinstance(backend, SeifConfig)
+    known = backend.association == "known"
+    if backend.adaptive.mode == "bank" and known:
+        raise BadConfigError("backend.adaptive.mode=bank runs filters over hidden ids (backend.association=unknown): "
+                             "use auto or report with known ids")
+    if backend.adaptive.mode == "bank" or (backend.adaptive.mode == "auto" and not known and kind is SensorKind.LANDMARKS):
+        from backends.noise_bank import NoiseBankBackend
+
+        return NoiseBankBackend(backend, known_correspondence=known)
     from backends.seif import SeifBackend
 
-    return SeifBackend(backend, known_correspondence=backend.association == "known")
+    return SeifBackend(backend, known_correspondence=known)
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from backends.config import AdaptiveNoiseConfig, EkfConfig
+from backends.config import AdaptiveNoiseConfig, EkfConfig, SeifConfig
 from backends.ekf_backend import EkfSlamBackend
 from backends.noise_adaptation import NoiseAdaptation
 from backends.noise_bank import NoiseBankBackend
@@ -139,6 +139,12 @@ def test_where_the_bank_is_the_default(kind: SensorKind, association: str, mode:
     config = resolve(SlamkitConfig(backend=EkfConfig(association=association, adaptive=AdaptiveNoiseConfig(mode=mode))),
                      kind)
     assert type(BACKENDS["ekf"].build(config, kind)).__name__ == expected
+
+
+@pytest.mark.parametrize(("association", "expected"), [("unknown", "NoiseBankBackend"), ("known", "SeifBackend")])
+def test_the_seif_gets_the_same_default(association: str, expected: str) -> None:
+    config = resolve(SlamkitConfig(backend=SeifConfig(association=association)), SensorKind.LANDMARKS)
+    assert type(BACKENDS["seif"].build(config, SensorKind.LANDMARKS)).__name__ == expected
 
 
 def test_a_bank_over_known_ids_is_refused() -> None:

@@ -9,6 +9,7 @@ import pytest
 
 from backends.config import AdaptiveNoiseConfig, EkfConfig, SeifConfig
 from backends.ekf_backend import EkfSlamBackend
+from backends.noise_bank import NoiseBankBackend
 from backends.seif import SeifBackend
 from backends.seif_filter import SparseInformationFilter, _marginalized
 from pipeline.simulation.landmark_world import LandmarkWorldConfig, simulate_landmark_world
@@ -115,3 +116,21 @@ def test_the_cli_runs_it_and_writes_the_map_with_covariances(tmp_path: Path) -> 
     landmarks = json.loads((folder / "landmarks.json").read_text())["landmarks"]
     assert landmarks and all(lm["cov_xx"] > 0 and lm["cov_yy"] > 0 for lm in landmarks)
     assert json.loads((folder / "metrics.json").read_text())["estimator"]["mode"] == "seif"
+
+
+def test_the_noise_bank_mends_a_log_that_understates_its_noise_five_times(tmp_path: Path) -> None:
+    """The same world stating a fifth of its sigmas, ids hidden, 10 active: as stated the gate refuses
+    true pairings (measured: 396 landmarks for 50, recall 0.755); the bank's observation scales (24-28,
+    drawn 25) and its evidence's control scale (100) give 74, precision 0.990, recall 0.968."""
+    log = tmp_path / "understated.txt"
+    simulate_landmark_world(LandmarkWorldConfig(landmarks=50, seed=1, steps=300, stated_noise_scale=0.2), log)
+    frames = list(LandmarkLogSource(log))
+    as_stated = feed(SeifBackend(SeifConfig(association="unknown", max_active=10), False), frames, hide=True)
+    assert as_stated.metrics["landmarks"] > 3 * 50, as_stated.metrics
+    banked = feed(NoiseBankBackend(SeifConfig(association="unknown", max_active=10), False), frames, hide=True)
+    association = scored(frames, banked)["association"]
+    assert banked.metrics["landmarks"] <= 1.6 * 50 and association["recall"] >= 0.95, (banked.metrics, association)
+    assert association["precision"] >= 0.98, association
+    scales = banked.metrics["noise_scales"]
+    assert scales["observation_along"] > 10 and scales["observation_across"] > 10, scales
+    assert banked.metrics["noise_bank"]["chosen"]["control_scale"] >= 10, banked.metrics["noise_bank"]
