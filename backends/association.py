@@ -19,6 +19,7 @@ from pipeline.chi_square import chi2_quantile
 
 NEW = -1  # the observation starts a new landmark
 DISCARD = -2  # ambiguous: neither a known landmark nor clearly a new one
+_LOG_2PI = float(np.log(2 * np.pi))
 _JCBB_MAX_NODES = 20_000  # a frame with more branches than this keeps the best hypothesis found so far
 
 
@@ -30,6 +31,13 @@ def chi2_threshold(probability: float, dof: int) -> float:
 def unpaired_decision(d2_row: np.ndarray, new_threshold: float) -> int:
     """NEW when the observation is beyond alpha from every landmark, else DISCARD."""
     return NEW if d2_row.size == 0 or float(d2_row.min()) > new_threshold else DISCARD
+
+
+def log_ratio_to_new(d2: float, log_det: float, log_new_area: float) -> float:
+    """A pairing's log-likelihood, D^2 and ln det S of its Gaussian innovation (dof 2), against the
+    observation being a new landmark uniform over an area of ``exp(log_new_area)``: what a noise
+    bank's filters are compared by (``backends.noise_bank``)."""
+    return log_new_area - 0.5 * (d2 + log_det) - _LOG_2PI
 
 
 def maximum_likelihood(d2: np.ndarray, log_det: np.ndarray, gate: float, new_threshold: float) -> list[int]:

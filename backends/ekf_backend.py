@@ -37,7 +37,6 @@ from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, Odomet
 ObservationRef = tuple[int, int]  # (frame, index of the observation in its frame)
 
 _LINEAR_SIGMAS = 3.0  # a bearing update needs the landmark farther than this many standard deviations
-_LOG_2PI = float(np.log(2 * np.pi))
 
 
 @dataclass
@@ -197,7 +196,8 @@ class EkfSlamBackend:
             if j >= 0:
                 nu, S = self.filter.update(j, obs.z, obs.R)
                 self.nis.append(float(nu @ np.linalg.solve(S, nu)))
-                self.log_evidence += self._log_view_area - 0.5 * (self.nis[-1] + np.log(np.linalg.det(S))) - _LOG_2PI
+                self.log_evidence += assoc.log_ratio_to_new(self.nis[-1], float(np.log(np.linalg.det(S))),
+                                                            self._log_view_area)
                 if self.noise is not None and i not in self._ambiguous:
                     self.noise.record(obs.z, nu, S, obs.R)
                 self._sighted(self.records[j], obs, ref)

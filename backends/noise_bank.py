@@ -83,11 +83,10 @@ class NoiseBankBackend:
         running = self.running
         for _, backend in running:
             backend.step(frame)
-        leader = max(backend.log_evidence for _, backend in running)
+        best, leader = max(running, key=lambda mb: mb[1].log_evidence)
         crowded = max(backend.filter.n_landmarks for _, backend in running) >= self.max_landmarks
-        best = max(running, key=lambda mb: mb[1].log_evidence)[0]
         for member, backend in running:
-            if member is not best and (crowded or backend.log_evidence < leader - self.margin):
+            if member is not best and (crowded or backend.log_evidence < leader.log_evidence - self.margin):
                 member.stop(frame.index)
 
     def result(self) -> Estimate:

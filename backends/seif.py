@@ -24,8 +24,6 @@ from pipeline.geometry import planar_covariance, planar_from_pose, wrap_angle
 from pipeline.motion_models import compose_jacobians
 from pipeline.types import Estimate, EstimatorInput, LandmarkObservation, PoseRecord
 
-_LOG_2PI = float(np.log(2 * np.pi))
-
 
 @dataclass
 class _Landmark:
@@ -57,7 +55,7 @@ class SeifBackend:
         # landmarks, here uniform over the disc searched around each sighting.
         self.log_evidence = 0.0
         self._log_new_area = float(np.log(np.pi * config.candidate_radius_m ** 2))
-        self._innovations: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # this frame's: observation -> (nu, S)
+        self._innovations: dict[int, tuple[np.ndarray, np.ndarray, float, float]] = {}  # observation -> nu, S, D^2, ln|S|
         self._ambiguous: set[int] = set()  # this frame's observations with more than one landmark in their gate
 
     def step(self, frame: EstimatorInput) -> None:
@@ -104,9 +102,8 @@ class SeifBackend:
         innovation = self._innovations.get(i)
         if innovation is None:
             return
-        nu, S = innovation
-        self.log_evidence += self._log_new_area - 0.5 * (float(nu @ np.linalg.solve(S, nu)) + np.log(np.linalg.det(S))) \
-            - _LOG_2PI
+        nu, S, d2, log_det = innovation
+        self.log_evidence += assoc.log_ratio_to_new(d2, log_det, self._log_new_area)
         if self.noise is not None and i not in self._ambiguous:
             self.noise.record(obs.z, nu, S, R)
 
@@ -147,7 +144,7 @@ class SeifBackend:
         N = self.filter.n_landmarks
         d2 = np.full((len(observations), N), np.inf)
         log_det = np.zeros((len(observations), N))
-        scored: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        scored: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (observation, landmark) -> nu, S
         pose = self.filter.mu_x
         c, s = np.cos(pose[2]), np.sin(pose[2])
         for i, obs in enumerate(observations):
@@ -166,7 +163,8 @@ class SeifBackend:
         pairing = assoc.maximum_likelihood(d2, log_det, self._gate, self._new)
         # An observation with a second landmark inside its gate says little about the noise: which one it is may be wrong.
         self._ambiguous = set(np.flatnonzero((d2 < self._gate).sum(axis=1) > 1).tolist())
-        self._innovations = {i: scored[(i, j)] for i, j in enumerate(pairing) if j >= 0}
+        self._innovations = {i: (*scored[(i, j)], float(d2[i, j]), float(log_det[i, j]))
+                             for i, j in enumerate(pairing) if j >= 0}
         return pairing
 
     def _final(self) -> None:

@@ -43,6 +43,16 @@ def odometry_class(path: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
+def _banked(backend: EkfConfig | SeifConfig, known: bool, kind: SensorKind) -> bool:
+    """Whether the estimator runs as a noise bank (backends.noise_bank): asked for, or by default on a
+    landmark log whose ids are hidden, where the noise it states decides the association."""
+    mode = backend.adaptive.mode
+    if mode == "bank" and known:
+        raise BadConfigError("backend.adaptive.mode=bank runs filters over hidden ids (backend.association=unknown), "
+                             "not known ids: use auto or report")
+    return mode == "bank" or (mode == "auto" and not known and kind is SensorKind.LANDMARKS)
+
+
 def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     backend = config.backend
     assert isinstance(backend, EkfConfig)
@@ -54,9 +64,9 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.visual_ekf import VisualEkfBackend
 
         return VisualEkfBackend(backend, known_correspondence=known)
-    if backend.adaptive.mode == "bank" and (backend.map is not None or backend.submaps.enabled or known):
-        raise BadConfigError("backend.adaptive.mode=bank runs EKF-SLAM filters over hidden ids "
-                             "(backend.association=unknown), not localization, submaps or known ids: use auto or report")
+    if backend.adaptive.mode == "bank" and (backend.map is not None or backend.submaps.enabled):
+        raise BadConfigError("backend.adaptive.mode=bank runs EKF-SLAM filters over hidden ids, not localization or "
+                             "submaps: use auto or report")
     if backend.map is not None:
         from backends.ekf_localization import EkfLocalizationBackend, read_landmark_map
 
@@ -67,7 +77,7 @@ def _ekf(config: SlamkitConfig, kind: SensorKind) -> Estimator:
         from backends.submaps import SubmapEkfBackend
 
         return SubmapEkfBackend(backend, known_correspondence=known)
-    if backend.adaptive.mode == "bank" or (backend.adaptive.mode == "auto" and not known and kind is SensorKind.LANDMARKS):
+    if _banked(backend, known, kind):
         from backends.noise_bank import NoiseBankBackend
 
         return NoiseBankBackend(backend, known_correspondence=known)
@@ -108,10 +118,7 @@ def _seif(config: SlamkitConfig, kind: SensorKind) -> Estimator:
     backend = config.backend
     assert isinstance(backend, SeifConfig)
     known = backend.association == "known"
-    if backend.adaptive.mode == "bank" and known:
-        raise BadConfigError("backend.adaptive.mode=bank runs filters over hidden ids (backend.association=unknown): "
-                             "use auto or report with known ids")
-    if backend.adaptive.mode == "bank" or (backend.adaptive.mode == "auto" and not known and kind is SensorKind.LANDMARKS):
+    if _banked(backend, known, kind):
         from backends.noise_bank import NoiseBankBackend
 
         return NoiseBankBackend(backend, known_correspondence=known)
