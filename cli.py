@@ -295,13 +295,15 @@ def extract_features(
         console.print_json(json.dumps(result))
         return
     table = Table("extractor", "total", "per frame (min / mean / max)", "precision", "recall", "error RMS (m)",
-                  "normalized error variance", title=f"{result['frames']} frames of {result['primary_topic']}, "
+                  "bias along / across the ray (m)", "normalized error variance",
+                  title=f"{result['frames']} frames of {result['primary_topic']}, "
                   f"{result['extract_ms_per_frame']:.1f} ms per frame", title_justify="left")
     for name, e in result["extractors"].items():
         s = e.get("score", {})
         table.add_row(name, str(e["total"]), f"{e['per_frame_min']} / {e['per_frame_mean']:.1f} / {e['per_frame_max']}",
                       f"{s['precision']:.3f}" if s else "", f"{s['recall']:.3f}" if s else "",
                       f"{s['error_rms_m']:.3f}" if "error_rms_m" in s else "",
+                      " / ".join(f"{v:+.3f}" for v in s.get("error_mean_along_across_m", [])),
                       " / ".join(f"{v:.2f}" for v in s.get("normalized_error_variance", [])))
     console.print(table)
 

@@ -13,8 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 _CONTROL_SCALE = ("Multiply every control covariance by this (logs that understate their odometry noise); None: 1, "
-                  "or 3 for LiDAR odometry, whose steps' errors are correlated, and 0.15 for the EKF on a camera's "
-                  "odometry, whose steps state 6-7 times their errors' variance (docs/backends.md, docs/cameras.md)")
+                  "and 0.15 for the EKF on a camera's odometry, whose steps state 6-7 times their errors' variance "
+                  "(docs/backends.md, docs/cameras.md)")
 _OBSERVATION_SCALE = "Multiply every observation covariance R by this (logs that misstate their sensor noise)"
 _ASSOCIATION = ("Correspondence: known (the log's landmark ids; a camera's, its odometry's tracks), unknown (Mahalanobis), "
                 "auto (known when the log has ids, and for a camera)")
@@ -407,20 +407,18 @@ BackendConfig = Annotated[NoBackendConfig | EkfConfig | GraphConfig | FastSlamCo
 
 
 C = TypeVar("C", bound=EkfConfig | GraphConfig | FastSlamConfig | SeifConfig)
-_LIDAR_CONTROL_SCALE = 3.0  # KISS-ICP's steps' errors are correlated: the evidence is in docs/backends.md
 _CAMERA_CONTROL_SCALE = 0.15  # the visual odometry's steps: NEES 0.84 and 1.02 of 6 on the simulated walks (docs/cameras.md)
 _LIDAR_VIEW_SHARE = 0.8  # landmarks are expected out to a little short of the pole extractor's range
 
 
 def with_sensor_defaults(config: C, spinning_lidar: bool, pole_range_m: float, camera: bool = False) -> C:
     """``config`` with every sensor-dependent field that is None set for the sensor: for a spinning
-    LiDAR the view all around out to most of the pole range and the control scale of correlated
-    steps; for the EKF on a camera the control scale of its odometry's overstated steps; else a
-    forward 160-degree view of 15 m and the controls as stated."""
+    LiDAR the view all around out to most of the pole range; for the EKF on a camera the control
+    scale of its odometry's overstated steps; else a forward 160-degree view of 15 m; the controls
+    as stated but on a camera."""
     changes: dict = {}
     if config.control_covariance_scale is None:
-        changes["control_covariance_scale"] = (_LIDAR_CONTROL_SCALE if spinning_lidar else
-                                               _CAMERA_CONTROL_SCALE if camera and isinstance(config, EkfConfig) else 1.0)
+        changes["control_covariance_scale"] = _CAMERA_CONTROL_SCALE if camera and isinstance(config, EkfConfig) else 1.0
     if isinstance(ekf := config, EkfConfig | FastSlamConfig):
         if ekf.view_fov_deg is None:
             changes["view_fov_deg"] = 360.0 if spinning_lidar else 160.0

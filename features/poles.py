@@ -4,12 +4,15 @@ Steps (all vectorized over the points of a frame): the ground height per 2 m cel
 point below 1 m, else the base plane), a band of heights above it where trunks stand below the
 crowns, clusters of that band on a 0.1 m grid (connected cells), then per cluster a test of shape
 (tall enough, narrow enough, enough points) and a least-squares circle fit to its points seen from
-above. The circle's centre is the landmark (its covariance from the fit's Jacobian, plus a small floor
-for what a fit does not see), the radius is the signature. Written by hand: Open3D and PCL-style
+above, by their ranges along the rays from the sensor. The circle's centre is the landmark (its
+covariance from the fit's Jacobian, plus a small floor for what a fit does not see), the radius is
+the signature. Written by hand: Open3D and PCL-style
 libraries segment planes and clusters but have no trunk detector; the circle fit is a few lines of Gauss-Newton.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -43,11 +46,9 @@ class PoleConfig(BaseModel):
     isolation_m: float = Field(
         0.5, ge=0, description="A trunk stands free: no other band points within this of its surface (beyond ~16 m a "
         "facade's columns fall into separate cells and would pass for a row of poles)")
-    far_start_m: float = Field(10.0, ge=0, description="Beyond this range the fitted radius shrinks (few columns on a trunk) ...")
-    far_radial_sigma_per_m: float = Field(
-        0.005, ge=0, description="... so this much standard deviation per metre beyond it is added along the line of sight")
 
 
+_GRAZING_COS = 0.1  # a ray this close to tangent (84 degrees of incidence) is fitted by its point's distance
 _SURFACE_MARGIN_M = 0.1  # points this far beyond the fitted surface are not the trunk's own
 _GROUND_CELL_M = 2.0
 _GROUND_MAX_Z_M = 1.0  # only points lower than this (base frame) can be ground
@@ -71,27 +72,31 @@ def _inverse_3x3(A: np.ndarray) -> np.ndarray:
 
 
 def fit_circle(xy: np.ndarray, point_sigma: float, radius_prior: tuple[float, float] | None = None,
-               iterations: int = 10) -> tuple[np.ndarray, float, np.ndarray, float]:
+               iterations: int = 10, along_rays: bool = True) -> tuple[np.ndarray, float, np.ndarray, float]:
     """Centre, radius, the 3x3 covariance of (cx, cy, r) and the RMS residual of a circle through ``xy``
     (``fit_circles`` with one cluster)."""
     centres, radii, covariances, rms = fit_circles(xy, np.zeros(len(xy), np.int64), 1, point_sigma, radius_prior,
-                                                   iterations)
+                                                   iterations, along_rays)
     return centres[0], float(radii[0]), covariances[0], float(rms[0])
 
 
 def fit_circles(xy: np.ndarray, group: np.ndarray, count: int, point_sigma: float,
-                radius_prior: tuple[float, float] | None = None,
-                iterations: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                radius_prior: tuple[float, float] | None = None, iterations: int = 10,
+                along_rays: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One circle per cluster of ``xy`` (``group`` numbers each point's cluster, 0 .. count - 1): the
     centres (K, 2), radii (K,), covariances of (cx, cy, r) (K, 3, 3) and RMS residuals (K,).
 
     Gauss-Newton on the geometric distances (each with ``point_sigma``), started from the algebraic
-    (Kasa) fit. A far trunk shows a few points of its near side, which fix its near surface well
-    but its radius, and so its centre, badly: ``radius_prior`` (mean, sigma) adds the weak knowledge
-    of how thick trunks are, and the covariance, (J^T W J)^-1, carries it. All clusters of a frame are
-    solved together, each step's 3x3 normal equations summed per cluster by one reduceat over the
-    points sorted by cluster: one fit at a time cost a millisecond of numpy calls, 29 ms of a park
-    sweep's 23 trunks.
+    (Kasa) fit; then, with ``along_rays``, on each point's range along its ray from the sensor at the
+    origin, which is where a LiDAR errs: at the arc's edges the ray is nearly tangent to the surface,
+    and the geometric distance takes the noise there for shape (a fit of three columns at 25-30 m
+    came out 2-4 cm short in radius and as much near along the line of sight; the ray's residual
+    leaves no bias, docs/features.md). A far trunk shows a few points of its near side, which fix its
+    near surface well but its radius, and so its centre, badly: ``radius_prior`` (mean, sigma) adds
+    the weak knowledge of how thick trunks are, and the covariance, (J^T W J)^-1, carries it. All
+    clusters of a frame are solved together, each step's 3x3 normal equations summed per cluster by
+    one reduceat over the points sorted by cluster: one fit at a time cost a millisecond of numpy
+    calls, 29 ms of a park sweep's 23 trunks.
     """
     order = np.argsort(group, kind="stable")  # each cluster's points together: one reduceat sums them all
     xy, group = xy[order], group[order]
@@ -122,28 +127,54 @@ def fit_circles(xy: np.ndarray, group: np.ndarray, count: int, point_sigma: floa
     params = np.column_stack((radius[:, None] * away, radius))  # the centre about the cluster's centroid
     weight = 1.0 / point_sigma ** 2
 
-    def normal_equations(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """J^T W J, J^T W r and the geometric residuals, J = -(u_x, u_y, 1) for u the unit vector from the centre."""
+    ranges = np.linalg.norm(xy, axis=1)
+    rays = xy / np.maximum(ranges, 1e-9)[:, None]
+    sensor = -mean  # the sensor (the origin) about each cluster's centroid
+
+    def geometric_residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each point's distance to its circle, and that distance's Jacobian (N, 3): -(u_x, u_y, 1), u
+        the unit vector from the centre."""
         d = local - p[group, :2]
         dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
-        geometric = dist - p[group, 2]
-        ux, uy = d[:, 0] / dist, d[:, 1] / dist
-        s = per_cluster(np.column_stack((ux * ux, ux * uy, ux, uy * uy, uy, ux * geometric, uy * geometric,
-                                         geometric))) * weight
-        JtJ = np.stack([s[:, [0, 1, 2]], s[:, [1, 3, 4]], np.column_stack((s[:, 2], s[:, 4], n * weight))], 1)
-        gradient = -s[:, 5:8]
+        return dist - p[group, 2], np.column_stack((-d[:, 0] / dist, -d[:, 1] / dist, -np.ones(len(d))))
+
+    def range_residuals(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each point's range beyond where its ray meets its circle (b - sqrt(r^2 - h^2) along the ray,
+        b the centre's projection on it and h its distance from it), and the Jacobian (N, 3); a ray
+        the circle misses or only grazes (cos(incidence) < 0.1) keeps its geometric residual."""
+        q = p[group, :2] - sensor[group]
+        r = p[group, 2]
+        b = np.einsum("ij,ij->i", q, rays)
+        off = q - b[:, None] * rays
+        h2 = np.einsum("ij,ij->i", off, off)
+        hit = h2 < r * r * (1.0 - _GRAZING_COS ** 2)
+        root = np.sqrt(np.where(hit, r * r - h2, 1.0))
+        residual, jacobian = geometric_residuals(p)
+        residual = np.where(hit, ranges - b + root, residual)
+        along = np.column_stack((-(rays[:, 0] + off[:, 0] / root), -(rays[:, 1] + off[:, 1] / root), r / root))
+        return residual, np.where(hit[:, None], along, jacobian)
+
+    def normal_equations(p: np.ndarray, residuals: Callable) -> tuple[np.ndarray, np.ndarray]:
+        """J^T W J and J^T W e over each cluster's points, with the radius prior."""
+        e, J = residuals(p)
+        s = per_cluster(np.column_stack((J[:, 0] * J[:, 0], J[:, 0] * J[:, 1], J[:, 0] * J[:, 2], J[:, 1] * J[:, 1],
+                                         J[:, 1] * J[:, 2], J[:, 2] * J[:, 2], J * e[:, None]))) * weight
+        JtJ = np.stack([s[:, [0, 1, 2]], s[:, [1, 3, 4]], s[:, [2, 4, 5]]], 1)
+        gradient = s[:, 6:9]
         if radius_prior is not None:
             JtJ[:, 2, 2] += 1.0 / radius_prior[1] ** 2
             gradient[:, 2] += (p[:, 2] - radius_prior[0]) / radius_prior[1] ** 2
-        return JtJ, gradient, geometric
+        return JtJ, gradient
 
-    for _ in range(iterations):
-        JtJ, gradient, _ = normal_equations(params)
-        step = -np.einsum("kij,kj->ki", _inverse_3x3(JtJ), gradient)
-        params += step
-        if np.abs(step).max() < 1e-6:
-            break
-    JtJ, _, geometric = normal_equations(params)
+    for residuals in (geometric_residuals, range_residuals) if along_rays else (geometric_residuals,):
+        for _ in range(iterations):
+            JtJ, gradient = normal_equations(params, residuals)
+            step = -np.einsum("kij,kj->ki", _inverse_3x3(JtJ), gradient)
+            params += step
+            if np.abs(step).max() < 1e-6:
+                break
+    JtJ, _ = normal_equations(params, range_residuals if along_rays else geometric_residuals)
+    geometric, _ = geometric_residuals(params)
     rms = np.sqrt(per_cluster(geometric ** 2) / n)
     return mean + params[:, :2], params[:, 2].copy(), _inverse_3x3(JtJ), rms
 
@@ -160,6 +191,15 @@ def base_points(frame: SensorFrame) -> np.ndarray:
     assert isinstance(cloud, PointCloud)
     T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
     return cloud.points_xyz @ T[:3, :3].T + T[:3, 3]
+
+
+def sensor_in_base(frame: SensorFrame) -> np.ndarray:
+    """Where the frame's sensor was in its base frame: the cloud's viewpoint, else its frame's origin."""
+    cloud = frame.data
+    assert isinstance(cloud, PointCloud)
+    T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
+    viewpoint = cloud.viewpoint if cloud.viewpoint is not None else np.zeros(3)
+    return T[:3, :3] @ viewpoint + T[:3, 3]
 
 
 def ground_height(points: np.ndarray) -> np.ndarray:
@@ -195,10 +235,11 @@ class PoleExtractor(ExtractorDefaults):
         self.config = config
 
     def extract(self, frame: SensorFrame) -> list[LandmarkObservation]:
-        return self.extract_points(base_points(frame))
+        return self.extract_points(base_points(frame), sensor_in_base(frame))
 
-    def extract_points(self, points: np.ndarray) -> list[LandmarkObservation]:
-        """Observations from points already in the base frame (the odometry's deskewed ones)."""
+    def extract_points(self, points: np.ndarray, sensor: np.ndarray | None = None) -> list[LandmarkObservation]:
+        """Observations from points already in the base frame (the odometry's deskewed ones), seen
+        from ``sensor`` (its position in the base frame; None: the origin)."""
         cfg = self.config
         if len(points) == 0:
             return []
@@ -248,7 +289,11 @@ class PoleExtractor(ExtractorDefaults):
         number = np.full(count, -1)
         number[candidates] = np.arange(len(candidates))
         chosen = number[point_label] >= 0
-        centres, radii, covariances, good = self._fit_all(band[chosen, :2], number[point_label[chosen]], len(candidates))
+        # Fitted about the sensor, whose rays the points were measured along.
+        origin = np.zeros(2) if sensor is None else np.asarray(sensor, dtype=float)[:2]
+        centres, radii, covariances, good = self._fit_all(band[chosen, :2] - origin, number[point_label[chosen]],
+                                                          len(candidates))
+        centres += origin
         if cfg.isolation_m > 0 and good.any():
             # A trunk stands free: few band points between its surface and isolation_m beyond it.
             tree = cKDTree(band[:, :2])
@@ -315,15 +360,7 @@ class PoleExtractor(ExtractorDefaults):
     def _observations(self, centres: np.ndarray, radii: np.ndarray, covariances: np.ndarray) -> list[LandmarkObservation]:
         """The trunks as landmarks: their centres with the fits' covariances and what a fit does not see."""
         cfg = self.config
-        # Calibrated on the simulator's 64 x 1024 LiDAR (tests/features): farther out the visible arc
-        # spans two or three columns, the fitted radius comes out short and the centre near; the
-        # fit's own covariance does not see that bias, so it is added as variance along the ray.
-        ranges = np.linalg.norm(centres, axis=1)
-        ray = centres / np.maximum(ranges, 1e-9)[:, None]
-        far = cfg.far_radial_sigma_per_m * np.maximum(0.0, ranges - cfg.far_start_m)
-        R = (covariances[:, :2, :2] + np.eye(2) * cfg.position_floor_m ** 2
-             + (far ** 2)[:, None, None] * np.einsum("ki,kj->kij", ray, ray))
-        # The radius shares the far bias (it is what makes the centre near) and a floor for the facets.
-        signature_variance = covariances[:, 2, 2] + cfg.radius_floor_m ** 2 + far ** 2
+        R = covariances[:, :2, :2] + np.eye(2) * cfg.position_floor_m ** 2
+        signature_variance = covariances[:, 2, 2] + cfg.radius_floor_m ** 2
         return [LandmarkObservation(centres[k].copy(), R[k].copy(), signature=float(radii[k]),
                                     signature_variance=float(signature_variance[k])) for k in range(len(centres))]

@@ -3,7 +3,8 @@
 A detection is right when a true landmark lies within ``max_distance`` of it (in the base frame,
 through the ground-truth pose); recall counts the true landmarks the sensor could see in that frame
 (the extractor says which: occluded or too sparse ones are not held against it). The normalized
-errors L^-1 (z - truth), with R = L L^T, have unit variance per axis when R is honest.
+errors L^-1 (z - truth), with R = L L^T, have unit variance per axis when R is honest; their mean
+along and across the line of sight is a bias R cannot hold (a fit that puts far trunks near).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class Score:
     found: int = 0
     errors: list[np.ndarray] = field(default_factory=list)
     normalized: list[np.ndarray] = field(default_factory=list)
+    sight_errors: list[np.ndarray] = field(default_factory=list)  # along and across the line of sight
 
     def add(self, observations: list[LandmarkObservation], truth_xy: np.ndarray, visible: np.ndarray) -> None:
         """One frame: the detections, the true landmarks in its base frame and which of them were visible."""
@@ -42,6 +44,8 @@ class Score:
                 found[j] = True
                 error = obs.z - truth_xy[j]
                 self.errors.append(error)
+                ray = truth_xy[j] / max(float(np.linalg.norm(truth_xy[j])), 1e-9)
+                self.sight_errors.append(np.array([error @ ray, ray[0] * error[1] - ray[1] * error[0]]))
                 self.normalized.append(np.linalg.solve(np.linalg.cholesky(obs.R), error))
         self.found += int((found & visible).sum())
 
@@ -52,5 +56,6 @@ class Score:
                "max_distance_m": self.max_distance}
         if len(errors):
             out.update({"error_rms_m": float(np.sqrt((errors ** 2).sum(axis=1).mean())),
+                        "error_mean_along_across_m": np.mean(self.sight_errors, axis=0).tolist(),
                         "normalized_error_variance": normalized.var(axis=0).tolist()})
         return out

@@ -35,12 +35,15 @@ class FeatureStage:
     @staticmethod
     def deskewed(frame: SensorFrame, odometry: Odometry | None) -> SensorFrame:
         """The frame with the odometry's deskewed points, already in the base frame (T_base_sensor =
-        I): a 3D sweep stays a cloud; a 2D scan becomes the cloud of its valid beams in beam order,
-        which the line and corner extractors read as they read the scan."""
+        I, the sensor's place in it the cloud's viewpoint): a 3D sweep stays a cloud; a 2D scan becomes
+        the cloud of its valid beams in beam order, which the line and corner extractors read as they
+        read the scan."""
         points = None if odometry is None else odometry.deskewed_points_base()
-        if points is None or not isinstance(frame.data, PointCloud | LaserScan):
+        if odometry is None or points is None or not isinstance(frame.data, PointCloud | LaserScan):
             return frame
-        return replace(frame, data=PointCloud(frame.data.stamp_ns, "base", points), T_base_sensor=np.eye(4))
+        return replace(frame, data=PointCloud(frame.data.stamp_ns, "base", points,
+                                              viewpoint=np.array(odometry.sensor_origin_base, dtype=float)),
+                       T_base_sensor=np.eye(4))
 
     def visible(self, name: str, frame: SensorFrame, centres: np.ndarray, radii: np.ndarray,
                 kinds: np.ndarray) -> np.ndarray | None:

@@ -67,6 +67,7 @@ class PointCloud:
     ring: np.ndarray | None = None
     dropped_invalid: int = 0  # NaN/Inf points removed while decoding
     start_ns: int | None = None  # absolute time of times == 0 (the sweep's first point)
+    viewpoint: np.ndarray | None = None  # the sensor's position in the cloud's frame where that is not its origin
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "stamp_ns", _check_stamp("PointCloud", self.stamp_ns))

@@ -14,17 +14,42 @@ from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
 
 
-def test_circle_fit_recovers_a_partial_arc_with_an_honest_covariance() -> None:
+@pytest.mark.parametrize("along_rays", [True, False])
+def test_circle_fit_recovers_a_partial_arc_with_an_honest_covariance(along_rays: bool) -> None:
+    """A LiDAR's noise is in range, along each ray from the sensor at the origin (the fit's model by
+    default); with ``along_rays=False`` the fit takes it normal to the surface, as here drawn."""
     rng = np.random.default_rng(0)
     centre, radius, sigma = np.array([12.0, 3.0]), 0.3, 0.01
     errors = []
     for _ in range(300):
         angles = np.linspace(np.pi - 1.2, np.pi + 1.2, 25) + np.arctan2(3.0, 12.0)  # the side facing the sensor
-        xy = centre + radius * np.column_stack((np.cos(angles), np.sin(angles))) + rng.normal(0, sigma, (25, 2))
-        c, r, cov, rms = fit_circle(xy, sigma)
+        on_arc = centre + radius * np.column_stack((np.cos(angles), np.sin(angles)))
+        directions = on_arc / np.linalg.norm(on_arc, axis=1)[:, None] if along_rays else on_arc - centre
+        xy = on_arc + rng.normal(0, sigma, (25, 1)) * directions / np.linalg.norm(directions, axis=1)[:, None]
+        c, r, cov, rms = fit_circle(xy, sigma, along_rays=along_rays)
         errors.append(np.linalg.solve(np.linalg.cholesky(cov[:2, :2]), c - centre))
         assert abs(r - radius) < 0.05 and rms < 3 * sigma
+    assert np.all(np.abs(np.mean(errors, axis=0)) < 0.2)  # no bias beyond the mean's own spread (1/sqrt(300))
     assert 0.7 < np.var(errors) < 1.4  # unit variance: the covariance is the fit's real spread
+
+
+def test_range_noise_at_the_arcs_edges_leaves_the_ray_fit_unbiased() -> None:
+    """Three columns on a far trunk: range noise at the arc's grazing edges makes the geometric fit's
+    radius short and its centre near; the fit along the rays has neither bias."""
+    rng = np.random.default_rng(1)
+    centre, radius, sigma = np.array([25.0, 0.0]), 0.25, 0.02
+    azimuths = (np.arange(-1, 2) + 0.3) * 2 * np.pi / 1024  # 1024 columns a turn: 15 cm apart at 25 m
+    rays = np.column_stack((np.cos(azimuths), np.sin(azimuths)))
+    b = rays @ centre
+    hits = b - np.sqrt(b**2 - centre @ centre + radius**2)  # where each ray meets the trunk
+    offsets = {True: [], False: []}
+    for _ in range(300):
+        xy = np.repeat(rays, 12, axis=0) * (np.repeat(hits, 12) + rng.normal(0, sigma, 36))[:, None]  # 12 rings
+        for along_rays in (True, False):
+            c, _, _, _ = fit_circle(xy, sigma, (0.25, 0.15), along_rays=along_rays)
+            offsets[along_rays].append(c[0] - centre[0])
+    assert abs(np.mean(offsets[True])) < 0.005, np.mean(offsets[True])
+    assert np.mean(offsets[False]) < -0.01, np.mean(offsets[False])
 
 
 def test_a_degenerate_cluster_does_not_disturb_the_others_fitted_with_it() -> None:
@@ -72,11 +97,16 @@ def pole_score(tmp_path: Path, world: str, duration_s: float) -> dict:
 
 @pytest.mark.timeout(300)
 def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
-    """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m, and R honest to
-    20% (``slamkit features park.mcap --score``)."""
+    """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m, no bias along or
+    across the line of sight, and R covering the error (``slamkit features park.mcap --score``).
+    Measured: precision 1.000, recall 0.945, bias -0.4 / -0.4 cm (the geometric fit's: -2.7 / -0.4),
+    variance 0.64 / 0.52: up to 20 m R is the error's (docs/features.md); beyond, two or three
+    columns on a trunk leave its radius, and so its centre along the ray, to the prior, which R
+    says."""
     score = pole_score(tmp_path, "park", 20.0)
-    assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
-    assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.93, score
+    assert all(abs(b) < 0.01 for b in score["error_mean_along_across_m"]), score
+    assert all(0.4 < v < 1.2 for v in score["normalized_error_variance"]), score
 
 
 @pytest.mark.timeout(300)
@@ -84,7 +114,9 @@ def test_facades_of_a_simulated_city_are_not_poles_and_its_poles_have_an_honest_
     """Beyond ~16 m a facade's columns fall into separate grid cells; the isolation test keeps them
     from passing for rows of poles (precision was 0.23 without it). At 6 m/s the sweep reaches its
     stamp by the gyroscope: carried by the registered step, R understated the error three times.
-    Measured: precision 0.973, recall 0.934, variance 1.03 / 1.07."""
+    Measured: precision 0.979, recall 0.941, bias +1.8 / -0.5 cm (a far pole's two columns leave its
+    radius to the trunks' prior, 0.25 m against 0.08-0.15), variance 1.06 / 0.89."""
     score = pole_score(tmp_path, "city", 10.0)
     assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
+    assert all(abs(b) < 0.025 for b in score["error_mean_along_across_m"]), score
     assert all(0.8 < v < 1.2 for v in score["normalized_error_variance"]), score

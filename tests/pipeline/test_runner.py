@@ -32,7 +32,7 @@ def test_the_saved_config_is_what_ran_and_runs_the_same_again(park_log: Path, tm
     saved = yaml.safe_load((first.folder / "config.yaml").read_text())
     # The sensor's defaults are in the file as the numbers that ran, not as "decide later".
     assert saved["backend"]["kind"] == "ekf" and saved["backend"]["association"] == "unknown"
-    assert saved["backend"]["view_fov_deg"] == 360.0 and saved["backend"]["control_covariance_scale"] == 3.0
+    assert saved["backend"]["view_fov_deg"] == 360.0 and saved["backend"]["control_covariance_scale"] == 1.0
     assert saved["backend"]["view_range_m"] == pytest.approx(0.8 * saved["features"]["poles"]["max_range_m"])
     assert saved["odometry"]["voxel_size_m"] == pytest.approx(saved["odometry"]["max_range_m"] / 100)
     second = run(park_log, load_config(first.folder / "config.yaml"), tmp_path / "b")
