@@ -6,8 +6,8 @@ crowns, clusters of that band on a 0.1 m grid (connected cells), then per cluste
 (tall enough, narrow enough, enough points) and a least-squares circle fit to its points seen from
 above, by their ranges along the rays from the sensor. The circle's centre is the landmark (its
 covariance from the fit's Jacobian, plus a small floor for what a fit does not see), the radius is
-the signature. Written by hand: Open3D and PCL-style
-libraries segment planes and clusters but have no trunk detector; the circle fit is a few lines of Gauss-Newton.
+the signature. Written by hand: Open3D and PCL-style libraries segment planes and clusters but have
+no trunk detector; the circle fit is a few lines of Gauss-Newton.
 """
 
 from __future__ import annotations
@@ -289,7 +289,8 @@ class PoleExtractor(ExtractorDefaults):
         number = np.full(count, -1)
         number[candidates] = np.arange(len(candidates))
         chosen = number[point_label] >= 0
-        # Fitted about the sensor, whose rays the points were measured along.
+        # Fitted about the sensor, whose rays the points were measured along: its place at the stamp, though on
+        # a moving base a trunk scanned later in the sweep was seen from up to the sweep's travel on (docs/features.md).
         origin = np.zeros(2) if sensor is None else np.asarray(sensor, dtype=float)[:2]
         centres, radii, covariances, good = self._fit_all(band[chosen, :2] - origin, number[point_label[chosen]],
                                                           len(candidates))
