@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.base import ExtractorDefaults
+from pipeline.geometry import transform_points
 from pipeline.types import LandmarkObservation, PointCloud, SensorFrame, SensorKind
 
 
@@ -185,21 +186,23 @@ def _away_from_sensor(xy: np.ndarray) -> np.ndarray:
     return centroid / max(float(np.linalg.norm(centroid)), 1e-9)
 
 
-def base_points(frame: SensorFrame) -> np.ndarray:
-    """The frame's points in its base frame."""
+def _cloud_and_extrinsics(frame: SensorFrame) -> tuple[PointCloud, np.ndarray]:
     cloud = frame.data
     assert isinstance(cloud, PointCloud)
-    T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
-    return cloud.points_xyz @ T[:3, :3].T + T[:3, 3]
+    return cloud, frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
+
+
+def base_points(frame: SensorFrame) -> np.ndarray:
+    """The frame's points in its base frame."""
+    cloud, T = _cloud_and_extrinsics(frame)
+    return transform_points(T, cloud.points_xyz)
 
 
 def sensor_in_base(frame: SensorFrame) -> np.ndarray:
     """Where the frame's sensor was in its base frame: the cloud's viewpoint, else its frame's origin."""
-    cloud = frame.data
-    assert isinstance(cloud, PointCloud)
-    T = frame.T_base_sensor if frame.T_base_sensor is not None else np.eye(4)
+    cloud, T = _cloud_and_extrinsics(frame)
     viewpoint = cloud.viewpoint if cloud.viewpoint is not None else np.zeros(3)
-    return T[:3, :3] @ viewpoint + T[:3, 3]
+    return transform_points(T, viewpoint[None])[0]
 
 
 def ground_height(points: np.ndarray) -> np.ndarray:
