@@ -286,13 +286,15 @@ class RunTruth:
             self.labels.update({(frame.index, i): o.landmark_id for i, o in enumerate(observations)
                                 if o.landmark_id is not None})
             return
-        if frame.ground_truth is None:  # without extrinsics the sensor is the base (the source warned), truth too
+        # The truth at the instant the step's pose is of (its reference time), where the observations are too.
+        truth = frame.truth_at(step.stamp_ns)
+        if truth is None:  # without extrinsics the sensor is the base (the source warned), truth too
             return
-        self.poses.append((step.stamp_ns, frame.ground_truth.T))
-        if self.T_start_world is None:  # odometry starts at identity at the first frame: the base there
-            self.T_start_world = invert_pose(frame.ground_truth.T)
+        self.poses.append((step.stamp_ns, truth.T))
+        if self.T_start_world is None:  # the odometry's frame, where its first pose is (identity at the stamp)
+            self.T_start_world = step.T_odom_base @ invert_pose(truth.T)
         if self.true_landmarks is not None and len(self.true_landmarks.ids) and observations:
-            true_xy = self.true_landmarks.in_base(frame.ground_truth.T)[:, :2]
+            true_xy = self.true_landmarks.in_base(truth.T)[:, :2]
             for i, obs in enumerate(observations):
                 distance = np.linalg.norm(true_xy - obs.z, axis=1)
                 j = int(distance.argmin())

@@ -380,7 +380,8 @@ class SensorFrame:
     ``imu`` and ``wheel_odometry`` hold the samples received since the previous frame (up to and
     including this frame's stamp); ``T_base_sensor`` is the sensor's extrinsics from TF (None when
     TF does not connect the sensor frame to the base frame); ``ground_truth`` is the ground-truth
-    pose of the base at the frame's stamp, when the log has one.
+    pose of the base at the frame's stamp, when the log has one, and ``sweep_truth`` the same at the
+    sweep's first and last points where those are other instants (odometry may report its pose there).
     """
 
     index: int
@@ -397,6 +398,12 @@ class SensorFrame:
     T_base_imu: np.ndarray | None = None  # the IMU's extrinsics from TF, when the frame has IMU samples
     stereo_right: Image | None = None  # the right image of a rectified pair whose left image is ``data``
     stereo_right_info: CameraInfo | None = None  # its CameraInfo (P gives the baseline)
+    sweep_truth: tuple[PoseStamped, ...] = ()
+
+    def truth_at(self, stamp_ns: int) -> PoseStamped | None:
+        """The ground truth at ``stamp_ns``: the stamp's, or the sweep's first or last point's (None: not known)."""
+        return next((t for t in (self.ground_truth, *self.sweep_truth) if t is not None and t.stamp_ns == stamp_ns),
+                    None)
 
     def __post_init__(self) -> None:
         self.stamp_ns = _check_stamp("SensorFrame", self.stamp_ns)

@@ -426,6 +426,8 @@ class McapSource:
             imu_frame = imu[-1].frame_id.lstrip("/")
             T_base_imu = np.eye(4) if imu_frame == self.config.base_frame else self.tf.lookup(
                 self.config.base_frame, imu_frame, stamp)
+        start = data.start_ns if isinstance(data, PointCloud) and data.start_ns is not None else stamp
+        truths = {t: self._truth_at(state.truth, t) for t in sorted({start, stamp, end})}  # in time: the queue drains
         frame = SensorFrame(
             index=self.stats.frames,
             stamp_ns=stamp,
@@ -435,7 +437,8 @@ class McapSource:
             imu=imu,
             wheel_odometry=state.odom.take_until(end),
             T_base_sensor=T_base_sensor,
-            ground_truth=self._truth_at(state.truth, stamp),
+            ground_truth=truths[stamp],
+            sweep_truth=tuple(truth for t, truth in truths.items() if t != stamp and truth is not None),
             camera_info=state.camera_info,
             depth=self._nearest_image(state.depth, stamp),
             T_base_imu=T_base_imu,

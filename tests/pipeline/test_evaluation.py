@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from pipeline.geometry import planar_pose
 from pipeline.evaluation import aligned_ate_rmse, associate, kitti_drift, landmark_map_errors, rpe_by_seconds
 
 
@@ -79,6 +80,27 @@ def test_landmark_map_errors_count_duplicates_and_spurious() -> None:
     m = landmark_map_errors(mapped, true)
     assert m["mapped_true_landmarks"] == 2 and m["duplicates"] == 1 and m["spurious"] == 1
     assert m["landmark_rms_m"] == pytest.approx(np.sqrt((0.01 + 0.04 + 0.01) / 3))
+
+
+def test_the_truth_is_taken_where_the_steps_poses_are() -> None:
+    """Odometry reporting its poses at a sweep's last point, and its first one off the identity: the
+    truth is read at each step's instant and expressed in the frame the first step's pose is in."""
+    from pipeline.evaluation import RunTruth
+    from pipeline.types import OdometryStep, PointCloud, PoseStamped, SensorFrame, SensorKind
+
+    truth = RunTruth()
+    first_pose = planar_pose(0.6, 0.0, 0.0)  # the sensor moved 0.6 m over the first sweep
+    for k in range(3):
+        stamp, end = k * 100, k * 100 + 99
+        frame = SensorFrame(k, stamp, "/points", SensorKind.LIDAR, PointCloud(stamp, "base", np.zeros((1, 3))),
+                            ground_truth=PoseStamped(stamp, "map", planar_pose(10.0 + 6.0 * k, 5.0, 0.0)),
+                            sweep_truth=(PoseStamped(end, "map", planar_pose(10.6 + 6.0 * k, 5.0, 0.0)),))
+        pose = planar_pose(0.6 + 6.0 * k, 0.0, 0.0)
+        truth.add(frame, OdometryStep(k, end, pose, first_pose if k == 0 else planar_pose(6.0, 0.0, 0.0),
+                                      np.eye(6)))
+    assert [stamp for stamp, _ in truth.poses] == [99, 199, 299]
+    for (_, T_world_base), k in zip(truth.poses, range(3)):
+        np.testing.assert_allclose(truth.T_start_world @ T_world_base, planar_pose(0.6 + 6.0 * k, 0.0, 0.0), atol=1e-12)
 
 
 def test_a_simulated_world_without_landmarks_labels_nothing() -> None:

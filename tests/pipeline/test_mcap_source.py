@@ -36,6 +36,10 @@ def test_lidar_frames_carry_samples_extrinsics_and_truth(make_log: Callable[...,
         t = (frame.stamp_ns - T0) / 1e9
         np.testing.assert_allclose(frame.ground_truth.T, planar_pose(t, 0.0, 0.1 * t), atol=1e-9)
         assert frame.data.times is not None and len(frame.data) == 1000
+        # The truth at the sweep's last point too, for odometry reporting its poses there (reference_time=end).
+        end = frame.stamp_ns + 100_000_000
+        np.testing.assert_allclose(frame.truth_at(end).T, planar_pose(t + 0.1, 0.0, 0.1 * (t + 0.1)), atol=1e-9)
+        assert frame.truth_at(frame.stamp_ns) is frame.ground_truth and frame.truth_at(end - 1) is None
     assert source.stats.frames == 5 and source.stats.read.truncated_at is None
 
 
