@@ -158,8 +158,9 @@ class OdometryConfig(BaseModel):
     max_points_per_voxel: int = Field(20, ge=1, description="Points kept per map voxel")
     deskew: bool = Field(True, description="Undistort each sweep with the predicted motion and the per-point times")
     reference_time: Literal["stamp", "start", "end"] = Field(
-        "stamp", description="Time each pose refers to: the message stamp, the sweep's first point, or its last point"
-    )
+        "end", description="Time each pose refers to: the sweep's last point, where the registration measured it (KISS-"
+        "ICP's), or the message stamp or the sweep's first point, reached from there by the measured motion, whose "
+        "error the step covariance does not carry")
     initial_guess: Literal["auto", "wheel_odometry", "imu", "constant_velocity"] = Field(
         "auto", description="Prediction of each motion: wheel odometry, else the gyroscope's rotation (auto), or constant "
             "velocity"

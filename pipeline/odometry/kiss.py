@@ -64,6 +64,7 @@ class KissOdometry:
                                          config.robustness.degenerate_sigma_m)
         self._pose = np.eye(4)  # of the sensor at its last sweep end, in the first sweep's frame
         self._last_reported = np.eye(4)
+        self._T_odom_first = np.eye(4)  # the base where the first sweep began, in the odometry frame (the first pose)
         self._T_base_sensor: np.ndarray | None = None  # the first frame's extrinsics: the base the poses are of
         self._T_base_scan = np.eye(4)  # the last deskewed sweep in its reported base frame
         self._deskewed = np.zeros((0, 3))  # the last sweep at full resolution, deskewed, in its sensor frame
@@ -180,11 +181,14 @@ class KissOdometry:
             pose_at = self.tracker.fitted.motion.at((reference - start_ns) / max(end_ns - start_ns, 1))
         elif reference != end_ns:
             pose_at = pose_end @ self.predictor.motion_to(reference, end_ns, guess, T_bs)
-        T_odom_base = T_bs @ pose_at @ invert_pose(T_bs)
+        T_first_base = T_bs @ pose_at @ invert_pose(T_bs)  # in the frame of the base where the first sweep began
+        if self._index == 0:  # the odometry's frame is the base at its first pose, as every estimator starts there
+            self._T_odom_first = invert_pose(T_first_base)
+        T_odom_base = self._T_odom_first @ T_first_base
         T_delta = invert_pose(self._last_reported) @ T_odom_base
         covariance = self.covariance.of_step(information, degeneracy, lost, T_bs)
         step = OdometryStep(self._index, reference, T_odom_base, T_delta, covariance, sweep.deskewed, guess)
-        self._T_base_scan = invert_pose(T_odom_base) @ T_bs @ pose_end  # the deskewed scan in the reported base
+        self._T_base_scan = invert_pose(T_first_base) @ T_bs @ pose_end  # the deskewed scan in the reported base
         self._deskewed = sweep.points
         self.last_points_base = transform_points(self._T_base_scan, sweep.frame_points)
         self.sensor_origin_base = T_bs[:3, 3].copy()

@@ -206,6 +206,10 @@ def test_a_bare_hallway_keeps_the_wheels_along_it(tmp_path: Path) -> None:
     along = np.array([step.covariance[0, 0] for step in result.steps[1:]])
     assert np.median(np.sqrt(along)) > 0.3  # the step's x is the wheels', and says so
     frames = _frames(path)
+    # The poses are at each sweep's last point, the first of them the odometry's origin, though the base
+    # moved 0.12 m over that sweep: every estimator starts at the identity there.
+    assert [step.stamp_ns for step in result.steps[:2]] == [f.stamp_ns + round(f.data.times.max() * 1e9) for f in frames[:2]]
+    np.testing.assert_allclose(result.steps[0].T_odom_base, np.eye(4), atol=1e-12)
     kiss = plain_kiss_icp(frames, voxel_size_m=0.3)
     assert np.linalg.norm(kiss[-1, :3, 3]) < 0.2 * m["accuracy"]["odometry"]["truth_distance_m"]
 
