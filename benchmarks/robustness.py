@@ -135,8 +135,10 @@ def continuous_time_cost(step_s: float) -> None:
           f"KISS-ICP registration {per_fit / step_s:.1f}")
 
 
-def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:
-    truth = np.stack([f.ground_truth.T[:3, 3] for f in frames])
+def _ate_percent(poses: np.ndarray, frames: list[SensorFrame], stamps: list[int] | None = None) -> float:
+    """The poses' ATE in percent of the path, against the truth at ``stamps`` (the steps'; the frames' own by default)."""
+    truth = np.stack([(f.ground_truth if stamps is None else f.truth_at(t)).T[:3, 3]
+                      for f, t in zip(frames, stamps or [f.stamp_ns for f in frames])])
     return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
 
 
@@ -176,7 +178,8 @@ def accuracy() -> None:
                 frames = _truly_deskewed(frames, build_world_and_track(cfg)[1], cfg.start_time_ns)
             peer = _ate_percent(plain_kiss_icp(frames, voxel_size_m=odo.get("voxel_size_m")), frames)
             odometry = KissOdometry(OdometryConfig(**odo))
-            ours = _ate_percent(np.stack([odometry.step(f).T_odom_base for f in frames]), frames)
+            steps = [odometry.step(f) for f in frames]
+            ours = _ate_percent(np.stack([s.T_odom_base for s in steps]), frames, [s.stamp_ns for s in steps])
             r = odometry.robustness
             print(f"{label:47s} KISS-ICP {peer:6.2f}%   slamkit {ours:5.2f}%   (lost {len(r.lost)}, recovered "
                   f"{len(r.recovered)}, degenerate {len(r.degenerate)}, searched {len(r.searched)}, fitted in continuous "

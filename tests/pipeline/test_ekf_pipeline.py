@@ -17,9 +17,9 @@ from pipeline.simulation.simulate import simulate
 
 @pytest.mark.timeout(400)
 def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
-    """Measured on these 8 s: NEES in band 82.5%, mean 0.60 (the filter errs on the safe side: a KISS-ICP
-    step's errors are negatively correlated with the next few, so the sum of a few stated steps overstates
-    theirs, docs/backends.md), error ratio 0.029; on 20 s 93% and 0.034."""
+    """Measured on these 8 s: NEES in band 93.75%, mean 0.66 (the filter errs on the safe side), error
+    ratio 0.041, with the poses at each sweep's last point (at the stamp, as until 2026-12-25: 82.5% and
+    0.029; docs/odometry.md, "Where the poses are reported")."""
     cfg = SimulationConfig(world="park", duration_s=8.0, seed=0)
     cfg.laser.enabled = False
     simulate(cfg, tmp_path / "park.mcap")
@@ -27,7 +27,7 @@ def test_park_ekf_is_consistent_and_beats_odometry(tmp_path: Path) -> None:
     metrics = json.loads((result.folder / "metrics.json").read_text())
     e, a = metrics["estimator"], metrics["accuracy"]
     assert e["association"] == "maximum_likelihood"
-    assert a["consistency"]["nees_in_95_band"] >= 0.8 and 0.3 < a["consistency"]["nees_mean"] < 3.0, a
+    assert a["consistency"]["nees_in_95_band"] >= 0.9 and 0.3 < a["consistency"]["nees_mean"] < 3.0, a
     assert a["estimate"]["ratio_to_odometry"] <= 0.5, a
     assert a["association"]["precision"] >= 0.99 and a["association"]["recall"] >= 0.95, a
     assert a["map"]["duplicates"] <= 1 and a["map"]["spurious"] == 0, a

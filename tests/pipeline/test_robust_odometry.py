@@ -138,8 +138,10 @@ def _frames(log: Path) -> list[SensorFrame]:
     return list(McapSource(log, SourceConfig()))
 
 
-def _ate_percent(poses: np.ndarray, frames: list[SensorFrame]) -> float:
-    truth = np.stack([f.ground_truth.T[:3, 3] for f in frames])
+def _ate_percent(poses: np.ndarray, frames: list[SensorFrame], stamps: list[int] | None = None) -> float:
+    """The poses' ATE in percent of the path, against the truth at ``stamps`` (the steps'; the frames' own by default)."""
+    truth = np.stack([(f.ground_truth if stamps is None else f.truth_at(t)).T[:3, 3]
+                      for f, t in zip(frames, stamps or [f.stamp_ns for f in frames])])
     path = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
     return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / path
 
@@ -187,7 +189,8 @@ def test_handheld_at_2_hz_without_an_imu_searches_fits_and_checks_its_sweeps(tmp
         assert np.all(np.sqrt(np.diag(steps[index].covariance)[:3]) >= 0.5)
     # Measured: 0.63% of the path, no frame lost (2.79% and 12 lost with the sweeps as measured:
     # odometry.robustness.continuous_time=false).
-    ours, kiss = _ate_percent(poses, frames), _ate_percent(plain_kiss_icp(frames), frames)
+    ours = _ate_percent(poses, frames, [step.stamp_ns for step in steps])
+    kiss = _ate_percent(plain_kiss_icp(frames), frames)
     assert ours < 0.25 * kiss and ours < 1.2
 
 

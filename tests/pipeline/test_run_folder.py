@@ -64,7 +64,7 @@ def test_point_cloud_map_reads_back_with_open3d(city_run: Path) -> None:
     assert len(points) < 0.7 * kept
     # the map is in the world frame: it spans the drive, not one scan's neighbourhood around the origin
     truth = np.loadtxt(city_run / "ground_truth.tum")
-    assert truth[:, 1].max() - truth[:, 1].min() > 10
+    assert np.linalg.norm(np.ptp(truth[:, 1:3], axis=0)) > 10
 
 
 def test_map_files_written_without_open3d_read_back_in_it_exactly(tmp_path: Path) -> None:
