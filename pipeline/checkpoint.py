@@ -25,7 +25,7 @@ from pipeline.types import OdometryStep
 
 CHECKPOINT_DIR = "checkpoint"
 _STATE, _PROGRESS = "state.pkl", "progress.json"
-_FORMAT = 3  # 2: the LiDAR odometry holds its fusion state; 3: the kept scans are chunks on disk
+_FORMAT = 4  # 2: the LiDAR odometry holds its fusion state; 3: the kept scans are chunks on disk; 4: its first pose
 _COST_SHARE = 20  # checkpoints at least this many times their own duration apart: at most 5% of a run
 
 
