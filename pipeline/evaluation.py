@@ -291,7 +291,7 @@ class RunTruth:
         if truth is None:  # without extrinsics the sensor is the base (the source warned), truth too
             return
         self.poses.append((step.stamp_ns, truth.T))
-        if self.T_start_world is None:  # the odometry's frame, where its first pose is (identity at the stamp)
+        if self.T_start_world is None:  # the estimators' frame: the first step's pose in it (LiDAR odometry's: I)
             self.T_start_world = step.T_odom_base @ invert_pose(truth.T)
         if self.true_landmarks is not None and len(self.true_landmarks.ids) and observations:
             true_xy = self.true_landmarks.in_base(truth.T)[:, :2]
