@@ -137,8 +137,8 @@ def continuous_time_cost(step_s: float) -> None:
 
 def _ate_percent(poses: np.ndarray, frames: list[SensorFrame], stamps: list[int] | None = None) -> float:
     """The poses' ATE in percent of the path, against the truth at ``stamps`` (the steps'; the frames' own by default)."""
-    truth = np.stack([(f.ground_truth if stamps is None else f.truth_at(t)).T[:3, 3]
-                      for f, t in zip(frames, stamps or [f.stamp_ns for f in frames])])
+    truths = [f.ground_truth for f in frames] if stamps is None else [f.truth_at(t) for f, t in zip(frames, stamps)]
+    truth = np.stack([t.T[:3, 3] for t in truths])
     return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
 
 

@@ -292,8 +292,8 @@ class PoleExtractor(ExtractorDefaults):
         number = np.full(count, -1)
         number[candidates] = np.arange(len(candidates))
         chosen = number[point_label] >= 0
-        # Fitted about the sensor, whose rays the points were measured along: its place at the stamp, though on
-        # a moving base a trunk scanned later in the sweep was seen from up to the sweep's travel on (docs/features.md).
+        # Fitted about the sensor, whose rays the points were measured along: its place at the reported pose (the
+        # sweep's end by default; starting each trunk's rays where it was scanned changed nothing, docs/features.md).
         origin = np.zeros(2) if sensor is None else np.asarray(sensor, dtype=float)[:2]
         centres, radii, covariances, good = self._fit_all(band[chosen, :2] - origin, number[point_label[chosen]],
                                                           len(candidates))

@@ -140,8 +140,8 @@ def _frames(log: Path) -> list[SensorFrame]:
 
 def _ate_percent(poses: np.ndarray, frames: list[SensorFrame], stamps: list[int] | None = None) -> float:
     """The poses' ATE in percent of the path, against the truth at ``stamps`` (the steps'; the frames' own by default)."""
-    truth = np.stack([(f.ground_truth if stamps is None else f.truth_at(t)).T[:3, 3]
-                      for f, t in zip(frames, stamps or [f.stamp_ns for f in frames])])
+    truths = [f.ground_truth for f in frames] if stamps is None else [f.truth_at(t) for f, t in zip(frames, stamps)]
+    truth = np.stack([t.T[:3, 3] for t in truths])
     path = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
     return 100 * aligned_ate_rmse(poses[:, :3, 3], truth) / path
 
