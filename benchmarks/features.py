@@ -48,9 +48,9 @@ def measure(log: Path, topic: str, frames: int) -> tuple[float, dict[str, float]
     step_seconds, extract_seconds, count = 0.0, {}, 0
     for frame in source:
         started = time.perf_counter()
-        odometry.step(frame)
+        step = odometry.step(frame)
         step_seconds += time.perf_counter() - started
-        deskewed = stage.deskewed(frame, odometry)
+        deskewed = stage.deskewed(frame, odometry, step)
         for extractor in stage.extractors:
             if frame.kind in extractor.kinds:
                 started = time.perf_counter()

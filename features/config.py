@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from features.planes import PlaneConfig
@@ -20,6 +22,12 @@ class FeaturesConfig(BaseModel):
                                   "'slice' (corners and minima of a horizontal slice of 3D clouds), 'planes' "
                                   "(ground and walls of 3D clouds) and 'sift' (SIFT keypoints of RGB-D images) "
                                   "are available too")
+    vertical: Literal["base", "odometry"] = Field(
+        "base", description="The vertical a 3D sweep's points are read along before poles are fitted: 'base', each "
+        "sweep's own (a trunk's sighting moves with the base's lean, by its height times the tilt), or 'odometry', the "
+        "odometry frame's (the sightings agree from sweep to sweep: on a 60 s simulated park the path's NEES is in band "
+        "on 97% of frames, against 82.5%, but the poles scatter more and association recall falls from 0.98 to 0.95; "
+        "docs/features.md)")
     poles: PoleConfig = Field(default_factory=PoleConfig, description="Poles and trunks in 3D clouds")
     lines: LineConfig = Field(default_factory=LineConfig, description="Line segments of 2D scans")
     corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of 2D scans")

@@ -2,7 +2,7 @@
 
 Steps (all vectorized over the points of a frame): the ground height per 2 m cell (the lowest
 point below 1 m, else the base plane), a band of heights above it where trunks stand below the
-crowns, clusters of that band on a 0.1 m grid (connected cells), then per cluster a test of shape
+crowns, clusters of that band on a 0.1 m grid (cells up to one empty cell apart), then per cluster a test of shape
 (tall enough, narrow enough, enough points) and a least-squares circle fit to its points seen from
 above, by their ranges along the rays from the sensor. The circle's centre is the landmark (its
 covariance from the fit's Jacobian, plus a small floor for what a fit does not see), the radius is
@@ -45,8 +45,8 @@ class PoleConfig(BaseModel):
         0.02, ge=0, description="Standard deviation added to the fitted centre's, per axis (the deskew and the mesh's facets)")
     radius_floor_m: float = Field(0.02, ge=0, description="Standard deviation added to the fitted radius's")
     isolation_m: float = Field(
-        0.5, ge=0, description="A trunk stands free: no other band points within this of its surface (beyond ~16 m a "
-        "facade's columns fall into separate cells and would pass for a row of poles)")
+        0.5, ge=0, description="A trunk stands free: no other band points within this of its surface (beyond ~30 m a "
+        "1024-column LiDAR's columns on a facade are more than one empty cell apart and would pass for a row of poles)")
 
 
 _GRAZING_COS = 0.1  # a ray this close to tangent (84 degrees of incidence) is fitted by its point's distance
@@ -262,7 +262,10 @@ class PoleExtractor(ExtractorDefaults):
         image[cell[:, 0], cell[:, 1]] = True
         from scipy import ndimage  # here: importing it costs start-up for runs that extract no poles
 
-        labels, count = ndimage.label(image, structure=np.ones((3, 3)))
+        # Cells one empty cell apart are one cluster: at 30 m a 1024-column LiDAR's columns are 0.18 m apart, and a
+        # far trunk fell into two clusters, the wider fitting a small circle 10-30 cm in front of its centre and the
+        # other, one column, no circle (the park's detection recall was 0.935, now 0.997; docs/features.md).
+        labels, count = ndimage.label(ndimage.binary_dilation(image, structure=np.ones((3, 3))), structure=np.ones((3, 3)))
         point_label = labels[cell[:, 0], cell[:, 1]] - 1
         sizes = np.bincount(point_label, minlength=count)
         # The vertical extent counts the cluster's column above the band too: a pole whose foot is hidden

@@ -54,20 +54,21 @@ def survey(log_path: str | Path, config: SlamkitConfig, score: bool = False,
         frames = progress(frames, source.frame_count)
     for frame in frames:
         # A 2D scan without beam times (CARMEN logs) has nothing to deskew: no odometry needed.
-        skewed, true_pose = None, frame.ground_truth
+        skewed, step, true_pose = None, None, frame.ground_truth
         if odometry is not None and (not isinstance(frame.data, LaserScan) or frame.data.time_increment > 0):
-            true_pose = frame.truth_at(odometry.step(frame).stamp_ns)  # the deskewed points' base is the step's
+            step = odometry.step(frame)
+            true_pose = frame.truth_at(step.stamp_ns)  # the deskewed points' base is the step's
             skewed = odometry
         started = time.perf_counter()
-        found = stage.observe(frame, skewed)
+        found = stage.observe(frame, skewed, step=step)
         seconds += time.perf_counter() - started
         for name, observations in found.items():
             counts[name].append(len(observations))
         if plot is not None and frame.index == plot_frame and source.kind is SensorKind.SCAN:
-            _plot_scan(plot, stage.deskewed(frame, skewed), stage, found, log_path)
+            _plot_scan(plot, stage.deskewed(frame, skewed, step), stage, found, log_path)
             plotted = True
         if truth is not None and true_pose is not None:
-            _score(scores, stage, stage.deskewed(frame, skewed), found, truth, truth.in_base(true_pose.T))
+            _score(scores, stage, stage.deskewed(frame, skewed, step), found, truth, truth.in_base(true_pose.T))
     frames_seen = max((len(c) for c in counts.values()), default=0)
     if plot is not None and not plotted:
         raise BadConfigError(f"--plot-frame {plot_frame}: {log_path} has no such 2D scan (--plot draws a LaserScan "

@@ -202,7 +202,7 @@ def _stream(folder: Path, state: _Checkpoint, stages: Stages, guard: InterruptGu
             in_frame = True
             step = _timed(out, "odometry", stages.odometry.step, frame)
             points = stages.odometry.last_points_base if out.scans is not None else None  # only the maps need them
-            observations = _timed(out, "features", _observations, frame, stages)
+            observations = _timed(out, "features", _observations, frame, step, stages)
             if stages.estimator is not None:
                 _timed(out, "estimator", stages.estimator.step,
                        _estimator_input(frame, step, hide_ids(observations) if hidden else observations, stages))
@@ -268,13 +268,13 @@ def _timed(out: _Streamed, stage: str, call: Callable[..., T], *args: Any) -> T:
         out.seconds[stage] += time.perf_counter() - started
 
 
-def _observations(frame: SensorFrame | LandmarkFrame, stages: Stages) -> tuple[LandmarkObservation, ...]:
+def _observations(frame: SensorFrame | LandmarkFrame, step: OdometryStep, stages: Stages) -> tuple[LandmarkObservation, ...]:
     """The frame's landmark observations: a landmark log's own, or the extractors' on a sensor frame."""
     if isinstance(frame, LandmarkFrame):
         return frame.observations
     if stages.features is None:
         return ()
-    return stages.features.landmarks(frame, stages.odometry)
+    return stages.features.landmarks(frame, stages.odometry, step)
 
 
 def _estimator_input(frame: SensorFrame | LandmarkFrame, step: OdometryStep,

@@ -9,6 +9,7 @@ import pytest
 
 from features.poles import PoleConfig, PoleExtractor, fit_circle, fit_circles
 from pipeline.config import SlamkitConfig
+from pipeline.feature_stage import along_vertical
 from pipeline.feature_survey import survey
 from pipeline.simulation.config import SimulationConfig
 from pipeline.simulation.simulate import simulate
@@ -86,6 +87,25 @@ def test_trunk_of_points_is_found_with_its_radius() -> None:
     assert abs(obs.signature - 0.25) < 0.03 and obs.R[0, 0] < 0.01
 
 
+def test_a_trunk_read_along_the_odometrys_vertical_stands_on_its_foot_however_the_base_leans() -> None:
+    """The base leans 3 degrees (pitch); the trunk is vertical in the odometry frame. Read along the
+    base's own vertical its centre is off by the band's height times the lean; slid along the
+    odometry's it is at its foot."""
+    rng = np.random.default_rng(3)
+    angles = rng.uniform(np.pi / 2, 3 * np.pi / 2, 300)
+    trunk = np.column_stack((10 + 0.25 * np.cos(angles), 0.25 * np.sin(angles), rng.uniform(0, 3, 300)))
+    ground = np.column_stack((rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.normal(0, 0.01, 3000)))
+    lean = np.radians(3.0)
+    R_odom_base = np.array([[np.cos(lean), 0, np.sin(lean)], [0, 1, 0], [-np.sin(lean), 0, np.cos(lean)]])
+    in_base = np.vstack((trunk, ground)) @ R_odom_base  # the odometry frame's points seen from the leaning base
+    foot_in_base = np.array([10.0, 0.0, 0.0]) @ R_odom_base
+    extractor = PoleExtractor(PoleConfig())
+    [leaning] = extractor.extract_points(in_base)
+    [upright] = extractor.extract_points(along_vertical(in_base, R_odom_base[2]))
+    assert np.linalg.norm(leaning.z - foot_in_base[:2]) > 0.05  # about 1.45 m x 3 degrees
+    np.testing.assert_allclose(upright.z, foot_in_base[:2], atol=0.03)
+
+
 def pole_score(tmp_path: Path, world: str, duration_s: float) -> dict:
     """The pole extractor's score over a simulated log (seed 0), deskewed as in a run."""
     log = tmp_path / f"{world}.mcap"
@@ -99,14 +119,15 @@ def pole_score(tmp_path: Path, world: str, duration_s: float) -> dict:
 def test_simulated_park_precision_recall_and_honest_covariance(tmp_path: Path) -> None:
     """Through the odometry's deskew, as in a run: trunks within 0.3 m up to 30 m, no bias along or
     across the line of sight, and R covering the error (``slamkit features park.mcap --score``).
-    Measured at the sweep's last point: precision 1.000, recall 0.941, bias -0.6 / +0.2 cm (at the
-    stamp -0.4 / -0.4; the geometric fit's -2.7 / -0.4), variance 0.65 / 0.50: up to 20 m R is the
-    error's (docs/features.md); beyond, two or three columns on a trunk leave its radius, and so its
-    centre along the ray, to the prior, which R says."""
+    Measured at the sweep's last point, with cells one empty cell apart clustered together:
+    precision 1.000, recall 0.997 (0.941 when a far trunk's columns fell into two clusters), bias
+    +0.6 / +0.1 cm, variance 0.70 / 0.36 (docs/features.md): beyond 20 m two or three columns on a
+    trunk leave its radius, and so its centre along the ray, to the prior, which R says; across the
+    ray the 2 cm floor of R (the deskew, the mesh's facets) is now most of it."""
     score = pole_score(tmp_path, "park", 20.0)
-    assert score["precision"] >= 0.95 and score["recall"] >= 0.93, score
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.97, score
     assert all(abs(b) < 0.01 for b in score["error_mean_along_across_m"]), score
-    assert all(0.4 < v < 1.2 for v in score["normalized_error_variance"]), score
+    assert all(0.3 < v < 1.2 for v in score["normalized_error_variance"]), score
 
 
 @pytest.mark.timeout(300)
@@ -115,9 +136,10 @@ def test_facades_of_a_simulated_city_are_not_poles_and_its_poles_have_an_honest_
     from passing for rows of poles (precision was 0.23 without it). The poles are seen at the sweep's
     last point, where the odometry reports the pose (moved to the stamp by the gyroscope and the
     wheels, as until 2026-12-25, the variance was 1.06 / 0.89; by the registered step, three times R).
-    Measured: precision 0.976, recall 0.951, bias +1.9 / -0.0 cm (a far pole's two columns leave its
-    radius to the trunks' prior, 0.25 m against 0.08-0.15), variance 0.93 / 0.70."""
+    Measured: precision 0.967, recall 0.995 (0.976 and 0.951 before cells one empty cell apart were
+    clustered together), bias +2.1 / +0.0 cm (a far pole's two columns leave its radius to the trunks'
+    prior, 0.25 m against 0.08-0.15), variance 0.98 / 0.67."""
     score = pole_score(tmp_path, "city", 10.0)
-    assert score["precision"] >= 0.95 and score["recall"] >= 0.90, score
+    assert score["precision"] >= 0.95 and score["recall"] >= 0.97, score
     assert all(abs(b) < 0.025 for b in score["error_mean_along_across_m"]), score
     assert all(0.6 < v < 1.2 for v in score["normalized_error_variance"]), score
