@@ -35,9 +35,9 @@ demo: setup
 	$(VENV)/bin/slamkit run runs/demo/park.mcap --backend ekf --out runs
 	$(VENV)/bin/slamkit eval runs/latest/trajectory.tum runs/latest/ground_truth.tum
 
-# One BLAS thread, as cli.py sets for every run (benchmarks/blas_threads.py): the tests that run in-process get it too.
+# One BLAS and one OpenMP thread, as cli.py sets for every run (benchmarks/blas_threads.py): the tests that run in-process get them too.
 test: setup
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest
 
 # ruff (pycodestyle with the line length, pyflakes, bugbear, complexity) and mypy, as CI runs them.
 lint: setup

@@ -29,8 +29,11 @@ from pipeline.errors import INTERNAL_ERROR_EXIT, BadConfigError, SlamkitError
 # numpy's OpenBLAS starts a thread per core for every product. slamkit's are small (a SEIF block of 83, an EKF's
 # rank-6 correction), gain nothing from threads, and two runs side by side (slamkit batch --jobs 2) spin against each
 # other: 3 to 14 times the time (benchmarks/blas_threads.py). Set before numpy loads (the commands import it); a
-# user's own setting wins, and the runs a batch starts inherit it.
+# user's own setting wins, and the runs a batch starts inherit it. The same for OpenMP, which only pykdtree's k-d
+# trees use here: their threads, idle between queries, slowed KISS-ICP's registration (the city's odometry stage
+# 1.18 times as long with two threads, 0.93 times with one, against scipy's k-d tree; docs/measuring.md).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 if TYPE_CHECKING:  # the commands import what they use: `slamkit --help` should not load pydantic's models or numpy
     from pipeline.config import SlamkitConfig

@@ -180,13 +180,35 @@ def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
 
 def rotation_power(R: np.ndarray, s: float) -> np.ndarray:
     """R^s: the rotation about R's axis by s times its angle (in [0, pi]), as scipy's
-    ``Rotation.from_rotvec(s * rotvec)`` gives it, through the quaternion (written out because it runs
-    at a log's first frame, where importing scipy.spatial would cost a quarter of a second)."""
+    ``Rotation.from_rotvec(s * rotvec)`` gives it."""
+    return rotation_matrix(s * rotation_vector(R))
+
+
+def rotation_vector(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis times angle, the angle in [0, pi]) of a rotation matrix, or of each
+    of (..., 3, 3), through its quaternion (w >= 0), which stays exact near 0 and pi. Written out, as
+    ``rotation_matrix``, because the LiDAR odometry runs them from its first frame on, and importing
+    scipy.spatial for its ``Rotation`` costs 0.2-0.3 s of start-up."""
     q = quat_wxyz_from_matrix(R)
-    sin_half = float(np.linalg.norm(q[1:]))
-    half = float(np.arctan2(sin_half, q[0]))
-    factor = np.sin(s * half) / sin_half if sin_half > 1e-12 else s  # sin(s h) / sin(h) -> s as h -> 0
-    return _quaternion_matrix(np.concatenate(([np.cos(s * half)], factor * q[1:])))
+    sin_half = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    half = np.arctan2(sin_half, q[..., :1])
+    factor = np.where(sin_half > 1e-12, 2 * half / np.maximum(sin_half, 1e-300), 2.0)  # 2 h / sin(h) -> 2
+    return factor * q[..., 1:]
+
+
+def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """The rotation matrix of a rotation vector, or of each of (..., 3) (Rodrigues' formula, its
+    coefficients by their Taylor series below 1e-4 rad)."""
+    v = np.asarray(rotvec, dtype=float)
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return np.eye(3) + a * K + b * (K @ K)
 
 
 def local_surfaces(neighbourhoods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ turn, and a constant velocity guessed from keyframes half a second apart is no g
 Following CT-ICP (Dellenbach et al., 2022), the pose at each point's time is interpolated between
 a begin and an end pose, and both are fitted to the local map at once by Gauss-Newton on
 point-to-plane residuals. KISS-ICP registers one pose only and exposes no correspondences, and
-no library registers a sweep this way, so it is written here (numpy, scipy's k-d tree).
+no library registers a sweep this way, so it is written here (numpy, pykdtree's k-d tree).
 """
 
 from __future__ import annotations
@@ -14,10 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import interpolate_pose, local_surfaces
+from pipeline.geometry import interpolate_pose, local_surfaces, rotation_matrix, rotation_vector
+from pipeline.odometry.neighbours import NeighbourTree
 
 _BINS = 256  # times the rotation is interpolated at (20 degrees over a sweep: 0.08 degrees apart)
 _NEIGHBOURS = 6  # map points a correspondence's plane is fitted to
@@ -33,9 +32,9 @@ class SweepMotion:
     def poses_at(self, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rotations (N, 3, 3) and translations (N, 3) at ``fractions`` of the sweep (0 first point,
         1 last): the rotation turned at a constant rate, the translation moved evenly."""
-        turn = Rotation.from_matrix(self.begin[:3, :3].T @ self.end[:3, :3]).as_rotvec()
+        turn = rotation_vector(self.begin[:3, :3].T @ self.end[:3, :3])
         levels = np.linspace(0.0, 1.0, _BINS)
-        rotations = self.begin[:3, :3] @ Rotation.from_rotvec(levels[:, None] * turn).as_matrix()
+        rotations = self.begin[:3, :3] @ rotation_matrix(levels[:, None] * turn)
         bins = np.rint(np.clip(fractions, 0.0, 1.0) * (_BINS - 1)).astype(np.int64)
         translations = (1.0 - fractions)[:, None] * self.begin[:3, 3] + fractions[:, None] * self.end[:3, 3]
         return rotations[bins], translations
@@ -57,7 +56,7 @@ class SweepMotion:
 
 def _perturbed(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """``T`` moved by ``delta`` (translation, rotation vector) on the left, in the map frame."""
-    R = Rotation.from_rotvec(delta[3:]).as_matrix()
+    R = rotation_matrix(delta[3:])
     moved = np.eye(4)
     moved[:3, :3] = R @ T[:3, :3]
     moved[:3, 3] = R @ T[:3, 3] + delta[:3]
@@ -77,14 +76,14 @@ def register_sweep(points: np.ndarray, fractions: np.ndarray, start: SweepMotion
     pass at ``coarse`` times both lets the points of the sweep's far end, which a rigid start
     places farthest off, pull the pose there.
     """
-    tree = cKDTree(map_points, balanced_tree=False)  # median splits build slower and query no faster here
+    tree = NeighbourTree(map_points)
     motion = SweepMotion(start.begin.copy(), start.end.copy())
     for scale in (coarse, 1.0):
         motion = _gauss_newton(points, fractions, motion, tree, scale * max_distance, scale * kernel, iterations, tolerance)
     return motion
 
 
-def _gauss_newton(points: np.ndarray, fractions: np.ndarray, motion: SweepMotion, tree: cKDTree, max_distance: float,
+def _gauss_newton(points: np.ndarray, fractions: np.ndarray, motion: SweepMotion, tree: NeighbourTree, max_distance: float,
                   kernel: float, iterations: int, tolerance: float) -> SweepMotion:
     """Gauss-Newton steps of ``register_sweep`` at one correspondence distance and kernel."""
     map_points = tree.data

@@ -5,10 +5,10 @@ expressed for the base (the adjoint of the extrinsics)."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline.geometry import adjoint, local_surfaces
 from pipeline.odometry.health import Degeneracy
+from pipeline.odometry.neighbours import NeighbourTree
 
 _INFORMATION_SAMPLE = 1000  # points whose neighbourhoods give the covariance's surface normals
 _INFORMATION_QUERIES = 500  # of those, points the covariance sums over (scaled to all of them)
@@ -22,7 +22,7 @@ def point_to_plane_information(points: np.ndarray) -> np.ndarray:
     of them cost twice as much and moved the simulated park's NEES by nothing measurable)."""
     sample = points[:: max(1, len(points) // _INFORMATION_SAMPLE)]
     queries = sample[:: max(1, len(sample) // _INFORMATION_QUERIES)]
-    _, neighbours = cKDTree(sample, balanced_tree=False).query(queries, k=min(8, len(sample)))
+    _, neighbours = NeighbourTree(sample).query(queries, k=min(8, len(sample)))
     normals = local_surfaces(sample[neighbours])[1]
     J = np.hstack((normals, np.cross(queries, normals)))  # d(n . (R p + t)) / d(t, rotation)
     return len(points) / len(queries) * (J.T @ J)

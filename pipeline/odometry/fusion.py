@@ -22,10 +22,9 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pipeline.chi_square import chi2_quantile
-from pipeline.geometry import adjoint, invert_pose
+from pipeline.geometry import adjoint, invert_pose, rotation_matrix, rotation_vector
 from pipeline.odometry.config import FusionConfig
 from pipeline.odometry.prediction import Guess
 from pipeline.types import WheelOdometry
@@ -52,7 +51,7 @@ def prediction_information(config: FusionConfig, motion_base: np.ndarray, dt_s: 
     times dt, else from the wheels' stated yaw-rate variance or their share of the turn."""
     variance = np.full(6, np.inf)
     distance = float(np.linalg.norm(motion_base[:3, 3]))
-    angle = float(np.linalg.norm(Rotation.from_matrix(motion_base[:3, :3]).as_rotvec()))
+    angle = float(np.linalg.norm(rotation_vector(motion_base[:3, :3])))
     if wheels:
         if twist_variances is not None:
             variance[:3] = twist_variances[:3] * dt_s**2
@@ -109,7 +108,7 @@ def fuse(config: FusionConfig, previous_pose: np.ndarray, previous_covariance: n
     prior = carried @ previous_covariance @ carried.T + A_inv @ _covariance(prediction_information_base) @ A_inv.T
     I_p, I_r = np.linalg.inv(0.5 * (prior + prior.T)), registration_information / registration_scale
     offset = invert_pose(predicted_pose) @ registered_pose
-    delta = np.concatenate((offset[:3, 3], Rotation.from_matrix(offset[:3, :3]).as_rotvec()))
+    delta = np.concatenate((offset[:3, 3], rotation_vector(offset[:3, :3])))
     nis = _mahalanobis(delta, I_r, I_p)
     dof = int(np.linalg.matrix_rank(prediction_information_base))
     gate = chi2_quantile(config.gate_probability, max(dof, 1))
@@ -117,7 +116,7 @@ def fuse(config: FusionConfig, previous_pose: np.ndarray, previous_covariance: n
     posterior = weight * I_r + I_p
     fused_delta = np.linalg.solve(posterior, weight * I_r @ delta)
     correction = np.eye(4)
-    correction[:3, :3] = Rotation.from_rotvec(fused_delta[3:]).as_matrix()
+    correction[:3, :3] = rotation_matrix(fused_delta[3:])
     correction[:3, 3] = fused_delta[:3]
     covariance = np.linalg.inv(posterior)
     return FusedStep(predicted_pose @ correction, weight * I_r + step_information, 0.5 * (covariance + covariance.T),

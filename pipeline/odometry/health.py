@@ -17,12 +17,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
-from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import invert_pose, local_surfaces, skew
+from pipeline.geometry import invert_pose, local_surfaces, rotation_matrix, rotation_vector, skew
 from pipeline.odometry.config import RobustnessConfig
+from pipeline.odometry.neighbours import NeighbourTree
 
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 _ONE_RING_RAD = np.radians(0.1)  # neighbours whose elevations from the sensor span less come from one ring
@@ -46,7 +44,7 @@ class FrameCheck:
 
 def model_deviation(delta: np.ndarray, max_range: float) -> float:
     """KISS-ICP's measure of a motion, in metres: translation plus the arc the rotation sweeps at max range."""
-    angle = Rotation.from_matrix(delta[:3, :3]).magnitude()
+    angle = np.linalg.norm(rotation_vector(delta[:3, :3]))
     return float(np.linalg.norm(delta[:3, 3]) + 2 * max_range * np.sin(angle / 2))
 
 
@@ -57,10 +55,10 @@ class FailureDetector:
         self.config = config
         self.overlap_m = config.overlap_voxels * voxel_size
         self.max_range = max_range
-        self._previous: cKDTree | None = None
+        self._previous: NeighbourTree | None = None
         self._previous_pose = np.eye(4)
 
-    def remember(self, tree: cKDTree, pose: np.ndarray) -> None:
+    def remember(self, tree: NeighbourTree, pose: np.ndarray) -> None:
         """Keep a sweep (the k-d tree of its points in its sensor frame, at ``pose``) as the next reference."""
         self._previous, self._previous_pose = tree, pose
 
@@ -91,7 +89,7 @@ class FailureDetector:
         fitness, inliers = self.fitness(source @ pose[:3, :3].T + pose[:3, 3])
         correction = invert_pose(initial) @ pose
         deviation = model_deviation(correction, self.max_range)
-        disagreement = float(np.degrees(Rotation.from_matrix(correction[:3, :3]).magnitude())) if predicted_by_sensor else None
+        disagreement = float(np.degrees(np.linalg.norm(rotation_vector(correction[:3, :3])))) if predicted_by_sensor else None
         check = FrameCheck(fitness, inliers, deviation, disagreement)
         if fitness < c.min_fitness:
             check.reasons.append("low overlap")
@@ -126,7 +124,7 @@ class RobustnessReport:
                 "fitness_min": float(fitness.min()), "fitness_median": float(np.median(fitness))}
 
 
-def surface_observability(points: np.ndarray, dense: cKDTree, radius: float,
+def surface_observability(points: np.ndarray, dense: NeighbourTree, radius: float,
                           planarity: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """The mean point-to-plane information per point H and the mean squared displacement metric M
     (d = t + w x p, so v^T M v is the mean squared distance a motion v moves the points) of those
@@ -170,10 +168,10 @@ class Degeneracy:
     unconstrained: np.ndarray  # (6,) bool
 
     @classmethod
-    def of(cls, points: np.ndarray, dense: cKDTree, radius: float, threshold: float) -> Degeneracy:
+    def of(cls, points: np.ndarray, dense: NeighbourTree, radius: float, threshold: float) -> Degeneracy:
         """Of ``points`` on planar patches (within ``radius``) of the ``dense`` cloud they were sampled from."""
         information, metric = surface_observability(points, dense, radius)
-        observed, vectors = scipy.linalg.eigh(information, metric)
+        observed, vectors = _generalized_eigh(information, metric)
         return cls(vectors, observed, metric, observed < threshold)
 
     @property
@@ -192,11 +190,11 @@ class Degeneracy:
         """``pose`` with the correction from ``initial`` removed along the unconstrained directions
         (solution remapping): there the data say nothing, so the prediction stands."""
         correction = invert_pose(initial) @ pose
-        delta = np.concatenate((correction[:3, 3], Rotation.from_matrix(correction[:3, :3]).as_rotvec()))
+        delta = np.concatenate((correction[:3, 3], rotation_vector(correction[:3, :3])))
         free = self.eigenvectors[:, self.unconstrained]
         delta = delta - free @ (free.T @ (self.metric @ delta))
         kept = np.eye(4)
-        kept[:3, :3] = Rotation.from_rotvec(delta[3:]).as_matrix()
+        kept[:3, :3] = rotation_matrix(delta[3:])
         kept[:3, 3] = delta[:3]
         return initial @ kept
 
@@ -205,3 +203,12 @@ class Degeneracy:
         unconstrained direction."""
         free = self.eigenvectors[:, self.unconstrained]
         return covariance + sigma_m**2 * free @ free.T
+
+
+def _generalized_eigh(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The eigenvalues (ascending) and B-orthonormal eigenvectors of A v = lambda B v, B positive
+    definite, as scipy.linalg.eigh(A, B) gives them: through B's Cholesky factor with numpy (importing
+    scipy.linalg costs the run's first frame a tenth of a second)."""
+    L_inv = np.linalg.inv(np.linalg.cholesky(B))
+    values, vectors = np.linalg.eigh(L_inv @ A @ L_inv.T)
+    return values, L_inv.T @ vectors

@@ -18,7 +18,6 @@ from kiss_icp.config import KISSConfig
 from kiss_icp.mapping import get_voxel_hash_map
 from kiss_icp.registration import get_registration
 from kiss_icp.voxelization import voxel_down_sample
-from scipy.spatial import cKDTree
 
 from pipeline.errors import BadDataError
 from pipeline.geometry import invert_pose, transform_points
@@ -28,6 +27,7 @@ from pipeline.odometry.deskew import Deskewer, TimeReport
 from pipeline.odometry.fusion import StepFusion
 from pipeline.odometry.health import Degeneracy, RobustnessReport
 from pipeline.odometry.kiss_settings import kiss_config
+from pipeline.odometry.neighbours import NeighbourTree
 from pipeline.odometry.prediction import Guess, Predictor
 from pipeline.odometry.tracking import Track, Tracker, voxelized
 from pipeline.types import OdometryStep, PointCloud, SensorFrame
@@ -144,9 +144,8 @@ class KissOdometry:
         information and degeneracy; the map updated with it unless it is lost."""
         self.times.deskewed += int(sweep.deskewed)
         information = self.covariance.information(sweep.source, sweep.deskewed and guess.gyro)
-        # For the degeneracy check, then as the next frame's overlap reference. Without median splits
-        # the tree builds in 1.6 ms instead of 2.6 (10k points) and answers as fast.
-        dense = cKDTree(sweep.frame_points, balanced_tree=False)
+        # For the degeneracy check, then as the next frame's overlap reference.
+        dense = NeighbourTree(sweep.frame_points)
         degeneracy = self.tracker.degeneracy(sweep.source, dense)
         bent = sweep.searched and self.config.deskew and self.config.robustness.continuous_time
         measured_sweep = (cloud.points_xyz, times) if bent and times is not None else None
@@ -162,7 +161,7 @@ class KissOdometry:
         fitted = self.tracker.fitted
         if fitted is not None:  # deskewed by its fitted begin and end poses: the map takes it so
             sweep.points, sweep.frame_points, sweep.deskewed = fitted.points, fitted.frame_points, True
-            dense = cKDTree(fitted.frame_points, balanced_tree=False)
+            dense = NeighbourTree(fitted.frame_points)
             self.times.deskewed += 1
             self.times.continuous += 1
         if state is not Track.LOST:  # a lost frame's points would corrupt the map and the next overlap check

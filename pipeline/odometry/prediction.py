@@ -13,9 +13,8 @@ from collections import deque
 from enum import StrEnum
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from pipeline.geometry import interpolate_pose, invert_pose, scale_motion
+from pipeline.geometry import interpolate_pose, invert_pose, rotation_matrix, scale_motion
 from pipeline.types import ImuSample, SensorFrame, WheelOdometry
 
 log = logging.getLogger(__name__)
@@ -49,7 +48,7 @@ class Guess(StrEnum):
 def twist_motion(linear: np.ndarray, angular: np.ndarray, dt: float) -> np.ndarray:
     """The motion over ``dt`` seconds at a constant body twist (first order in dt)."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(angular * dt).as_matrix()
+    T[:3, :3] = rotation_matrix(angular * dt)
     T[:3, 3] = linear * dt
     return T
 
@@ -123,14 +122,15 @@ class GyroHistory:
         edges = np.concatenate(([start_ns], inside))
         held = np.maximum(np.searchsorted(stamps, edges, side="right") - 1, 0)  # the rate in force from each edge
         rates = all_rates[held]
-        at_edges = [Rotation.identity()]
-        for rate, a, b in zip(rates[:-1], edges[:-1], edges[1:]):
-            at_edges.append(at_edges[-1] * Rotation.from_rotvec(rate * (b - a) / 1e9))
+        at_edges = np.empty((len(edges), 3, 3))
+        at_edges[0] = np.eye(3)
+        for i, turn in enumerate(rotation_matrix(rates[:-1] * (np.diff(edges) / 1e9)[:, None])):
+            at_edges[i + 1] = at_edges[i] @ turn
         segment = np.clip(np.searchsorted(edges, times_ns, side="right") - 1, 0, len(edges) - 1)
         since_edge = (np.asarray(times_ns) - edges[segment]) / 1e9
-        cumulative = Rotation.concatenate(at_edges)[segment] * Rotation.from_rotvec(rates[segment] * since_edge[:, None])
+        cumulative = at_edges[segment] @ rotation_matrix(rates[segment] * since_edge[:, None])
         R_bi = self.T_base_imu[:3, :3]
-        return R_bi @ cumulative.as_matrix() @ R_bi.T
+        return R_bi @ cumulative @ R_bi.T
 
 
 class Predictor:

@@ -13,7 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from pipeline.geometry import rotation_matrix
 
 
 @dataclass
@@ -73,9 +74,9 @@ def heading_search(source: np.ndarray, overlap: Callable[[np.ndarray], np.ndarra
     of RANSAC's there."""
     points = source if len(source) <= sample else source[:: len(source) // sample]
     T, share = center, 0.0
-    for axis, angles_deg in (("z", np.arange(-180.0, 180.0, 5.0)), ("y", np.arange(-15.0, 15.1, 2.5)),
-                             ("x", np.arange(-15.0, 15.1, 2.5)), ("z", np.arange(-5.0, 5.1, 1.0))):
-        T, share = _best_turn(points, overlap, T, Rotation.from_euler(axis, angles_deg[:, None], degrees=True).as_matrix())
+    for axis, angles_deg in ((2, np.arange(-180.0, 180.0, 5.0)), (1, np.arange(-15.0, 15.1, 2.5)),
+                             (0, np.arange(-15.0, 15.1, 2.5)), (2, np.arange(-5.0, 5.1, 1.0))):
+        T, share = _best_turn(points, overlap, T, rotation_matrix(np.radians(angles_deg)[:, None] * np.eye(3)[axis]))
     return T, share
 
 

@@ -21,13 +21,13 @@ from kiss_icp.mapping import get_voxel_hash_map
 from kiss_icp.registration import get_registration
 from kiss_icp.threshold import get_threshold_estimator
 from kiss_icp.voxelization import voxel_down_sample
-from scipy.spatial import cKDTree
 
 from pipeline.errors import BadDataError
 from pipeline.geometry import invert_pose, transform_points
 from pipeline.odometry.config import OdometryConfig
 from pipeline.odometry.continuous import SweepMotion, register_sweep
 from pipeline.odometry.health import AXES, Degeneracy, FailureDetector, RobustnessReport
+from pipeline.odometry.neighbours import NeighbourTree
 from pipeline.odometry.recovery import global_registration, heading_search
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ class Tracker:
         for deviation in self._deviations:
             self.threshold.update_model_deviation(deviation)
 
-    def degeneracy(self, source: np.ndarray, dense: cKDTree) -> Degeneracy:
+    def degeneracy(self, source: np.ndarray, dense: NeighbourTree) -> Degeneracy:
         """Which directions the sweep's surfaces leave unconstrained (in this frame, or in the median of
         the last few: a hallway stays degenerate, while a few stray normals lift single frames over)."""
         threshold = self.config.robustness.degeneracy_threshold
@@ -243,7 +243,7 @@ class Tracker:
         self.fitted = FittedSweep(motion, deskewed, frame_points)
         return motion.end, source
 
-    def remember(self, frame_points: np.ndarray, dense: cKDTree, pose: np.ndarray) -> None:
+    def remember(self, frame_points: np.ndarray, dense: NeighbourTree, pose: np.ndarray) -> None:
         """A frame not lost joins the map and becomes the next frame's overlap reference."""
         self.map.update(frame_points, pose)
         if self.detector is not None:

@@ -126,3 +126,39 @@ def test_a_rotation_raised_to_a_power_is_scipys_from_none_to_half_a_turn() -> No
     for q in rng.normal(size=(50, 4)):
         np.testing.assert_allclose(pose_from_translation_quat(np.zeros(3), q)[:3, :3],
                                    Rotation.from_quat(q, scalar_first=True).as_matrix(), atol=1e-12)
+
+
+def test_rotation_vectors_and_matrices_are_scipys_from_none_to_half_a_turn() -> None:
+    from pipeline.geometry import rotation_matrix, rotation_vector
+
+    rng = np.random.default_rng(12)
+    axes = rng.normal(size=(400, 3))
+    angles = np.concatenate((np.zeros(1), np.logspace(-12, -1, 99), rng.uniform(0, np.pi, 200),
+                             np.pi - np.logspace(-12, -3, 100)))
+    vectors = axes / np.linalg.norm(axes, axis=1, keepdims=True) * angles[:, None]
+    matrices = Rotation.from_rotvec(vectors).as_matrix()
+    np.testing.assert_allclose(rotation_matrix(vectors), matrices, atol=1e-14)
+    ours = rotation_vector(matrices)
+    np.testing.assert_allclose(rotation_matrix(ours), matrices, atol=1e-13)  # at a half turn v and -v are one turn
+    below = angles < np.pi - 1e-3
+    np.testing.assert_allclose(ours[below], vectors[below], atol=1e-12)
+    np.testing.assert_allclose(rotation_vector(matrices[5]), vectors[5], atol=1e-15)  # one matrix, one vector
+
+
+def test_the_odometrys_k_d_tree_answers_as_scipys_and_survives_a_checkpoint() -> None:
+    import pickle
+
+    from scipy.spatial import cKDTree
+
+    from pipeline.odometry.neighbours import NeighbourTree
+
+    rng = np.random.default_rng(13)
+    points, queries = rng.uniform(0, 10, (2000, 3)), rng.uniform(-1, 11, (300, 3))
+    tree = pickle.loads(pickle.dumps(NeighbourTree(points)))
+    for k, bound in ((1, np.inf), (8, np.inf), (1, 0.3), (4, 0.5)):
+        distances, indices = tree.query(queries, k=k, distance_upper_bound=bound)
+        expected_d, expected_i = cKDTree(points).query(queries, k=k, distance_upper_bound=bound)
+        np.testing.assert_allclose(distances, expected_d, atol=1e-12)
+        assert np.array_equal(indices, expected_i) and indices.dtype == np.intp  # a missing neighbour at index N
+    distances, indices = NeighbourTree(np.zeros((0, 3))).query(queries, k=3)
+    assert distances.shape == (300, 3) and np.all(np.isinf(distances)) and np.all(indices == 0)

@@ -57,10 +57,11 @@ def test_the_run_takes_it_with_no_estimator_only(city: Path, tmp_path: Path) -> 
     assert refused.returncode == 2 and "--backend none" in refused.stderr, refused.stderr
 
 
-def test_the_lean_profile_loads_no_scipy_before_its_first_frame() -> None:
-    """Its modules, the MCAP reader and the truth's interpolation stay off scipy (a fifth of a second at
-    every start: scipy.spatial and scipy.special); the robust profile needs its k-d trees."""
-    code = ("import sys; import cli, pipeline.runner, pipeline.odometry.lean, pipeline.sources.mcap_source; "
+def test_the_lidar_odometry_loads_no_scipy_before_its_first_frame() -> None:
+    """Both profiles' modules, the MCAP reader and the truth's interpolation stay off scipy (a fifth of
+    a second at every start: scipy.spatial and scipy.special); the robust one's k-d trees are pykdtree's."""
+    code = ("import sys; import cli, pipeline.runner, pipeline.odometry.lean, pipeline.odometry.kiss, "
+            "pipeline.sources.mcap_source; "
             "import numpy as np; from pipeline.geometry import interpolate_pose, pose_from_translation_quat; "
             "interpolate_pose(np.eye(4), pose_from_translation_quat(np.ones(3), np.array([0.9, 0.1, 0.2, 0.3])), 0.5); "
             "print(sorted(m for m in sys.modules if m.startswith('scipy')))")
