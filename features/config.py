@@ -26,8 +26,8 @@ class FeaturesConfig(BaseModel):
         "base", description="The vertical a 3D sweep's points are read along before poles are fitted: 'base', each "
         "sweep's own (a trunk's sighting moves with the base's lean, by its height times the tilt), or 'odometry', the "
         "odometry frame's (the sightings agree from sweep to sweep: on a 60 s simulated park the path's NEES is in band "
-        "on 97% of frames, against 82.5%, but the poles scatter more and association recall falls from 0.98 to 0.95; "
-        "docs/features.md)")
+        "on 99.5% of frames, against 91.3%, but where the odometry's own attitude errs, on a city drive at 15 m/s, it "
+        "falls from 84% to 53%; docs/features.md)")
     poles: PoleConfig = Field(default_factory=PoleConfig, description="Poles and trunks in 3D clouds")
     lines: LineConfig = Field(default_factory=LineConfig, description="Line segments of 2D scans")
     corners: CornerConfig = Field(default_factory=CornerConfig, description="Corners of 2D scans")
