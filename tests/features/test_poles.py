@@ -106,6 +106,18 @@ def test_a_trunk_read_along_the_odometrys_vertical_stands_on_its_foot_however_th
     np.testing.assert_allclose(upright.z, foot_in_base[:2], atol=0.03)
 
 
+def test_the_band_grid_grows_by_a_cell_as_a_dilation_does() -> None:
+    from scipy import ndimage
+
+    from features.poles import _grown_by_a_cell
+
+    rng = np.random.default_rng(5)
+    for shape in ((1, 1), (1, 7), (5, 5), (37, 211), (600, 600)):
+        image = rng.random(shape) < 0.02
+        image[0, 0] = image[-1, -1] = True  # the borders
+        assert np.array_equal(_grown_by_a_cell(image), ndimage.binary_dilation(image, structure=np.ones((3, 3)))), shape
+
+
 def pole_score(tmp_path: Path, world: str, duration_s: float) -> dict:
     """The pole extractor's score over a simulated log (seed 0), deskewed as in a run."""
     log = tmp_path / f"{world}.mcap"
