@@ -1,6 +1,7 @@
 """The LiDAR odometry's k-d trees (its checks, covariance and continuous-time fit ask k nearest
 neighbours of a sweep's points): pykdtree's, which imports in milliseconds where scipy.spatial
-costs 0.2-0.3 s of every run's start-up, and answers these queries about twice as fast."""
+costs 0.2-0.3 s of every run's start-up, and builds and answers 12 neighbours of 1,000 points in a
+tree of 10,000 in 0.65 of cKDTree's time, on one thread (cli.py sets OMP_NUM_THREADS=1)."""
 
 from __future__ import annotations
 
