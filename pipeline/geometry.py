@@ -131,8 +131,12 @@ def quat_wxyz_from_matrix(R: np.ndarray) -> np.ndarray:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """The cross-product matrix [v]x: skew(v) @ w == np.cross(v, w)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    """The cross-product matrix [v]x: skew(v) @ w == np.cross(v, w); of each of (..., 3) too."""
+    v = np.asarray(v, dtype=float)
+    K = np.zeros(v.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
@@ -196,6 +200,11 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     return factor * q[..., 1:]
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle of a rotation matrix, in [0, pi] radians."""
+    return float(np.linalg.norm(rotation_vector(R)))
+
+
 def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
     """The rotation matrix of a rotation vector, or of each of (..., 3) (Rodrigues' formula, its
     coefficients by their Taylor series below 1e-4 rad)."""
@@ -205,9 +214,7 @@ def rotation_matrix(rotvec: np.ndarray) -> np.ndarray:
     safe = np.where(small, 1.0, theta)
     a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(safe) / safe)
     b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(safe)) / safe ** 2)
-    K = np.zeros(v.shape[:-1] + (3, 3))
-    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    K = skew(v)
     return np.eye(3) + a * K + b * (K @ K)
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.chi_square import chi2_quantile
-from pipeline.geometry import adjoint, invert_pose, rotation_matrix, rotation_vector
+from pipeline.geometry import adjoint, invert_pose, rotation_angle, rotation_matrix, rotation_vector
 from pipeline.odometry.config import FusionConfig
 from pipeline.odometry.prediction import Guess
 from pipeline.types import WheelOdometry
@@ -51,7 +51,7 @@ def prediction_information(config: FusionConfig, motion_base: np.ndarray, dt_s: 
     times dt, else from the wheels' stated yaw-rate variance or their share of the turn."""
     variance = np.full(6, np.inf)
     distance = float(np.linalg.norm(motion_base[:3, 3]))
-    angle = float(np.linalg.norm(rotation_vector(motion_base[:3, :3])))
+    angle = rotation_angle(motion_base[:3, :3])
     if wheels:
         if twist_variances is not None:
             variance[:3] = twist_variances[:3] * dt_s**2

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.geometry import invert_pose, local_surfaces, rotation_matrix, rotation_vector, skew
+from pipeline.geometry import invert_pose, local_surfaces, rotation_angle, rotation_matrix, rotation_vector, skew
 from pipeline.odometry.config import RobustnessConfig
 from pipeline.odometry.neighbours import NeighbourTree
 
@@ -44,7 +44,7 @@ class FrameCheck:
 
 def model_deviation(delta: np.ndarray, max_range: float) -> float:
     """KISS-ICP's measure of a motion, in metres: translation plus the arc the rotation sweeps at max range."""
-    angle = np.linalg.norm(rotation_vector(delta[:3, :3]))
+    angle = rotation_angle(delta[:3, :3])
     return float(np.linalg.norm(delta[:3, 3]) + 2 * max_range * np.sin(angle / 2))
 
 
@@ -89,7 +89,7 @@ class FailureDetector:
         fitness, inliers = self.fitness(source @ pose[:3, :3].T + pose[:3, 3])
         correction = invert_pose(initial) @ pose
         deviation = model_deviation(correction, self.max_range)
-        disagreement = float(np.degrees(np.linalg.norm(rotation_vector(correction[:3, :3])))) if predicted_by_sensor else None
+        disagreement = float(np.degrees(rotation_angle(correction[:3, :3]))) if predicted_by_sensor else None
         check = FrameCheck(fitness, inliers, deviation, disagreement)
         if fitness < c.min_fitness:
             check.reasons.append("low overlap")
